@@ -1,0 +1,451 @@
+"""MovementPrimitive: the joint-space PCA basis + the task-space HMM of one movement class.
+
+Learn it once from demonstrations, save it, share it, load it, score candidate movements with it:
+
+>>> import torchmove as tm
+>>> demos = tm.data.synthetic("hand_raise", n=50)
+>>> prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=5)
+>>> prim.log_likelihood(demos.to_tensor()[:3], tm.robots.load("humanoid2"))   # (3,)
+>>> prim.save("hand_raise.tmp"); prim2 = tm.MovementPrimitive.load("hand_raise.tmp")
+
+File format (``save`` / ``load``): one ``torch.save`` file holding only a dict of plain data:
+``{"format": "torchmove.MovementPrimitive", "format_version": 1, "metadata": <JSON text>,
+"tensors": {name: tensor}, "checksum": <sha256 hex of the metadata text and every tensor's name, dtype,
+shape and bytes>}``. It is read with ``torch.load(weights_only=True)``, which never executes code; a
+foreign file, a file from a newer format version, or a file whose checksum does not match (modified or
+corrupted) raises :class:`torchmove.errors.DataFormatError`. Round trips are bit-exact.
+"""
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import math
+import pickle
+import zipfile
+from numbers import Integral, Real
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .basis import FORMAT as BASIS_FORMAT
+from .basis import FORMAT_VERSION as BASIS_FORMAT_VERSION
+from .basis import PCABasis
+from .errors import (DataFormatError, IncompatibleError, ParameterError, ShapeError, require_finite)
+
+__all__ = ["MovementPrimitive", "FORMAT", "FORMAT_VERSION"]
+
+FORMAT = "torchmove.MovementPrimitive"
+FORMAT_VERSION = 1
+
+
+def _load_robot(robot: Any):
+    if isinstance(robot, str):
+        from . import robots
+        return robots.load(robot)
+    if not (hasattr(robot, "joint_names") and hasattr(robot, "task_features")):
+        raise IncompatibleError(f"demonstrator/robot is {type(robot).__name__}; expected a torchmove.Robot "
+                                f"(or a bundled robot's name such as 'human_arm')")
+    return robot
+
+
+def _robot_record(robot: Any) -> dict[str, Any]:
+    """A JSON-able description of the demonstrator (its URDF dict when the Robot provides one)."""
+    rec: dict[str, Any] = {"name": getattr(robot, "name", None),
+                           "joint_names": list(getattr(robot, "joint_names", []))}
+    to_dict = getattr(robot, "to_dict", None)
+    if callable(to_dict):
+        try:
+            d = to_dict()
+            json.dumps(d)
+            rec["robot"] = d
+        except Exception:  # noqa: BLE001 - optional: a robot we cannot serialise is stored by name only
+            pass
+    return rec
+
+
+def _robot_from_record(rec: dict[str, Any] | None):
+    if not rec:
+        return None
+    try:
+        from .kinematics import Robot
+        if "robot" in rec and hasattr(Robot, "from_dict"):
+            return Robot.from_dict(rec["robot"])
+        from . import robots
+        if rec.get("name") in robots.names():
+            r = robots.load(rec["name"])
+            if list(r.joint_names) == list(rec.get("joint_names", [])):
+                return r
+    except Exception:  # noqa: BLE001 - the demonstrator is optional metadata
+        return None
+    return None
+
+
+def _tensor_bytes(t: torch.Tensor) -> bytes:
+    t = t.detach().cpu().contiguous().reshape(-1)
+    if t.dtype == torch.bool:
+        t = t.to(torch.uint8)
+    return t.view(torch.uint8).numpy().tobytes()
+
+
+def _checksum(metadata_text: str, tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    h.update(FORMAT.encode())
+    h.update(metadata_text.encode("utf-8"))
+    for k in sorted(tensors):
+        t = tensors[k]
+        h.update(f"\0{k}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(_tensor_bytes(t))
+    return h.hexdigest()
+
+
+def _split_hmm_kwargs(hmm_cls, hmm_kwargs: dict[str, Any] | None) -> tuple[dict, dict]:
+    hmm_kwargs = dict(hmm_kwargs or {})
+    ctor = set(inspect.signature(hmm_cls.__init__).parameters) - {"self", "n_states", "n_features",
+                                                                   "topology", "dtype", "device"}
+    fit = set(inspect.signature(hmm_cls.fit).parameters) - {"self", "obs", "lengths", "progress"}
+    c, f, bad = {}, {}, []
+    for k, v in hmm_kwargs.items():
+        if k in ctor:
+            c[k] = v
+        elif k in fit:
+            f[k] = v
+        else:
+            bad.append(k)
+    if bad:
+        raise ParameterError(f"hmm_kwargs has unknown keys {bad}; expected GaussianHMM constructor arguments "
+                             f"{sorted(ctor)} or fit arguments {sorted(fit)}")
+    return c, f
+
+
+class MovementPrimitive(nn.Module):
+    """A learned movement class: joint-space :class:`PCABasis` + task-space :class:`GaussianHMM`.
+
+    Attributes:
+        basis (PCABasis), hmm (GaussianHMM), joint_names (list[str]), M (training instants),
+        duration (seconds of a movement; the time scale of the HMM's velocity features),
+        training_log_likelihood ((N,) log-likelihood of each training demonstration),
+        mean_log_likelihood (0-d: log-likelihood of the mean demonstration, i.e. of the task features of
+        the joint-space mean trajectory ``basis.mean_``; ``summary()`` also gives the log-likelihood of
+        the mean of the observation sequences), demonstrator (Robot or None),
+        demonstrator_name (str or None), info (dict: JSON-able learning settings and summary).
+    """
+
+    def __init__(self, basis: PCABasis, hmm: nn.Module, joint_names: list[str], M: int, duration: float = 1.0,
+                 *, training_log_likelihood: torch.Tensor | None = None,
+                 mean_log_likelihood: torch.Tensor | None = None, demonstrator: Any = None,
+                 demonstrator_record: dict[str, Any] | None = None, info: dict[str, Any] | None = None,
+                 hmm_config: dict[str, Any] | None = None):
+        super().__init__()
+        self.basis = basis
+        self.hmm = hmm
+        self.joint_names = list(joint_names)
+        self.M = int(M)
+        self.duration = float(duration)
+        if basis.n_joints != len(self.joint_names) or basis.M != self.M:
+            raise IncompatibleError(f"basis has {basis.n_joints} joints and M={basis.M}; expected "
+                                    f"{len(self.joint_names)} joints {self.joint_names} and M={self.M}")
+        dt, dev = basis.dtype, basis.device
+        self.register_buffer("training_log_likelihood", torch.zeros(0, dtype=dt, device=dev)
+                             if training_log_likelihood is None else training_log_likelihood)
+        self.register_buffer("mean_log_likelihood", torch.tensor(float("nan"), dtype=dt, device=dev)
+                             if mean_log_likelihood is None else mean_log_likelihood)
+        self.demonstrator = demonstrator
+        self.demonstrator_record = dict(demonstrator_record or {})
+        self.info = dict(info or {})
+        self.hmm_config = dict(hmm_config or {})
+
+    # ------------------------------------------------------------------ learning
+    @classmethod
+    def learn(cls, demos: Any, demonstrator: Any, n_states: int = 5, topology: Any = "left-right",
+              variance: float = 0.8, M: int = 100, hmm_kwargs: dict[str, Any] | None = None, *,
+              n_components: int | None = None, degree: int | str = "auto", fit_tol: float = 1e-3,
+              duration: float | None = None, progress: bool = False) -> "MovementPrimitive":
+        """Learn a primitive from demonstrations (paper Sec. II and III-A).
+
+        Args:
+            demos: :class:`torchmove.data.Demonstrations`, or an (N, M_i, J) tensor/array or a list of
+                (M_i, J) executions (joint names are then the demonstrator's, duration ``duration`` or 1 s).
+            demonstrator: the :class:`torchmove.Robot` that performed the demonstrations (or a bundled
+                robot's name); its forward kinematics gives the HMM's task-space features.
+            n_states: HMM states (5 for hand raising, 7 for the figure "3" in the paper).
+            topology: HMM topology ("left-right", "ergodic", ... as GaussianHMM accepts).
+            variance: PCA threshold of eq. (2) in (0, 1] (ignored when ``n_components`` is given).
+            M: number of time samples the demonstrations are resampled to (>= 3).
+            hmm_kwargs: GaussianHMM constructor arguments (covariance_type, n_mix, min_covar, ...) and/or
+                fit arguments (n_iter, tol, init, n_init, ...), told apart by name.
+            n_components, degree, fit_tol: passed to :meth:`PCABasis.fit`.
+            duration: seconds per movement when ``demos`` is not a Demonstrations (default 1.0); for a
+                Demonstrations it must be None or equal to ``demos.duration``.
+            progress: show EM progress.
+
+        Raises:
+            IncompatibleError: the demonstrations' joint names differ from the demonstrator's.
+            ShapeError / NonFiniteError / ParameterError: bad demonstrations or settings (see PCABasis.fit
+                and Demonstrations).
+        """
+        from .data import Demonstrations
+        from .hmm import GaussianHMM
+
+        robot = _load_robot(demonstrator)
+        if isinstance(M, bool) or not isinstance(M, Integral) or M < 3:
+            raise ParameterError(f"M is {M!r}; expected an integer >= 3 (time samples per demonstration)")
+        M = int(M)
+        if isinstance(n_states, bool) or not isinstance(n_states, Integral) or not 1 <= n_states <= M:
+            raise ParameterError(f"n_states is {n_states!r}; expected an integer in [1, M={M}]")
+        if duration is not None and (isinstance(duration, bool) or not isinstance(duration, Real)
+                                     or not math.isfinite(float(duration)) or float(duration) <= 0):
+            raise ParameterError(f"duration is {duration!r}; expected a positive number of seconds or None")
+        if isinstance(demos, Demonstrations):
+            if duration is not None and float(duration) != demos.duration:
+                raise IncompatibleError(f"duration={duration} differs from the demonstrations' duration "
+                                        f"{demos.duration}; pass duration=None or rebuild the Demonstrations")
+        else:
+            if isinstance(demos, torch.Tensor) and demos.dim() == 3 and demos.shape[-1] != len(robot.joint_names):
+                raise IncompatibleError(
+                    f"demonstrations have {demos.shape[-1]} joints; the demonstrator "
+                    f"{getattr(robot, 'name', '?')!r} has {len(robot.joint_names)} joints {list(robot.joint_names)}")
+            demos = Demonstrations(demos, list(robot.joint_names), duration=1.0 if duration is None else duration)
+        if list(demos.joint_names) != list(robot.joint_names):
+            raise IncompatibleError(
+                f"demonstration joints {list(demos.joint_names)} do not match the demonstrator "
+                f"{getattr(robot, 'name', '?')!r} joints {list(robot.joint_names)}; expected the same names in "
+                f"the same order")
+        if demos.is_ragged or demos.M != M:
+            demos = demos.resample(M)
+        q = demos.to_tensor(torch.float64)
+        basis = PCABasis.fit(q, variance=variance, n_components=n_components, degree=degree, fit_tol=fit_tol)
+        dur = float(demos.duration)
+        rdtype = getattr(robot, "dtype", torch.float64)
+        feats = robot.task_features(q.to(rdtype), dur).to(torch.float64)
+        require_finite(feats, "task features of the demonstrations")
+        ctor, fitkw = _split_hmm_kwargs(GaussianHMM, hmm_kwargs)
+        if isinstance(topology, torch.Tensor):
+            topo_cfg: Any = {"tensor": True}
+        else:
+            topo_cfg = topology
+        hmm = GaussianHMM(int(n_states), feats.shape[-1], topology=topology, dtype=torch.float64,
+                          device=q.device, **ctor)
+        hmm.fit(feats, progress=progress, **fitkw)
+        with torch.no_grad():
+            train_ll = hmm.log_prob(feats)
+            mean_feats = robot.task_features(basis.mean_.to(rdtype), dur).to(torch.float64)
+            mean_ll = hmm.log_prob(mean_feats)
+            mean_obs_ll = float(hmm.log_prob(feats.mean(0)))
+        info = {
+            "n_demonstrations": int(q.shape[0]), "variance": variance, "n_components": n_components,
+            "degree": degree, "fit_tol": float(fit_tol), "n_states": int(n_states),
+            "mean_observation_log_likelihood": mean_obs_ll,
+            "hmm_kwargs": {k: v for k, v in (hmm_kwargs or {}).items()
+                           if isinstance(v, (int, float, str, bool, type(None)))},
+        }
+        hmm_config = {"n_states": int(n_states), "n_features": int(feats.shape[-1]), "topology": topo_cfg,
+                      **{k: v for k, v in ctor.items()}}
+        prim = cls(basis, hmm, list(robot.joint_names), M, dur, training_log_likelihood=train_ll.detach(),
+                   mean_log_likelihood=mean_ll.detach(), demonstrator=robot,
+                   demonstrator_record=_robot_record(robot), info=info, hmm_config=hmm_config)
+        if isinstance(topology, torch.Tensor):
+            prim._topology_tensor = topology.detach().clone()
+        return prim
+
+    def to(self, *args, **kwargs) -> "MovementPrimitive":
+        """nn.Module.to; also moves the demonstrator robot (if any) to the new dtype/device."""
+        out = super().to(*args, **kwargs)
+        device, dtype, _, _ = torch._C._nn._parse_to(*args, **kwargs)
+        if self.demonstrator is not None and (device is not None or dtype is not None):
+            self.demonstrator = self.demonstrator.to(
+                dtype=dtype if dtype is not None and dtype.is_floating_point else None, device=device)
+        return out
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.basis.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.basis.device
+
+    @property
+    def demonstrator_name(self) -> str | None:
+        return self.demonstrator_record.get("name")
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    def summary(self) -> dict[str, Any]:
+        """Training summary: N, the mean demonstration's log-likelihood, training mean/max/min and the
+        indices of the most and least likely training demonstrations."""
+        ll = self.training_log_likelihood
+        out: dict[str, Any] = {"n_demonstrations": int(ll.numel()),
+                               "mean_demonstration_log_likelihood": float(self.mean_log_likelihood)}
+        if ll.numel():
+            out.update(training_mean=float(ll.mean()), training_max=float(ll.max()),
+                       training_min=float(ll.min()), most_likely=int(ll.argmax()),
+                       least_likely=int(ll.argmin()))
+        if "mean_observation_log_likelihood" in self.info:
+            out["mean_observation_log_likelihood"] = self.info["mean_observation_log_likelihood"]
+        out.update(n_components=self.basis.n_components, degree=self.basis.degree,
+                   explained_variance=[float(x) for x in self.basis.explained_variance_ratio_.sum(-1)])
+        return out
+
+    def extra_repr(self) -> str:
+        return (f"joints={self.joint_names}, M={self.M}, duration={self.duration}, "
+                f"demonstrator={self.demonstrator_name!r}")
+
+    # ------------------------------------------------------------------ scoring
+    def _check(self, q: Any, robot: Any):
+        robot = self.demonstrator if robot is None else _load_robot(robot)
+        if robot is None:
+            raise ParameterError("no robot given and the primitive has no demonstrator; pass robot=")
+        names = list(robot.joint_names)
+        if names != self.joint_names:
+            raise IncompatibleError(f"robot {getattr(robot, 'name', '?')!r} joints {names} do not match the "
+                                    f"primitive's joints {self.joint_names}; expected the same names in the "
+                                    f"same order")
+        if not isinstance(q, torch.Tensor):
+            q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+        if q.dim() < 2 or tuple(q.shape[-2:]) != (self.M, self.n_joints):
+            raise ShapeError(f"q has shape {tuple(q.shape)}; expected (..., {self.M}, {self.n_joints}) = "
+                             f"(..., M time samples, joints): resample to the primitive's M={self.M}")
+        require_finite(q.detach(), "q")
+        return q, robot
+
+    def features(self, q: Any, robot: Any = None) -> torch.Tensor:
+        """Task-space features (..., M, 6) of joint trajectories q (..., M, J) on ``robot``
+        (default: the demonstrator): ``robot.task_features(q, self.duration)``. Differentiable."""
+        q, robot = self._check(q, robot)
+        rdtype = getattr(robot, "dtype", q.dtype)
+        return robot.task_features(q.to(rdtype), self.duration)
+
+    def log_likelihood(self, q: Any, robot: Any = None) -> torch.Tensor:
+        """Naturalness score: ``hmm.log_prob(robot.task_features(q, duration))`` -> (...,).
+
+        q (..., M, J) joint trajectories (radians) at the M training instants; ``robot`` any Robot with
+        the primitive's joint names (default: the demonstrator). Differentiable w.r.t. q.
+        """
+        f = self.features(q, robot)
+        hdt = self.hmm_dtype
+        return self.hmm.log_prob(f.to(hdt) if f.dtype != hdt else f)
+
+    @property
+    def hmm_dtype(self) -> torch.dtype:
+        for t in list(self.hmm.parameters()) + list(self.hmm.buffers()):
+            if t.is_floating_point():
+                return t.dtype
+        return self.dtype
+
+    # ------------------------------------------------------------------ persistence
+    def _payload(self) -> dict[str, Any]:
+        tensors: dict[str, torch.Tensor] = {}
+        bd = self.basis.to_dict()
+        for k, v in bd["tensors"].items():
+            tensors[f"basis.{k}"] = v.detach().cpu().clone()
+        hmm_extra = {}
+        for k, v in self.hmm.state_dict().items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"hmm.{k}"] = v.detach().cpu().clone()
+            else:
+                hmm_extra[k] = v   # e.g. GaussianHMM's extra state (topology name, min_covar): JSON
+        topo = getattr(self, "_topology_tensor", None)
+        if topo is not None:
+            tensors["hmm_topology"] = topo.detach().cpu().clone()
+        tensors["training_log_likelihood"] = self.training_log_likelihood.detach().cpu().clone()
+        tensors["mean_log_likelihood"] = self.mean_log_likelihood.detach().cpu().clone()
+        import torchmove
+        metadata = {"joint_names": self.joint_names, "M": self.M, "duration": self.duration,
+                    "basis": {"format": bd["format"], "format_version": bd["format_version"],
+                              "metadata": bd["metadata"]},
+                    "hmm": self.hmm_config, "hmm_extra_state": hmm_extra, "demonstrator": self.demonstrator_record, "info": self.info,
+                    "torchmove_version": getattr(torchmove, "__version__", None)}
+        try:
+            text = json.dumps(metadata, sort_keys=True)
+        except TypeError as exc:
+            raise ParameterError(f"primitive metadata is not JSON-serialisable ({exc})") from exc
+        return {"format": FORMAT, "format_version": FORMAT_VERSION, "metadata": text, "tensors": tensors,
+                "checksum": _checksum(text, tensors)}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the primitive to one file (see the module docstring for the format); returns the path."""
+        path = Path(path)
+        torch.save(self._payload(), path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, map_location: Any = None) -> "MovementPrimitive":
+        """Read a file written by :meth:`save` without executing code.
+
+        Raises:
+            DataFormatError: missing / truncated / foreign file, newer format version, checksum mismatch.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise DataFormatError(f"primitive file {str(path)!r} does not exist; expected a file written by "
+                                  f"MovementPrimitive.save")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as exc:
+            raise DataFormatError(f"{str(path)!r} was refused: it holds objects other than tensors and plain "
+                                  f"data, so it is not a torchmove primitive file ({str(exc)[:200]})") from exc
+        except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, AttributeError,
+                KeyError, TypeError) as exc:
+            raise DataFormatError(f"{str(path)!r} is not a readable torchmove primitive file (truncated, "
+                                  f"corrupted or another format): {type(exc).__name__}: {str(exc)[:200]}") from exc
+        prim = cls._from_payload(payload, str(path))
+        if map_location is not None:
+            prim = prim.to(map_location)
+        return prim
+
+    @classmethod
+    def _from_payload(cls, payload: Any, where: str = "payload") -> "MovementPrimitive":
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+            raise DataFormatError(f"{where!r} is not a torchmove primitive file (format {got!r}); expected "
+                                  f"format {FORMAT!r} written by MovementPrimitive.save")
+        ver = payload.get("format_version")
+        if isinstance(ver, bool) or not isinstance(ver, int) or ver < 1:
+            raise DataFormatError(f"{where!r} has format_version {ver!r}; expected an integer >= 1")
+        if ver > FORMAT_VERSION:
+            raise DataFormatError(f"{where!r} has format_version {ver}, newer than this torchmove supports "
+                                  f"({FORMAT_VERSION}); upgrade torchmove to load it")
+        text, tensors, checksum = payload.get("metadata"), payload.get("tensors"), payload.get("checksum")
+        if not isinstance(text, str) or not isinstance(tensors, dict) or not isinstance(checksum, str) or not all(
+                isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in tensors.items()):
+            raise DataFormatError(f"{where!r} lacks metadata (JSON text), tensors (dict of tensors) or checksum")
+        if _checksum(text, tensors) != checksum:
+            raise DataFormatError(f"{where!r} failed its checksum: the file was modified or corrupted after "
+                                  f"it was saved; refusing to load it")
+        try:
+            md = json.loads(text)
+            basis_md = md["basis"]
+            basis = PCABasis.from_dict({
+                "format": basis_md.get("format", BASIS_FORMAT),
+                "format_version": basis_md.get("format_version", BASIS_FORMAT_VERSION),
+                "metadata": basis_md["metadata"],
+                "tensors": {k[len("basis."):]: v for k, v in tensors.items() if k.startswith("basis.")}})
+            from .hmm import GaussianHMM
+            hcfg = dict(md["hmm"])
+            topo = hcfg.pop("topology")
+            if isinstance(topo, dict):
+                topo = tensors["hmm_topology"]
+            hmm = GaussianHMM(topology=topo, dtype=basis.dtype, **hcfg)
+            sd = {k[len("hmm."):]: v for k, v in tensors.items() if k.startswith("hmm.")}
+            sd.update(md.get("hmm_extra_state") or {})
+            hmm.load_state_dict(sd)
+            prim = cls(basis, hmm, md["joint_names"], md["M"], md["duration"],
+                       training_log_likelihood=tensors["training_log_likelihood"],
+                       mean_log_likelihood=tensors["mean_log_likelihood"],
+                       demonstrator=_robot_from_record(md.get("demonstrator")),
+                       demonstrator_record=md.get("demonstrator"), info=md.get("info"),
+                       hmm_config=md["hmm"])
+            if "hmm_topology" in tensors:
+                prim._topology_tensor = tensors["hmm_topology"]
+        except DataFormatError:
+            raise
+        except (KeyError, TypeError, ValueError, RuntimeError, json.JSONDecodeError) as exc:
+            raise DataFormatError(f"{where!r} has a malformed primitive description: {type(exc).__name__}: "
+                                  f"{str(exc)[:300]}") from exc
+        return prim
