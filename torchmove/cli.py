@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--kind", default="hand_raise", choices=["hand_raise", "figure3"])
     d.add_argument("--out", default="torchmove-demo", help="folder for the figure and the saved primitive")
     d.add_argument("--demos", type=int, default=50, help="number of synthetic demonstrations")
-    d.add_argument("--requests", type=int, default=200, help="random requests per robot in the batched run")
+    d.add_argument("--requests", type=int, default=100, help="random requests per robot in the batched run")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--no-progress", action="store_true")
     d.add_argument("--no-plot", action="store_true")

@@ -20,6 +20,10 @@ import torch
 
 ROBOTS = ("humanoid1", "humanoid2", "humanoid3", "kibo")
 N_STATES = {"hand_raise": 5, "figure3": 7}
+# The paper's case studies use four components per joint. With the 80 % variance threshold the synthetic
+# demonstrations need only 1-2, and a box of 1-2 weights per joint rarely meets new start/goal values.
+N_COMPONENTS = 4
+TIGHT_ELBOW = 0.35  # rad: an elbow limit that binds for the synthetic raises (their elbow peaks near 0.75 rad)
 
 
 @dataclass
@@ -67,10 +71,11 @@ class DemoReport:
         return "\n".join(lines)
 
 
-def _random_requests(demos_q: torch.Tensor, n: int, generator: torch.Generator, limits: torch.Tensor):
+def _random_requests(demos_q: torch.Tensor, n: int, generator: torch.Generator, limits: torch.Tensor,
+                     noise_rad: float = 0.02):
     """Start/goal pairs near the demonstrations' own start/goal values (rad), inside ``limits``."""
     idx = torch.randint(0, demos_q.shape[0], (n,), generator=generator)
-    noise = 0.05 * torch.randn(n, 2, demos_q.shape[-1], generator=generator, dtype=demos_q.dtype)
+    noise = noise_rad * torch.randn(n, 2, demos_q.shape[-1], generator=generator, dtype=demos_q.dtype)
     lo = limits[:, 0] + 1e-3
     hi = limits[:, 1] - 1e-3
     q_start = torch.minimum(torch.maximum(demos_q[idx, 0] + noise[:, 0], lo), hi)
@@ -91,7 +96,7 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
     human = robots.load("human_arm")
     n_states = N_STATES[kind]
     t0 = time.perf_counter()
-    prim = MovementPrimitive.learn(demos, human, n_states=n_states, progress=progress)
+    prim = MovementPrimitive.learn(demos, human, n_states=n_states, n_components=N_COMPONENTS, progress=progress)
     learn_s = time.perf_counter() - t0
     prim_path = prim.save(out / f"{kind}.pt")
 
@@ -106,8 +111,9 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
     targets = [(name, robots.load(name)) for name in ROBOTS]
     model1 = robots.load("humanoid1")
     elbow = model1.joint_names[-1]
-    targets.append(("humanoid1 elbow<=2pi/3",
-                    model1.with_limits({elbow: (float(model1.joint_limits[-1, 0]), 2 * math.pi / 3)})))
+    elbow_low = float(model1.joint_limits[-1, 0])
+    targets.append(("humanoid1 elbow<=2pi/3", model1.with_limits({elbow: (elbow_low, 2 * math.pi / 3)})))
+    targets.append((f"humanoid1 elbow<={TIGHT_ELBOW}", model1.with_limits({elbow: (elbow_low, TIGHT_ELBOW)})))
     optimised = {}
     for name, robot in targets:
         rep = baselines.replay(prim, robot, q)
@@ -164,7 +170,7 @@ def _figure(prim, demos, q, optimised, report, path: Path) -> Path:
         paths = {name: robot.task_features(res.q[0], prim.duration) for name, (robot, res) in optimised.items()}
     plot_hand_paths(paths, training=training, axes=path_axes)
     joint_axes = [fig.add_subplot(grid[1, j]) for j in range(J)]
-    plot_joint_trajectories({name: res.q[0] for name, (robot, res) in optimised.items() if name in ROBOTS},
+    plot_joint_trajectories({name: res.q[0] for name, (robot, res) in optimised.items()},
                             prim.joint_names, axes=joint_axes)
     bar_ax = fig.add_subplot(grid[2, :])
     rows = {r["robot"]: {"replay": r["replay"], "interpolation": r["interpolate"], "optimised": r["optimised"]}

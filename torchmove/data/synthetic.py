@@ -24,7 +24,8 @@ progress ``s``:
 * flexion ``f = f0 + (f1 - f0) s + h_f sin(pi s)``: the arm travels a little in front of the frontal
   plane (``h_f ~ N(0.30, 0.10)``);
 * rotation ``r = r0 + (r1 - r0) s`` (external rotation on the way up, ``r1 ~ N(-0.5, 0.15)``);
-* elbow ``e = e_rest + e_peak sin(pi s^g)``, ``e_rest ~ |N(0.05, 0.03)|``, ``e_peak ~ N(0.7, 0.2)``
+* elbow ``e = e0 + (e1 - e0) s + e_peak sin(pi s^g)``, ``e0, e1 ~ |N(0.05, 0.03)|`` drawn
+  independently (a person does not return to the very same elbow angle), ``e_peak ~ N(0.7, 0.2)``
   clipped to [0.2, 1.6], ``g ~ N(1, 0.12)`` clipped to [0.7, 1.4]: straight at the start and the end, bent mid-movement — the
   paper's states 1 (hand low, elbow straight), 3 (hand mid, elbow bent) and 5 (hand up, elbow straight).
 
@@ -91,13 +92,13 @@ def _hand_raise(rng: np.random.Generator, n: int, M: int, v: float) -> np.ndarra
     a0, a1 = g(0.10, 0.05), g(2.90, 0.08)
     f0, f1, hf = g(0.05, 0.05), g(0.15, 0.08), g(0.30, 0.10)
     r0, r1 = g(0.0, 0.10), g(-0.5, 0.15)
-    e_rest = np.abs(g(0.05, 0.03))
+    e0, e1 = np.abs(g(0.05, 0.03)), np.abs(g(0.05, 0.03))
     e_peak = np.clip(g(0.7, 0.20), 0.2, 1.6)
     gam = np.clip(g(1.0, 0.12), 0.7, 1.4)
     a = a0 + (a1 - a0) * s
     f = f0 + (f1 - f0) * s + hf * np.sin(np.pi * s)
     r = r0 + (r1 - r0) * s
-    e = e_rest + e_peak * np.sin(np.pi * np.clip(s, 0, 1) ** gam)
+    e = e0 + (e1 - e0) * s + e_peak * np.sin(np.pi * np.clip(s, 0, 1) ** gam)
     q = np.stack([a, f, r, e], -1) + _smooth(rng, n, s, 0.03 * v, 4)
     return q
 
