@@ -1,0 +1,102 @@
+"""End-to-end: the whole pipeline on synthetic data (the demo), on real DHP19 recordings, and the CLI."""
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+
+import torchmove as tm
+from torchmove.cli import main as cli_main
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+DATA = pathlib.Path(os.environ.get("TORCHMOVE_DATA", REPO.parent / "shared" / "data"))
+DHP = DATA / "dhp19_vicon"
+
+
+@pytest.mark.slow
+def test_demo_pipeline_reproduces_the_papers_orderings(tmp_path):
+    from torchmove.demo import run_demo
+
+    report = run_demo(out_dir=tmp_path, n_demos=30, n_requests=10, progress=False, plot=True)
+    text = report.render()
+    assert "humanoid2" in text and "batched" in text
+    rows = {r["robot"]: r for r in report.robots}
+    for name, r in rows.items():
+        assert r["boundary_error"] <= 1e-9, name
+        assert r["limit_violation"] <= 1e-4, name
+        # optimised movements are more likely than the demonstrations replayed on the robot (paper IV-B)
+        assert r["optimised"] > r["replay"], name
+    # a binding joint limit costs likelihood (paper: -56.3 -> -95.9)
+    tight = [n for n in rows if n.startswith("humanoid1 elbow<=0.")][0]
+    assert rows[tight]["optimised"] < rows["humanoid1"]["optimised"]
+    # ours beats the minimum velocity / acceleration criteria under the HMM (paper IV-D)
+    crit = report.criteria
+    assert all(crit["ours"] > crit[k] for k in ("MV", "MA", "MAV", "MAA"))
+    assert report.batch["feasible"] == report.batch["requests"]
+    assert pathlib.Path(report.figure).stat().st_size > 10_000
+    loaded = tm.MovementPrimitive.load(report.primitive_path)
+    assert loaded.hmm.n_states == 5
+
+
+@pytest.mark.skipif(not (DHP / "S1_1_2.mat").is_file(), reason=f"DHP19 recordings not found at {DHP}")
+def test_real_dhp19_raises_to_generated_movements_for_other_robots():
+    from scipy.io import loadmat
+
+    s = loadmat(DHP / "S1_1_2.mat")["XYZPOS"][0, 0]
+    m = {k: np.asarray(s[k], dtype=np.float64) for k in s.dtype.names}
+    pelvis = 0.5 * (m["hipL"] + m["hipR"])
+    ik = tm.data.from_markers(m["shoulderR"], m["elbowR"], m["handR"], torso=(m["shoulderL"], m["shoulderR"], pelvis),
+                              scale=1e-3)
+    segs = tm.data.segment(m["handR"][:, 2], "up", expected=10)
+    demos = tm.data.Demonstrations.from_segments(ik.q, segs, ik.joint_names, M=100, rate=100.0)
+    assert len(demos) == 10
+    human = tm.robots.load("human_arm")
+    prim = tm.MovementPrimitive.learn(demos, human, n_states=5, n_components=4, hmm_kwargs={"min_covar": 0.05})
+    q = demos.to_tensor()
+    for name in ("humanoid2", "kibo"):
+        robot = tm.robots.load(name)
+        res = tm.generate(prim, robot, q[:, 0], q[:, -1], generator=torch.Generator().manual_seed(0))
+        replay = tm.baselines.replay(prim, robot, q)
+        assert torch.isfinite(res.log_likelihood).all()
+        assert (res.boundary_error[res.feasible] <= 1e-9).all()
+        assert (res.limit_violation[res.feasible] <= 1e-4).all()
+        assert int(res.feasible.sum()) >= 8, name
+        # the optimised movements are at least as natural as the human joint data replayed on the robot
+        ok = res.feasible & replay.feasible
+        assert (res.log_likelihood[ok] >= replay.log_likelihood[ok] - 1.0).float().mean() >= 0.8, name
+
+
+def test_cli_learn_info_generate_roundtrip(tmp_path, capsys):
+    prim_path = tmp_path / "raise.pt"
+    assert cli_main(["learn", "--synthetic", "hand_raise", "--demos", "20", "--components", "4",
+                     "--out", str(prim_path), "--no-progress"]) == 0
+    assert cli_main(["info", str(prim_path)]) == 0
+    out = capsys.readouterr().out
+    assert "5-state HMM" in out and "shoulder_abduction" in out
+    demos = tm.data.synthetic("hand_raise", n=3, seed=5).to_tensor()
+    np.savez(tmp_path / "req.npz", q_start=demos[:, 0].numpy(), q_goal=demos[:, -1].numpy())
+    assert cli_main(["generate", str(prim_path), "--robot", "humanoid3", "--requests", str(tmp_path / "req.npz"),
+                     "--out", str(tmp_path / "mov.npz"), "--plot", str(tmp_path / "mov.png"), "--no-progress"]) == 0
+    res = np.load(tmp_path / "mov.npz")
+    assert res["q"].shape == (3, 100, 4) and np.isfinite(res["log_likelihood"]).all()
+    assert (tmp_path / "mov.png").is_file()
+    assert cli_main(["robots"]) == 0
+    assert "kibo" in capsys.readouterr().out
+
+
+def test_cli_bad_input_is_a_clear_error_not_a_traceback(tmp_path, capsys):
+    assert cli_main(["info", str(tmp_path / "missing.pt")]) == 2
+    assert "error" in capsys.readouterr().err
+    prim_path = tmp_path / "raise.pt"
+    cli_main(["learn", "--synthetic", "hand_raise", "--demos", "12", "--components", "4", "--out", str(prim_path),
+              "--no-progress"])
+    capsys.readouterr()
+    # three joint values for a four-joint primitive
+    assert cli_main(["generate", str(prim_path), "--start", "0,0,0", "--goal", "3,0,0,0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "q_start" in err and "(B, 4)" in err
+    assert cli_main(["generate", str(prim_path), "--no-progress"]) == 2
+    assert "--start" in capsys.readouterr().err
