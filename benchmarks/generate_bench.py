@@ -1,0 +1,140 @@
+"""Benchmark of torchmove.generate (issue 5) against scipy SLSQP (the stand-in for the paper's fmincon).
+
+Hand-raising primitive (synthetic demonstrations, 5 states, 4 components) learned on ``human_arm``,
+requests on ``humanoid2`` with the elbow limit 2pi/3; starts/goals near random demonstrations' with noise.
+
+Reports
+  1. B in {1, 10, 100, 1000, 10000}: total wall time, time per request, iterations, feasible fraction
+     (1 thread; 2 threads up to B = 1000); peak RSS growth at B = 10000.
+  2. SLSQP one request at a time on a random subset (>= 50) of the B = 1000 requests, scaled to 1000;
+     speed-up of the batched solve.
+  3. Quality on 200 requests: torchmove LL >= SLSQP LL - 0.5 on >= 95 %, median >= SLSQP's median.
+  4. Scaling with M (50, 100, 200, 400) and with the number of HMM states (3, 5, 7, 10), B = 100.
+
+Usage: ``OMP_NUM_THREADS=1 python benchmarks/generate_bench.py [--quick]`` (threads are set explicitly
+with torch.set_num_threads for each measurement).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import sys
+import time
+
+import torch
+
+
+def requests(q, lim, B, seed=0, noise=0.03):
+    """Start/goal near a random demonstration's (elbow goal = start, as in the demonstrations)."""
+    g = torch.Generator().manual_seed(seed)
+    n = torch.randint(0, q.shape[0], (B,), generator=g)
+    qs = q[n, 0] + noise * torch.randn(B, q.shape[-1], generator=g, dtype=q.dtype)
+    qg = q[n, -1] + noise * torch.randn(B, q.shape[-1], generator=g, dtype=q.dtype)
+    qg[:, 3] = qs[:, 3]
+    qs = torch.minimum(torch.maximum(qs, lim[:, 0]), lim[:, 1])
+    qg = torch.minimum(torch.maximum(qg, lim[:, 0]), lim[:, 1])
+    return qs, qg
+
+
+def setup(n_states=5, M=100):
+    import torchmove as tm
+    demos = tm.data.synthetic("hand_raise", M=M)
+    prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=n_states, n_components=4, M=M)
+    robot = tm.robots.load("humanoid2")
+    lim = robot.joint_limits.clone()
+    lim[3, 1] = 2 * math.pi / 3
+    return prim, robot, lim, demos.to_tensor()
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small sizes (a minute or two)")
+    ap.add_argument("--slsqp-subset", type=int, default=50)
+    ap.add_argument("--quality-requests", type=int, default=200)
+    args = ap.parse_args(argv)
+    print("command:", " ".join(["python"] + sys.argv), flush=True)
+    print(f"torch {torch.__version__}, float64, CPU", flush=True)
+    from torchmove.baselines import slsqp
+    from torchmove.generation import generate
+
+    Bs = [1, 10, 100] if args.quick else [1, 10, 100, 1000, 10000]
+    subset = 10 if args.quick else max(50, args.slsqp_subset)
+    nq = 20 if args.quick else args.quality_requests
+    Ms = [50, 100] if args.quick else [50, 100, 200, 400]
+    states = [3, 5] if args.quick else [3, 5, 7, 10]
+
+    torch.set_num_threads(1)
+    prim, robot, lim, q = setup()
+    print("\n## 1. batch size (1 thread; 2 threads up to B = 100: on the shared 2-core machine 2 threads are ~10x slower)")
+    print("| threads | B | total s | ms / request | iterations | mean iterations | feasible |")
+    print("|---|---|---|---|---|---|---|")
+    times = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for B in Bs:
+            if threads == 2 and B > (100 if not args.quick else 10):
+                continue
+            qs, qg = requests(q, lim, B, seed=B)
+            generate(prim, robot, qs[:1], qg[:1], joint_limits=lim, steps=5)  # warm-up
+            before = rss_mb()
+            res, dt = timed(lambda: generate(prim, robot, qs, qg, joint_limits=lim))
+            times[(threads, B)] = dt
+            extra = ""
+            if B == max(Bs) and threads == 1:
+                extra = f" (peak RSS growth {rss_mb() - before:.0f} MB, peak RSS {rss_mb():.0f} MB)"
+            print(f"| {threads} | {B} | {dt:.2f} | {1e3 * dt / B:.2f} | {res.steps} | "
+                  f"{res.request_steps.double().mean():.0f} | {res.feasible.double().mean():.3f} |{extra}", flush=True)
+    torch.set_num_threads(1)
+
+    Bref = 1000 if not args.quick else 100
+    print(f"\n## 2. SLSQP one by one on {subset} random requests of the B = {Bref} batch, scaled to {Bref}")
+    qs, qg = requests(q, lim, Bref, seed=Bref)
+    pick = torch.randperm(Bref, generator=torch.Generator().manual_seed(0))[:subset]
+    ref, dt_ref = timed(lambda: slsqp(prim, robot, qs[pick], qg[pick], joint_limits=lim))
+    scaled = dt_ref / subset * Bref
+    ours_t = times[(1, Bref)]
+    print(f"SLSQP: {dt_ref:.1f} s for {subset} ({1e3 * dt_ref / subset:.0f} ms / request, mean "
+          f"{ref.request_steps.double().mean():.0f} iterations) -> {scaled:.0f} s for {Bref}; torchmove "
+          f"(1 thread) {ours_t:.1f} s: speed-up {scaled / ours_t:.1f}x", flush=True)
+
+    print(f"\n## 3. quality on {nq} requests (torchmove batch vs SLSQP one by one)")
+    qs, qg = requests(q, lim, nq, seed=12345)
+    ours = generate(prim, robot, qs, qg, joint_limits=lim)
+    ref = slsqp(prim, robot, qs, qg, joint_limits=lim)
+    d = ours.log_likelihood - ref.log_likelihood
+    frac = float((d >= -0.5).double().mean())
+    print(f"LL >= SLSQP - 0.5 on {100 * frac:.1f} % (bar 95 %); median torchmove {ours.log_likelihood.median():.4f} "
+          f"vs SLSQP {ref.log_likelihood.median():.4f} (bar: >=); paired median difference {d.median():.2e}; "
+          f"better by > 0.5 on {int((d > 0.5).sum())}, worse by > 0.5 on {int((d < -0.5).sum())}; "
+          f"feasible {ours.feasible.double().mean():.3f} vs SLSQP {ref.feasible.double().mean():.3f}", flush=True)
+    qd = d.quantile(torch.tensor([0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0], dtype=d.dtype))
+    print("difference quantiles (0, 5, 25, 50, 75, 95, 100 %):", " ".join(f"{x:.3g}" for x in qd.tolist()))
+
+    print("\n## 4. scaling with M and with the number of HMM states (B = 100, 1 thread)")
+    print("| M | states | total s | ms / request | iterations |")
+    print("|---|---|---|---|---|")
+    for M in Ms:
+        p, r, l, qq = setup(5, M)
+        qs, qg = requests(qq, l, 100, seed=7)
+        res, dt = timed(lambda: generate(p, r, qs, qg, joint_limits=l))
+        print(f"| {M} | 5 | {dt:.2f} | {10 * dt:.1f} | {res.steps} |", flush=True)
+    for S in states:
+        p, r, l, qq = setup(S, 100)
+        qs, qg = requests(qq, l, 100, seed=7)
+        res, dt = timed(lambda: generate(p, r, qs, qg, joint_limits=l))
+        print(f"| 100 | {S} | {dt:.2f} | {10 * dt:.1f} | {res.steps} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""Baselines of the paper (Kwon & Park 2008, Sec. IV): replay, linear interpolation, and the alternative
+optimality criteria on the same basis and constraints.
+
+* :func:`replay` — the demonstrator's joint trajectories played directly on the target robot.
+* :func:`interpolate` — paper eq. (4): the weights that meet q and dq/dt at both ends (no optimisation).
+* :func:`slsqp` — the paper's solver (Matlab fmincon) stand-in: scipy SLSQP, one request at a time, on
+  the same objective, equalities, joint limits (every instant) and bounds, with exact torch gradients.
+* :func:`minimum_hand_velocity` (MV), :func:`minimum_hand_acceleration` (MA),
+  :func:`minimum_joint_velocity` (MAV), :func:`minimum_joint_acceleration` (MAA) — the same constrained
+  problem as :func:`torchmove.generate` (boundary equalities, joint limits at every instant, weight box,
+  offset bound), solved by the same projected-Adam optimiser, with the HMM log-likelihood replaced by
+  the mean squared hand / joint velocity or acceleration over the M instants.
+
+Every function returns a :class:`torchmove.generation.GenerationResult`; its ``log_likelihood`` is always
+the primitive's HMM log-likelihood of the resulting hand path on the robot (what the paper compares),
+``objective`` the criterion's value. Velocities are with respect to physical time (the primitive's
+duration); hand quantities are normalised by the robot's reach like the HMM features.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Dict
+
+import torch
+
+from .errors import ShapeError, require_finite
+from .generation import (GenerationResult, _boundary_tol, _feasibility_tol, _log_likelihood, _prepare, solve)
+
+__all__ = ["replay", "interpolate", "minimum_hand_velocity", "minimum_hand_acceleration",
+           "minimum_joint_velocity", "minimum_joint_acceleration", "CRITERIA", "criterion_objective",
+           "compare", "slsqp"]
+
+
+def _dt(primitive, M: int) -> float:
+    return float(getattr(primitive, "duration", 1.0)) / (M - 1)
+
+
+def _hand_velocity(primitive, robot, q):
+    """Normalised hand velocity (A, M, 3) (reach / s)."""
+    return robot.task_features(q, float(getattr(primitive, "duration", 1.0)))[..., 3:6]
+
+
+def _diff(x, dt):
+    """Time derivative along dim -2 (second-order finite differences, as torch.gradient edge_order=2)."""
+    return torch.gradient(x, spacing=dt, dim=-2, edge_order=2)[0]
+
+
+def criterion_objective(name: str) -> Callable:
+    """``factory(primitive, robot) -> objective(q (A, M, J), idx) -> (A,)`` for a criterion name.
+
+    Names: "MV" (hand velocity), "MA" (hand acceleration), "MAV" (joint velocity), "MAA" (joint
+    acceleration); each is the mean over the M instants of the squared Euclidean norm.
+    """
+    key = name.upper()
+    if key not in ("MV", "MA", "MAV", "MAA"):
+        raise ValueError(f"unknown criterion {name!r}; expected one of 'MV', 'MA', 'MAV', 'MAA'")
+
+    def factory(primitive, robot):
+        M = int(primitive.M)
+        dt = _dt(primitive, M)
+
+        def objective(q, idx):
+            if key == "MV":
+                x = _hand_velocity(primitive, robot, q)
+            elif key == "MA":
+                x = _diff(_hand_velocity(primitive, robot, q), dt)
+            elif key == "MAV":
+                x = _diff(q, dt)
+            else:
+                x = _diff(_diff(q, dt), dt)
+            return (x * x).sum(-1).mean(-1)
+
+        return objective
+
+    return factory
+
+
+def _criterion(name):
+    def run(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
+            init="interpolate", tol=1e-6, generator=None, progress=False) -> GenerationResult:
+        return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps,
+                     lr=lr, init=init, tol=tol, generator=generator, progress=progress,
+                     objective_factory=criterion_objective(name), history="objective")
+
+    return run
+
+
+minimum_hand_velocity = _criterion("MV")
+minimum_hand_velocity.__name__ = "minimum_hand_velocity"
+minimum_hand_velocity.__doc__ = ("MV: minimise the mean squared normalised hand velocity under the generation "
+                                 "constraints (arguments as :func:`torchmove.generate`).")
+minimum_hand_acceleration = _criterion("MA")
+minimum_hand_acceleration.__name__ = "minimum_hand_acceleration"
+minimum_hand_acceleration.__doc__ = "MA: minimise the mean squared normalised hand acceleration (as generate)."
+minimum_joint_velocity = _criterion("MAV")
+minimum_joint_velocity.__name__ = "minimum_joint_velocity"
+minimum_joint_velocity.__doc__ = "MAV: minimise the mean squared joint velocity (rad/s) (as generate)."
+minimum_joint_acceleration = _criterion("MAA")
+minimum_joint_acceleration.__name__ = "minimum_joint_acceleration"
+minimum_joint_acceleration.__doc__ = "MAA: minimise the mean squared joint acceleration (rad/s^2) (as generate)."
+
+CRITERIA: Dict[str, Callable[..., GenerationResult]] = {
+    "MV": minimum_hand_velocity, "MA": minimum_hand_acceleration,
+    "MAV": minimum_joint_velocity, "MAA": minimum_joint_acceleration,
+}
+
+
+def _evaluate(primitive, robot, q, weights, q_start, q_goal, lim, objective=None) -> GenerationResult:
+    with torch.no_grad():
+        ll = _log_likelihood(primitive, robot, q)
+        berr = torch.maximum((q[:, 0] - q_start).abs().amax(-1), (q[:, -1] - q_goal).abs().amax(-1))
+        low, high = lim[..., 0], lim[..., 1]
+        viol = torch.maximum((q - high[:, None]).clamp(min=0), (low[:, None] - q).clamp(min=0)).amax((-2, -1))
+        dtype = q.dtype
+        feas = (berr <= _boundary_tol(dtype)) & (viol <= _feasibility_tol(dtype)) & torch.isfinite(ll)
+    B = q.shape[0]
+    return GenerationResult(q=q, weights=weights, log_likelihood=ll, boundary_error=berr, limit_violation=viol,
+                            feasible=feas, converged=torch.ones(B, dtype=torch.bool, device=q.device), steps=0,
+                            history=[], request_steps=torch.zeros(B, dtype=torch.long, device=q.device),
+                            objective=-ll / q.shape[-2])
+
+
+def replay(primitive, robot, q, joint_limits=None) -> GenerationResult:
+    """The demonstrated joint trajectories replayed directly on ``robot`` (paper Sec. IV-B).
+
+    Args:
+        q: (N, M, J) joint trajectories (tensor/array) or :class:`torchmove.data.Demonstrations`
+            (resampled to the primitive's M instants when needed), in the primitive's joint order.
+        joint_limits: None (the robot's), (J, 2) or (N, J, 2).
+    Returns:
+        GenerationResult with ``q`` the trajectories, ``weights`` their least-squares basis weights,
+        ``log_likelihood`` on the robot, boundary_error 0 (their own end values), the limit violation.
+    """
+    M = int(primitive.M)
+    if hasattr(q, "to_tensor"):
+        demos = q
+        if getattr(demos, "is_ragged", False) or demos.to_tensor().shape[1] != M:
+            demos = demos.resample(M)
+        x = demos.to_tensor(dtype=primitive.dtype).to(primitive.device)
+    else:
+        x = torch.as_tensor(q, dtype=primitive.dtype, device=primitive.device)
+    J = len(primitive.joint_names)
+    if x.dim() == 2:
+        x = x[None]
+    if x.dim() != 3 or tuple(x.shape[1:]) != (M, J):
+        raise ShapeError(f"q has shape {tuple(x.shape)}; expected (N, {M}, {J}) trajectories at the primitive's "
+                         f"M = {M} instants (resample first)")
+    require_finite(x, "q")
+    qs, qg, lim, _ = _prepare(primitive, robot, x[:, 0], x[:, -1], joint_limits, 0.3)
+    weights = primitive.basis.project(x).to(x.dtype)
+    return _evaluate(primitive, robot, x, weights, qs, qg, lim)
+
+
+def interpolate(primitive, robot, q_start, q_goal, joint_limits=None, dq_start=0.0, dq_goal=0.0) -> GenerationResult:
+    """Paper eq. (4): the basis weights that meet q and dq/dt at both ends, no optimisation.
+
+    ``dq_start``, ``dq_goal``: velocities with respect to normalised time (rad), as PCABasis.interpolate.
+    The weights are not clipped to the weight box; ``feasible`` reports boundary and limit satisfaction.
+    """
+    qs, qg, lim, _ = _prepare(primitive, robot, q_start, q_goal, joint_limits, 0.3)
+    weights = primitive.basis.interpolate(qs, qg, dq_start, dq_goal).to(qs.dtype)
+    q = primitive.basis.trajectory(weights).to(qs.dtype)
+    return _evaluate(primitive, robot, q, weights, qs, qg, lim)
+
+
+def compare(primitive, robot, q_start, q_goal, joint_limits=None, **kwargs: Any) -> Dict[str, GenerationResult]:
+    """Ours (:func:`torchmove.generate`), interpolation and MV / MA / MAV / MAA on the same requests.
+
+    Returns a dict name -> GenerationResult with keys "ours", "interpolate", "MV", "MA", "MAV", "MAA";
+    compare their ``log_likelihood`` (paper Sec. IV-D). ``kwargs`` go to the optimisers.
+    """
+    from .generation import generate
+
+    out = {"ours": generate(primitive, robot, q_start, q_goal, joint_limits=joint_limits, **kwargs),
+           "interpolate": interpolate(primitive, robot, q_start, q_goal, joint_limits=joint_limits)}
+    for name, fn in CRITERIA.items():
+        out[name] = fn(primitive, robot, q_start, q_goal, joint_limits=joint_limits, **kwargs)
+    return out
+
+
+def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init="interpolate", maxiter=500,
+          ftol=1e-10, objective_factory=None) -> GenerationResult:
+    """Reference solver: scipy SLSQP per request (the stand-in for the paper's fmincon).
+
+    Variables: the full weights (J, p + 1) of each request; objective −log P / M (or
+    ``objective_factory``) with its exact gradient from torch; equalities q(0) = q_start, q(1) = q_goal;
+    inequalities low <= q(t_k) <= high at every instant (linear, exact Jacobians); bounds
+    ``basis.bounds(delta)``. Start: the paper eq. (4) weights (``init="interpolate"``),
+    clipped to the bounds, or zeros (``"mean"``). Slow (a Python loop over requests): for tests and
+    benchmarks. ``request_steps`` holds SLSQP's iteration counts, ``converged`` its success flags.
+    """
+    import numpy as np
+    from scipy.optimize import minimize
+
+    from .generation import _feasibility_tol, log_likelihood_objective
+
+    qs, qg, lim, groups = _prepare(primitive, robot, q_start, q_goal, joint_limits, delta)
+    basis = primitive.basis
+    dtype, device = qs.dtype, qs.device
+    mean_t, comp_t = (x.to(torch.float64).cpu() for x in basis.evaluate(None))
+    M, J, p = comp_t.shape
+    lo_w, hi_w = (x.to(torch.float64).cpu() for x in basis.bounds(delta))
+    A = np.zeros((M, J, J, p + 1))
+    for j in range(J):
+        A[:, j, j, :p] = comp_t[:, j, :].numpy()
+        A[:, j, j, p] = 1.0
+    A = A.reshape(M * J, J * (p + 1))
+    mean = mean_t.numpy().reshape(-1)
+    A_eq = np.vstack([A[:J], A[-J:]])
+    bnds = list(zip(lo_w.numpy().reshape(-1), hi_w.numpy().reshape(-1)))
+    if init == "interpolate":
+        W0 = basis.interpolate(qs, qg).to(torch.float64).cpu()
+    else:
+        W0 = torch.zeros(qs.shape[0], J, p + 1, dtype=torch.float64)
+    W0 = torch.minimum(torch.maximum(W0, lo_w), hi_w)
+    B = qs.shape[0]
+    weights = torch.zeros(B, J, p + 1, dtype=torch.float64)
+    nit = torch.zeros(B, dtype=torch.long)
+    success = torch.zeros(B, dtype=torch.bool)
+    factory = objective_factory or log_likelihood_objective
+    comp_d, mean_d = comp_t.to(dtype=dtype, device=device), mean_t.to(dtype=dtype, device=device)
+    for rb, gi in groups:
+        objective = factory(primitive, rb)
+        for b in gi.tolist():
+            s_b, g_b = qs[b].double().cpu().numpy(), qg[b].double().cpu().numpy()
+            lo_b = np.tile(lim[b, :, 0].double().cpu().numpy(), M)
+            hi_b = np.tile(lim[b, :, 1].double().cpu().numpy(), M)
+            idx = torch.tensor([b], device=device)
+
+            def f(x):
+                W = torch.tensor(x, dtype=dtype, device=device).reshape(J, p + 1).requires_grad_(True)
+                q = (torch.einsum("tjp,jp->tj", comp_d, W[:, :p]) + mean_d + W[None, :, p])[None]
+                val = objective(q, idx)[0]
+                (g,) = torch.autograd.grad(val, W)
+                return float(val.detach()), g.detach().double().cpu().reshape(-1).numpy()
+
+            cons = [dict(type="eq", fun=lambda x: A_eq @ x + np.concatenate([mean[:J] - s_b, mean[-J:] - g_b]),
+                         jac=lambda x: A_eq),
+                    dict(type="ineq", fun=lambda x: np.concatenate([hi_b - (A @ x + mean), (A @ x + mean) - lo_b]),
+                         jac=lambda x: np.vstack([-A, A]))]
+            res = minimize(f, W0[b].reshape(-1).numpy(), jac=True, method="SLSQP", bounds=bnds, constraints=cons,
+                           options=dict(maxiter=maxiter, ftol=ftol))
+            weights[b] = torch.from_numpy(np.clip(res.x, lo_w.numpy().reshape(-1), hi_w.numpy().reshape(-1))
+                                          ).reshape(J, p + 1)
+            nit[b] = int(res.nit)
+            success[b] = bool(res.success)
+    weights = weights.to(dtype=dtype, device=device)
+    out = []
+    for rb, gi in groups:
+        q = basis.trajectory(weights[gi]).to(dtype)
+        out.append((gi, _evaluate(primitive, rb, q, weights[gi], qs[gi], qg[gi], lim[gi])))
+    if len(out) == 1:
+        res = out[0][1]
+    else:
+        res = _evaluate(primitive, groups[0][0], basis.trajectory(weights).to(dtype), weights, qs, qg, lim)
+        for gi, r in out:
+            for k in ("log_likelihood", "boundary_error", "limit_violation", "feasible", "objective"):
+                getattr(res, k)[gi] = getattr(r, k)
+    res.converged = success.to(device)
+    res.request_steps = nit.to(device)
+    res.steps = int(nit.max()) if B else 0
+    return res
