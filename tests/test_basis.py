@@ -376,3 +376,17 @@ def test_bad_shapes_and_parameters():
     with pytest.raises(ParameterError, match="derivative"):
         b.evaluate(None, derivative=3)
     assert issubclass(ShapeError, TorchmoveError)
+
+
+def test_training_demonstrations_project_inside_the_weight_box():
+    """project() and bounds() use the same projection: the demonstrations lie in bounds(delta=0)."""
+    from torchmove.data import synthetic
+
+    q = synthetic("hand_raise", n=30, seed=1).to_tensor()
+    basis = PCABasis.fit(q, n_components=4)
+    w = basis.project(q)
+    low, high = basis.bounds(0.0)
+    assert (w[..., :-1] <= high[:, :-1] * (1 + 1e-6) + 1e-12).all()
+    assert (w[..., :-1] >= low[:, :-1] * (1 + 1e-6) - 1e-12).all()
+    # the offset is the small mean residual, not a large value cancelling a component
+    assert w[..., -1].abs().max() < 0.05

@@ -297,3 +297,34 @@ def test_bad_scoring_input(prim, demos, human):
         prim.log_likelihood(bad, human)
     with pytest.raises(ShapeError, match="weights"):
         prim.basis.trajectory(torch.zeros(2, 4, prim.basis.n_components, dtype=F64))
+
+
+def test_float32_robot_does_not_lower_a_float64_primitives_precision():
+    from torchmove import robots
+    from torchmove.data import synthetic
+
+    demos = synthetic("hand_raise", n=12, seed=3)
+    prim = MovementPrimitive.learn(demos, robots.load("human_arm"), n_states=3)
+    q = demos.to_tensor()
+    ll64 = prim.log_likelihood(q, robots.load("humanoid2"))
+    ll_r32 = prim.log_likelihood(q, robots.load("humanoid2", dtype=torch.float32))
+    torch.testing.assert_close(ll_r32, ll64, rtol=1e-12, atol=1e-9)
+
+
+def test_hmm_of_a_primitive_is_frozen_so_only_trajectories_get_gradients():
+    from torchmove import robots
+    from torchmove.data import synthetic
+
+    demos = synthetic("hand_raise", n=12, seed=3)
+    prim = MovementPrimitive.learn(demos, robots.load("human_arm"), n_states=3)
+    q = demos.to_tensor().requires_grad_(True)
+    prim.log_likelihood(q).sum().backward()
+    assert q.grad is not None and torch.isfinite(q.grad).all()
+    assert all(p.grad is None and not p.requires_grad for p in prim.hmm.parameters())
+
+
+def test_load_refuses_a_text_file_with_a_clear_error(tmp_path):
+    f = tmp_path / "passwd"
+    f.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    with pytest.raises(DataFormatError, match="not a readable torchmove primitive"):
+        MovementPrimitive.load(f)

@@ -142,3 +142,17 @@ def test_wheel_ships_urdfs(tmp_path):
                          env=env, cwd=tmp_path, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["0.24", "4"]
+
+
+def test_urdf_with_a_byte_order_mark_loads_as_text_file_and_dict(tmp_path):
+    import torchmove as tm
+
+    text = tm.robots.path("humanoid2").read_text()
+    f = tmp_path / "bom.urdf"
+    f.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    r = tm.Robot.from_urdf(f, "hand")
+    r2 = tm.Robot.from_urdf("\ufeff" + text, "hand")
+    r3 = tm.Robot.from_dict(r.to_dict())
+    q = torch.zeros(4, dtype=torch.float64)
+    for other in (r2, r3):
+        torch.testing.assert_close(other.fk(q), r.fk(q))

@@ -107,16 +107,20 @@ def _some(names, k=12):
 def read_source(source: Union[str, bytes, os.PathLike]) -> str:
     """Return the URDF text of ``source``: a path (str or PathLike) or the URDF text itself (str or bytes)."""
     if isinstance(source, bytes):
-        return source.decode("utf-8")
-    if isinstance(source, str) and source.lstrip().startswith("<"):
-        return source
+        return source.decode("utf-8-sig")
+    if isinstance(source, str) and source.lstrip("\ufeff \t\r\n").startswith("<"):
+        return source.lstrip("\ufeff")
     if isinstance(source, (str, os.PathLike)):
         p = pathlib.Path(source)
-        if not p.is_file():
+        try:
+            is_file = p.is_file()
+        except (OSError, ValueError):  # e.g. a long text that is not a path
+            is_file = False
+        if not is_file:
             raise DataFormatError(f"URDF file {str(p)!r} does not exist (or is not a file); expected a path to "
                                   f"a .urdf file or the URDF text itself")
         try:
-            return p.read_bytes().decode("utf-8")
+            return p.read_bytes().decode("utf-8-sig")
         except (OSError, UnicodeDecodeError) as e:
             raise DataFormatError(f"cannot read URDF file {str(p)!r}: {e}; expected a readable UTF-8 text file")
     raise ModelFormatError(f"URDF source of type {type(source).__name__} is not supported; expected a path "

@@ -27,11 +27,13 @@ Conventions (units and normalisation):
   columns 1..p the components (masked slots 0). If the cap is reached first the cap is used, and a
   ``RuntimeWarning`` is given when the worst error exceeds ``warn_tol`` (5 %).
 * A trajectory (eq. 3): ``q_j(t) = mean_j(t) + sum_i c_ji b_ji(t) + c_j,p+1``; weights (..., J, p + 1).
-* ``project(q)``: the full least-squares weights (components and offset together) of ``q - mean`` on the
-  fitted basis at the training instants: ``min_c || q_j - mean_j - B_j c_j[:p] - c_j[p] ||`` per joint,
-  through a pseudo-inverse with relative cut-off sqrt(eps) (nearly collinear columns, e.g. a component
-  that is almost constant, get the minimum-norm split). ``trajectory(project(q))`` is the best
-  approximation of ``q`` by the basis.
+* ``project(q)``: the component weights are the least-squares weights of ``q - mean`` on the fitted
+  components alone at the training instants (``min_c || q_j - mean_j - B_j c ||``, pseudo-inverse with
+  relative cut-off sqrt(eps)); for the (orthogonal) components that is the orthogonal projection that
+  defines the weight box below, so the training demonstrations project inside ``bounds(0)`` (up to the
+  polynomial fit error). The offset is then the time average of what is left,
+  ``c_j[p] = mean_t(q_j - mean_j - B_j c)``. Fitting components and offset jointly would give large,
+  cancelling weights, since a slowly varying component is nearly collinear with the constant.
 * ``bounds``: ``|c_i| <= p_i,max (1 + delta)`` where ``p_i,max = max_n |<x_n - mean, v_i>| / sqrt(M)`` is the
   largest absolute orthogonal projection of a training demonstration on (unit-RMS) component i
   (``projection_max_``); the offset is within +-offset_bound.
@@ -323,9 +325,8 @@ class PCABasis(nn.Module):
             self.register_buffer(f"_comp_t{d}", comp, persistent=False)
         f64 = torch.float64
         comp = self._comp_t0.to(f64)
-        a = torch.cat([comp.transpose(0, 1), torch.ones(self.n_joints, m, 1, dtype=f64, device=device)], -1)
         self.register_buffer("_project_pinv", torch.linalg.pinv(
-            a, rtol=math.sqrt(torch.finfo(dtype).eps)).to(dtype), persistent=False)   # (J, p+1, M)
+            comp.transpose(0, 1), rtol=math.sqrt(torch.finfo(dtype).eps)).to(dtype), persistent=False)  # (J, p, M)
         ends = torch.tensor([0.0, 1.0], dtype=f64, device=device)
         _, b0 = self._evaluate_raw(ends, 0, f64)             # (2, J, p)
         _, b1 = self._evaluate_raw(ends, 1, f64)
@@ -447,9 +448,10 @@ class PCABasis(nn.Module):
         return q
 
     def project(self, q: Any) -> torch.Tensor:
-        """Least-squares weights (..., J, p + 1) of trajectories q (..., M, J) at the training instants.
+        """Weights (..., J, p + 1) of trajectories q (..., M, J) at the training instants.
 
-        Components and offset are fitted together (see the module docstring); masked slots get 0.
+        Component weights by least squares on the components, then the offset as the mean residual (see
+        the module docstring); masked slots get 0.
         """
         x = _as_tensor(q, "q", dtype=None, device=self.device)
         if x.dim() < 2 or tuple(x.shape[-2:]) != (self.M, self.n_joints):
@@ -457,7 +459,10 @@ class PCABasis(nn.Module):
                              f"(..., training instants M, joints): resample to M first")
         require_finite(x, "q")
         x = x.to(self.dtype)
-        return torch.einsum("jkm,...mj->...jk", self._project_pinv, x - self._mean_t0)
+        r = x - self._mean_t0
+        c = torch.einsum("jkm,...mj->...jk", self._project_pinv, r)                 # (..., J, p)
+        offset = (r - torch.einsum("mjk,...jk->...mj", self._comp_t0, c)).mean(-2)  # (..., J)
+        return torch.cat([c, offset[..., None]], -1)
 
     def bounds(self, delta: float = 0.3, offset_bound: float = math.pi / 2) -> tuple[torch.Tensor, torch.Tensor]:
         """Search-space box of the weights: (low, high), each (J, p + 1).

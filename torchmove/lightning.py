@@ -105,7 +105,6 @@ class AmortizedGenerator(_LightningModule):
                  lr: float = 1e-3):
         _require_lightning()
         super().__init__()
-        primitive.requires_grad_(False)   # the primitive is fixed; only the MLP learns
         self.primitive = primitive
         self.robot = robot
         self.delta = float(delta)

@@ -22,7 +22,6 @@ import inspect
 import json
 import math
 import pickle
-import zipfile
 from numbers import Integral, Real
 from pathlib import Path
 from typing import Any
@@ -78,7 +77,11 @@ def _robot_from_record(rec: dict[str, Any] | None):
             r = robots.load(rec["name"])
             if list(r.joint_names) == list(rec.get("joint_names", [])):
                 return r
-    except Exception:  # noqa: BLE001 - the demonstrator is optional metadata
+    except Exception as exc:  # noqa: BLE001 - the demonstrator is optional metadata: warn, keep loading
+        import warnings
+
+        warnings.warn(f"the primitive's demonstrator robot {rec.get('name')!r} could not be rebuilt ({exc}); "
+                      f"pass a robot to log_likelihood explicitly", RuntimeWarning, stacklevel=3)
         return None
     return None
 
@@ -131,6 +134,10 @@ class MovementPrimitive(nn.Module):
         the joint-space mean trajectory ``basis.mean_``; ``summary()`` also gives the log-likelihood of
         the mean of the observation sequences), demonstrator (Robot or None),
         demonstrator_name (str or None), info (dict: JSON-able learning settings and summary).
+
+    The HMM of a primitive is a trained, fixed model: its parameters are frozen (``requires_grad=False``)
+    so that scores and losses built on :meth:`log_likelihood` differentiate only with respect to the
+    trajectories (and twice as fast). Call ``primitive.hmm.requires_grad_(True)`` to fine-tune it.
     """
 
     def __init__(self, basis: PCABasis, hmm: nn.Module, joint_names: list[str], M: int, duration: float = 1.0,
@@ -141,6 +148,7 @@ class MovementPrimitive(nn.Module):
         super().__init__()
         self.basis = basis
         self.hmm = hmm
+        hmm.requires_grad_(False)
         self.joint_names = list(joint_names)
         self.M = int(M)
         self.duration = float(duration)
@@ -218,8 +226,7 @@ class MovementPrimitive(nn.Module):
         q = demos.to_tensor(torch.float64)
         basis = PCABasis.fit(q, variance=variance, n_components=n_components, degree=degree, fit_tol=fit_tol)
         dur = float(demos.duration)
-        rdtype = getattr(robot, "dtype", torch.float64)
-        feats = robot.task_features(q.to(rdtype), dur).to(torch.float64)
+        feats = robot.task_features(q, dur).to(torch.float64)
         require_finite(feats, "task features of the demonstrations")
         ctor, fitkw = _split_hmm_kwargs(GaussianHMM, hmm_kwargs)
         if isinstance(topology, torch.Tensor):
@@ -231,7 +238,7 @@ class MovementPrimitive(nn.Module):
         hmm.fit(feats, progress=progress, **fitkw)
         with torch.no_grad():
             train_ll = hmm.log_prob(feats)
-            mean_feats = robot.task_features(basis.mean_.to(rdtype), dur).to(torch.float64)
+            mean_feats = robot.task_features(basis.mean_.to(torch.float64), dur).to(torch.float64)
             mean_ll = hmm.log_prob(mean_feats)
             mean_obs_ll = float(hmm.log_prob(feats.mean(0)))
         info = {
@@ -318,8 +325,7 @@ class MovementPrimitive(nn.Module):
         """Task-space features (..., M, 6) of joint trajectories q (..., M, J) on ``robot``
         (default: the demonstrator): ``robot.task_features(q, self.duration)``. Differentiable."""
         q, robot = self._check(q, robot)
-        rdtype = getattr(robot, "dtype", q.dtype)
-        return robot.task_features(q.to(rdtype), self.duration)
+        return robot.task_features(q, self.duration)
 
     def log_likelihood(self, q: Any, robot: Any = None) -> torch.Tensor:
         """Naturalness score: ``hmm.log_prob(robot.task_features(q, duration))`` -> (...,).
@@ -390,8 +396,7 @@ class MovementPrimitive(nn.Module):
         except pickle.UnpicklingError as exc:
             raise DataFormatError(f"{str(path)!r} was refused: it holds objects other than tensors and plain "
                                   f"data, so it is not a torchmove primitive file ({str(exc)[:200]})") from exc
-        except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, AttributeError,
-                KeyError, TypeError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure to unpickle means: not our file
             raise DataFormatError(f"{str(path)!r} is not a readable torchmove primitive file (truncated, "
                                   f"corrupted or another format): {type(exc).__name__}: {str(exc)[:200]}") from exc
         prim = cls._from_payload(payload, str(path))
