@@ -100,3 +100,34 @@ def test_cli_bad_input_is_a_clear_error_not_a_traceback(tmp_path, capsys):
     assert "q_start" in err and "(B, 4)" in err
     assert cli_main(["generate", str(prim_path), "--no-progress"]) == 2
     assert "--start" in capsys.readouterr().err
+
+
+def test_cli_learn_defaults_meet_new_boundary_values_and_report_infeasible(tmp_path, capsys):
+    prim_path = tmp_path / "raise.pt"
+    assert cli_main(["learn", "--synthetic", "hand_raise", "--demos", "20", "--out", str(prim_path),
+                     "--no-progress"]) == 0
+    assert "4 components explain" in capsys.readouterr().out
+    # the README's example request
+    assert cli_main(["generate", str(prim_path), "--robot", "humanoid2", "--start", "0.1,0,0,0",
+                     "--goal", "3.0,0,0,0", "--elbow-limit", "120", "--out", str(tmp_path / "m.npz"),
+                     "--no-progress"]) == 0
+    # a goal outside the joint limits: reported, best effort saved, exit code 3
+    assert cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "3.5,0,0,0",
+                     "--out", str(tmp_path / "m2.npz"), "--no-progress"]) == 3
+    assert "infeasible" in capsys.readouterr().err
+    assert (tmp_path / "m2.npz").is_file()
+
+
+def test_cli_reports_missing_npz_keys_unknown_robots_and_bad_output_folders(tmp_path, capsys):
+    prim_path = tmp_path / "raise.pt"
+    cli_main(["learn", "--synthetic", "hand_raise", "--demos", "12", "--out", str(prim_path), "--no-progress"])
+    capsys.readouterr()
+    np.savez(tmp_path / "bad.npz", start=np.zeros((2, 4)))
+    assert cli_main(["generate", str(prim_path), "--requests", str(tmp_path / "bad.npz"), "--no-progress"]) == 2
+    assert "q_start" in capsys.readouterr().err
+    assert cli_main(["generate", str(prim_path), "--robot", "nosuch", "--start", "0,0,0,0", "--goal", "1,0,0,0",
+                     "--no-progress"]) == 2
+    assert "bundled robot" in capsys.readouterr().err
+    assert cli_main(["learn", "--synthetic", "hand_raise", "--out", str(tmp_path / "no" / "dir" / "p.pt"),
+                     "--no-progress"]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -53,6 +53,24 @@ def cmd_robots(args) -> int:
     return 0
 
 
+def _robot(spec: str, end_link: str):
+    """A bundled robot by name, or a URDF file."""
+    from . import robots
+    from .kinematics import Robot
+
+    if spec in robots.names():
+        return robots.load(spec)
+    if not Path(spec).is_file():
+        raise TorchmoveError(f"robot {spec!r} is neither a bundled robot ({', '.join(robots.names())}) nor a URDF file")
+    return Robot.from_urdf(spec, end_link=end_link)
+
+
+def _writable(path: str) -> None:
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise TorchmoveError(f"cannot write {path!r}: the folder {str(parent)!r} does not exist")
+
+
 def _load_demos(args):
     from . import data
 
@@ -64,17 +82,19 @@ def _load_demos(args):
 
 
 def cmd_learn(args) -> int:
-    from . import robots
+    from .demo import N_STATES
     from .primitive import MovementPrimitive
 
+    _writable(args.out)
     demos = _load_demos(args)
-    demonstrator = robots.load(args.demonstrator) if args.demonstrator in robots.names() else \
-        __import__("torchmove.kinematics", fromlist=["Robot"]).Robot.from_urdf(args.demonstrator, end_link=args.end_link)
-    prim = MovementPrimitive.learn(demos, demonstrator, n_states=args.states, variance=args.variance,
-                                   n_components=args.components, M=args.M, progress=not args.no_progress)
+    demonstrator = _robot(args.demonstrator, args.end_link)
+    n_states = args.states or N_STATES.get(args.synthetic or "", 5)
+    components = None if args.components == 0 else args.components
+    prim = MovementPrimitive.learn(demos, demonstrator, n_states=n_states, variance=args.variance,
+                                   n_components=components, M=args.M, progress=not args.no_progress)
     prim.save(args.out)
     print(f"learned from {len(demos)} demonstrations: {prim.hmm.n_states} states, "
-          f"{prim.basis.n_components} components per joint; saved {args.out}")
+          f"up to {prim.basis.n_components} components per joint; saved {args.out}")
     _print_summary(prim)
     return 0
 
@@ -82,11 +102,13 @@ def cmd_learn(args) -> int:
 def _print_summary(prim) -> None:
     ll = prim.training_log_likelihood
     print(f"joints: {', '.join(prim.joint_names)}; M = {prim.M}")
-    print(f"training log-likelihood: mean demonstration {float(prim.mean_log_likelihood):.1f}, "
-          f"most likely {float(ll.max()):.1f}, least likely {float(ll.min()):.1f}")
+    print(f"log-likelihood: mean joint trajectory {float(prim.mean_log_likelihood):.1f}; training "
+          f"demonstrations from {float(ll.min()):.1f} (least likely) to {float(ll.max()):.1f} (most likely)")
     evr = prim.basis.explained_variance_ratio_
     for j, name in enumerate(prim.joint_names):
-        print(f"  {name:<20} explained variance {float(evr[j].sum()):.3f} with {int(prim.basis.component_mask[j].sum())} components")
+        k = int(prim.basis.component_mask[j].sum())
+        print(f"  {name:<20} {k} component{'s' if k != 1 else ''} explain {100 * float(evr[j].sum()):.1f} % "
+              f"of the variance")
 
 
 def cmd_info(args) -> int:
@@ -106,14 +128,18 @@ def cmd_generate(args) -> int:
     from .generation import generate
     from .primitive import MovementPrimitive
 
+    _writable(args.out)
     prim = MovementPrimitive.load(args.primitive)
-    robot = robots.load(args.robot) if args.robot in robots.names() else \
-        __import__("torchmove.kinematics", fromlist=["Robot"]).Robot.from_urdf(args.robot, end_link=args.end_link)
+    robot = _robot(args.robot, args.end_link)
     if args.elbow_limit is not None:
         lo = float(robot.joint_limits[-1, 0])
         robot = robot.with_limits({robot.joint_names[-1]: (lo, math.radians(args.elbow_limit))})
     if args.requests:
         req = np.load(args.requests)
+        missing = [k for k in ("q_start", "q_goal") if k not in req.files]
+        if missing:
+            raise TorchmoveError(f"{args.requests!r} lacks {', '.join(missing)}; expected an NPZ with arrays "
+                                 f"q_start and q_goal of shape (B, J) in radians (it has: {', '.join(req.files)})")
         q_start, q_goal = torch.as_tensor(req["q_start"]), torch.as_tensor(req["q_goal"])
     else:
         if args.start is None or args.goal is None:
@@ -135,6 +161,12 @@ def cmd_generate(args) -> int:
                                       prim.joint_names, limits=robot.joint_limits)
         fig.savefig(args.plot, dpi=120)
         print(f"figure: {args.plot}")
+    n_bad = int((~res.feasible).sum())
+    if n_bad:
+        print(f"torchmove: warning: {n_bad} of {ll.numel()} request(s) are infeasible (boundary values outside "
+              f"the limits, or not reachable inside the weight box: learn with more components, e.g. "
+              f"--components 4); their best effort is saved", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -162,9 +194,11 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--data", help="demonstrations file (.npz or .csv, see torchmove.data.save)")
     le.add_argument("--demonstrator", default="human_arm", help="bundled robot name or URDF path")
     le.add_argument("--end-link", default="hand", help="end link when --demonstrator is a URDF path")
-    le.add_argument("--states", type=int, default=5)
-    le.add_argument("--variance", type=float, default=0.8)
-    le.add_argument("--components", type=int, default=None)
+    le.add_argument("--states", type=int, default=None,
+                    help="HMM states (default: 5 for hand_raise, 7 for figure3, else 5)")
+    le.add_argument("--variance", type=float, default=0.8, help="PCA threshold, used with --components 0")
+    le.add_argument("--components", type=int, default=4,
+                    help="components per joint (default 4, as in the paper; 0 = choose by --variance)")
     le.add_argument("--M", type=int, default=100)
     le.add_argument("--demos", type=int, default=50)
     le.add_argument("--seed", type=int, default=0)
@@ -198,10 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     _set_threads(args.threads)
     try:
         return args.func(args)
-    except TorchmoveError as exc:
-        print(f"torchmove: error: {exc}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
+    except (TorchmoveError, OSError) as exc:
         print(f"torchmove: error: {exc}", file=sys.stderr)
         return 2
 
