@@ -15,13 +15,11 @@ F64 = torch.float64
 
 @pytest.fixture(scope="module")
 def hand_raise():
-    try:
-        import torchmove as tm
-        demos = tm.data.synthetic("hand_raise")
-        prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=5, n_components=4)
-        robot = tm.robots.load("humanoid2")
-    except (ImportError, AttributeError, NotImplementedError) as exc:  # pragma: no cover
-        pytest.skip(f"primitive / robots not available: {exc}")
+    import torchmove as tm
+
+    demos = tm.data.synthetic("hand_raise")
+    prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=5, n_components=4)
+    robot = tm.robots.load("humanoid2")
     lim = robot.joint_limits.clone()
     lim[3, 1] = 2 * math.pi / 3
     return prim, robot, lim, demos

@@ -240,11 +240,5 @@ def test_errors_are_torchmove_errors():
 
 
 def test_bundled_robot_name():
-    robots = pytest.importorskip("torchmove.robots")
-    if not hasattr(robots, "load"):
-        pytest.skip("torchmove.robots.load not available yet")
-    try:
-        d = Demonstrations(_q(), NAMES, robot="human_arm")
-    except (FileNotFoundError, ImportError, AttributeError) as exc:  # pragma: no cover - until robots exist
-        pytest.skip(f"human_arm robot not available: {exc}")
+    d = Demonstrations(_q(), NAMES, robot="human_arm")
     assert d.robot.joint_names == NAMES

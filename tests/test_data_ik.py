@@ -61,13 +61,9 @@ def test_arm_fk_matches_reference_and_urdf_convention():
 
 
 def test_arm_fk_matches_robot_fk_when_available():
-    robots = pytest.importorskip("torchmove.robots")
-    if not hasattr(robots, "load"):
-        pytest.skip("torchmove.robots.load not written yet")
-    try:
-        robot = robots.load("human_arm")
-    except Exception as exc:  # pragma: no cover - until the kinematics helper lands
-        pytest.skip(f"human_arm not loadable yet: {exc}")
+    from torchmove import robots
+
+    robot = robots.load("human_arm")
     q = torch.tensor(smooth_q(T=30, N=2), dtype=torch.float64)
     el, hand = arm_fk(q, 0.28, 0.29)
     torch.testing.assert_close(robot.fk(q), hand, atol=1e-9, rtol=0)

@@ -61,14 +61,9 @@ def dhp():
 
 
 def _primitive_api():
-    try:
-        import torchmove as tm
+    import torchmove as tm
 
-        robot = tm.robots.load("human_arm")
-        mp = tm.MovementPrimitive
-    except (ImportError, AttributeError, FileNotFoundError) as exc:  # pragma: no cover - until issue 3/4 land
-        pytest.skip(f"MovementPrimitive / robots.load('human_arm') not available yet: {exc}")
-    return mp, robot
+    return tm.MovementPrimitive, tm.robots.load("human_arm")
 
 
 # Regularised covariances: with 9 training raises of ~20 frames per state a full 6-D covariance is
@@ -184,11 +179,8 @@ def test_letters_on_a_plane_ik_round_trip():
 def test_letters_hmm_separates_S_from_Z():
     import torchmove as tm
 
-    try:
-        robot = tm.robots.load("human_arm")
-        HMM = tm.GaussianHMM
-    except (ImportError, AttributeError, FileNotFoundError) as exc:  # pragma: no cover
-        pytest.skip(f"GaussianHMM / robots not available yet: {exc}")
+    robot = tm.robots.load("human_arm")
+    HMM = tm.GaussianHMM
     S, _ = _letter("S")
     Z, _ = _letter("Z")
     for A, B in ((S, Z), (Z, S)):

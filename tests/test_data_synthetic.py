@@ -103,3 +103,10 @@ def test_bad_arguments():
         synthetic("hand_raise", M=1)
     with pytest.raises(ParameterError):
         synthetic("hand_raise", variability=-1)
+
+
+def test_negative_seed_is_a_clear_error():
+    from torchmove.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="seed"):
+        synthetic("hand_raise", seed=-1)

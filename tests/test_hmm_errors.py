@@ -178,3 +178,18 @@ def test_bad_fit_arguments(m, x):
 
 def test_all_are_valueerrors():
     assert issubclass(ShapeError, ValueError) and issubclass(ShapeError, TorchmoveError)
+
+
+def test_nan_error_names_the_index_in_the_users_layout():
+    import re
+
+    from torchmove import GaussianHMM
+    from torchmove.errors import NonFiniteError
+
+    hmm = GaussianHMM(3, 2)
+    x = torch.randn(4, 9, 2, dtype=torch.float64)
+    x[2, 7, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match=re.escape("(2, 7, 1)")):
+        hmm.log_prob(x)
+    with pytest.raises(NonFiniteError, match=re.escape("(2, 7, 1)")):
+        hmm.fit(x, n_iter=2)

@@ -22,7 +22,7 @@ from typing import Any, Callable, Dict
 
 import torch
 
-from .errors import ShapeError, require_finite
+from .errors import ParameterError, ShapeError, require_finite
 from .generation import (GenerationResult, _boundary_tol, _feasibility_tol, _log_likelihood, _prepare, solve)
 
 __all__ = ["replay", "interpolate", "minimum_hand_velocity", "minimum_hand_acceleration",
@@ -52,7 +52,7 @@ def criterion_objective(name: str) -> Callable:
     """
     key = name.upper()
     if key not in ("MV", "MA", "MAV", "MAA"):
-        raise ValueError(f"unknown criterion {name!r}; expected one of 'MV', 'MA', 'MAV', 'MAA'")
+        raise ParameterError(f"unknown criterion {name!r}; expected one of 'MV', 'MA', 'MAV', 'MAA'")
 
     def factory(primitive, robot):
         M = int(primitive.M)

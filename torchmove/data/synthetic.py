@@ -167,6 +167,8 @@ def synthetic(kind: str, n: int = 50, seed: int = 0, M: int = 100, *, duration: 
     variability = float(variability)
     if not math.isfinite(variability) or variability < 0:
         raise ParameterError(f"variability = {variability}; expected a non-negative number")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ParameterError(f"seed = {seed!r}; expected a non-negative integer")
     rng = np.random.default_rng(int(seed))
     q = _hand_raise(rng, int(n), int(M), variability) if kind == "hand_raise" else _figure3(rng, int(n), int(M), variability)
     q = np.clip(q, _LIMITS[:, 0], _LIMITS[:, 1])

@@ -347,7 +347,7 @@ class GaussianHMM(nn.Module):
 
     def _check_result(self, res, xt, name="obs"):
         if not bool(torch.isfinite(res).all()):
-            require_finite(xt, name)
+            require_finite(xt.permute(2, 0, 1), name)  # report the index in the (N, T, D) layout
             raise NonFiniteError("the log-likelihood is not finite although the observations are; "
                                  "check the parameters (covariances too close to singular?)")
 
@@ -400,7 +400,7 @@ class GaussianHMM(nn.Module):
             xt, lengths, valid, batch = self._prepare(obs, lengths)
             logB = self._emission_log_likelihood(xt)
             if not bool(torch.isfinite(logB).all()):
-                require_finite(xt, "obs")
+                require_finite(xt.permute(2, 0, 1), "obs")
         return logB, lengths, valid, batch
 
     def posteriors(self, obs, lengths=None) -> torch.Tensor:
@@ -525,7 +525,7 @@ class GaussianHMM(nn.Module):
         work = copy.deepcopy(self).to(torch.float64)
         work.monitor_ = None
         xt, L, valid, _ = work._prepare(obs.to(torch.float64), lengths)
-        require_finite(xt, "obs")
+        require_finite(xt.permute(2, 0, 1), "obs")
         n_frames = int(L.sum())
         if n_frames < self._K * self._M:
             raise ShapeError(f"fit got {n_frames} frames for {self._K} states x {self._M} "
