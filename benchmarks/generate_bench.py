@@ -62,11 +62,16 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small sizes (a minute or two)")
     ap.add_argument("--slsqp-subset", type=int, default=50)
     ap.add_argument("--quality-requests", type=int, default=200)
+    ap.add_argument("--method", default=None, choices=["quasi-newton", "adam"],
+                    help="generate()'s optimiser (default: generate's default, quasi-newton)")
     args = ap.parse_args(argv)
     print("command:", " ".join(["python"] + sys.argv), flush=True)
-    print(f"torch {torch.__version__}, float64, CPU", flush=True)
+    print(f"torch {torch.__version__}, float64, CPU, method {args.method or 'default'}", flush=True)
     from torchmove.baselines import slsqp
-    from torchmove.generation import generate
+    from torchmove.generation import generate as _generate
+
+    def generate(*a, **kw):
+        return _generate(*a, method=args.method, **kw)
 
     Bs = [1, 10, 100] if args.quick else [1, 10, 100, 1000, 10000]
     subset = 10 if args.quick else max(50, args.slsqp_subset)

@@ -339,3 +339,30 @@ def test_hand_raise_quality_vs_slsqp(hand_raise):
     # median of the distribution hinges on one request, so check the paired form: the typical request
     # is at least as likely as SLSQP's (ties to rounding)
     assert float((ours - theirs).median()) >= -1e-3
+
+
+# ------------------------------------------------------------------------ optimiser methods (issue 5)
+def test_methods_agree_on_convex_problem_and_bad_method():
+    prim, robot = FakePrimitive(), FakeRobot()
+    qs, qg = _fake_requests(6, seed=2)
+    qn = generate(prim, robot, qs, qg)                           # default: quasi-Newton
+    ad = generate(prim, robot, qs, qg, method="adam")
+    assert qn.converged.all() and ad.converged.all()
+    np.testing.assert_allclose(qn.log_likelihood.numpy(), ad.log_likelihood.numpy(), atol=0.05)
+    assert (qn.log_likelihood >= ad.log_likelihood - 1e-6).all()   # the second-order method converges tighter
+    assert int(qn.request_steps.max()) < int(ad.request_steps.min())
+    with pytest.raises(ParameterError, match="method"):
+        generate(prim, robot, qs, qg, method="lbfgs")
+
+
+def test_quasi_newton_few_evaluations_and_batch_independence(hand_raise):
+    prim, robot, lim, q = hand_raise
+    qs, qg = hand_raise_requests(q, lim, 40, seed=4)
+    res = generate(prim, robot, qs, qg, joint_limits=lim)
+    _check_invariants(res, prim, qs, qg)
+    assert res.feasible.all()
+    assert float(res.request_steps.double().mean()) <= 80          # Adam needs ~470 on these requests
+    for b in (0, 17, 39):
+        one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim)
+        torch.testing.assert_close(one.q[0], res.q[b], atol=1e-10, rtol=0)
+        assert int(one.request_steps[0]) == int(res.request_steps[b])

@@ -14,31 +14,39 @@ Formulation (per request, per joint j; ``mean``, ``b`` the basis at the M traini
   ``r = q_g − q_s − mean(1) + mean(0)``.
 * The weight box stays a box; the offset bound ``o_lo <= o <= o_hi`` becomes the slab
   ``q_s − mean(0) − o_hi <= b(0)·c <= q_s − mean(0) − o_lo``.
-* The optimiser works in box-normalised weights ``u = c / h`` (h the half-width of the box, 1 for
-  masked slots, whose bounds are [0, 0]), so one learning rate fits every component.
-* Adam runs in an orthonormal basis of each joint's goal-hyperplane directions (``Problem.N``): a
-  per-coordinate Adam step taken directly in the weights would mostly point across the hyperplane and be
-  undone by the projection.
-* After every step the iterate is projected exactly onto box ∩ hyperplane ∩ slab
+* Both optimisers work in box-normalised weights ``u = c / h`` (h the half-width of the box, 1 for
+  masked slots, whose bounds are [0, 0]), and keep every iterate exactly on box ∩ hyperplane ∩ slab
   (:mod:`torchmove.projection`): equalities, box and offset bound hold at every iterate to rounding.
-* Joint limits (at the M instants) enter through an augmented Lagrangian (PHR) term
-  ``w_b/(2M) Σ [max(0, ν/w_b + g)² − (ν/w_b)²]`` with g = q − high and low − q: at every plateau of a
-  request's objective its multipliers ν are updated, and while its violation exceeds half the feasibility
-  tolerance (1e-4 rad in float64) and did not shrink 4x since the last update, ``w_b`` grows 10x.
+* Joint limits (at the M instants; linear in u) enter through an augmented Lagrangian (PHR) term
+  ``w_b/(2M) Σ [max(0, ν/w_b + g)² − (ν/w_b)²]`` with g = q − high and low − q: when a request's inner
+  iteration has converged its multipliers ν are updated, and while its violation exceeds half the
+  feasibility tolerance (1e-4 rad in float64) and did not shrink 4x since the last update, ``w_b`` grows 10x.
 * The objective is ``−log P / M`` (the log-likelihood per instant: O(1) whatever M).
-* Step sizes: ``lr`` (default 0.5 in normalised weights: long first steps reach the better basins),
-  halved per request after ``PATIENCE`` steps without relative improvement ``tol``; once it is below
-  ``1e-3 lr`` the request is polished with the same momentum step normalised by one scalar (the RMS of
-  its second moments) instead of per coordinate — Adam's diagonal preconditioning followed by a Euclidean
-  projection does not stop exactly at the constrained optimum when weight bounds are active — until that
-  step is below ``1e-5 lr`` (or 300 steps).
 
-Everything is per request: Adam's moments and bias correction, the step size, the penalty weight and
-multipliers, the convergence test and the best feasible iterate (feasible first, then the objective;
-otherwise the least violation). Finished requests are frozen (no further updates) and dropped from the
-computation, and all contractions are broadcast-and-sum (their reduction order does not depend on the batch
-size), so a request's result does not depend on the other requests in the batch (measured: 1e-15 rad
-alone vs in a batch; only the HMM's own kernels can differ by rounding between batch sizes).
+Optimisers (``method``):
+
+* ``"quasi-newton"`` (default, :mod:`torchmove._newton`): a per-request projected quasi-Newton method.
+  Active set for the box bounds (projected-Newton binding rule) in the tangent space of the goal
+  hyperplanes; a dense BFGS model of the Hessian (n = J p, 16 for the bundled primitives) started from the
+  Gauss-Newton / Fisher-scoring matrix of the HMM objective (posteriors fixed: a posterior-weighted
+  Gaussian least squares in the task features, whose Jacobian is exact because q is linear in u), plus
+  the penalty's exact Hessian; a batched Cholesky solve per iteration; per-request Armijo backtracking on
+  the projection arc (all trial points evaluated in one objective call, accepted per request). About 35
+  objective + gradient evaluations per request on the hand-raising requests (Adam: ~470), and tightly
+  converged (on 200 hand-raising requests its median log-likelihood is SLSQP's + 8e-11).
+* ``"adam"``: projected Adam in an orthonormal basis of each joint's goal-hyperplane directions
+  (``Problem.N``), ``lr`` (default 0.5 in normalised weights) halved per request after ``PATIENCE``
+  steps without relative improvement ``tol``, then a polish with the momentum step normalised by one
+  scalar (Adam's diagonal preconditioning followed by a Euclidean projection does not stop exactly at the
+  constrained optimum when weight bounds are active) until that step is below ``1e-5 lr`` (or 300 steps).
+
+Everything is per request: steps, line searches, Hessian models (or Adam's moments and step sizes), the
+penalty weight and multipliers, the convergence test and the best feasible iterate (feasible first, then the
+objective; otherwise the least violation). Finished requests are dropped from the computation, and all
+contractions are broadcast-and-sum or per-matrix products (their reduction order does not depend on the
+batch size), so a request's result does not depend on the other requests in the batch (measured with the
+quasi-Newton method on the hand-raising requests: <= 4e-14 rad alone vs in a batch of 1,000, the same number
+of evaluations; only the HMM's own kernels differ by rounding between batch sizes).
 """
 from __future__ import annotations
 
@@ -52,9 +60,14 @@ import torch
 
 from .errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError, require_finite
 from .projection import project_box_hyperplane_slab
+from ._newton import gauss_newton_curvature, optimise_qn
 
 __all__ = ["generate", "GenerationResult", "Problem", "optimise", "log_likelihood_objective"]
 
+METHODS = ("quasi-newton", "adam")
+DEFAULT_METHOD = "quasi-newton"
+DEFAULT_QN_STEPS = 150      # objective + gradient evaluations per request (mean ~35; the rest keep their best)
+DEFAULT_QN_FIRST_STEP = 0.5  # max-norm length of the first quasi-Newton step (normalised weights)
 # Defaults (tuned on the bundled hand-raising primitive and humanoid robots, float64 and float32)
 DEFAULT_STEPS = 1500
 DEFAULT_LR = 0.5            # in box-normalised weights (the box is [-1, 1]); large first steps find the
@@ -566,17 +579,23 @@ def _initial(problem: Problem, basis, init, generator, B):
 
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
-          history="log_likelihood") -> GenerationResult:
+          history="log_likelihood", method=None) -> GenerationResult:
     """:func:`generate` with a pluggable objective.
 
     ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx (A,)) -> (A,)`` (minimised);
     None = the paper's −log-likelihood / M. Used by :mod:`torchmove.baselines` for MV, MA, MAV, MAA.
     ``history``: "log_likelihood" (the objective is −LL/M) or "objective" (log the mean objective).
+    ``method``: "quasi-newton" (default; its Hessian model starts from the Gauss-Newton matrix of the HMM
+    objective when ``objective_factory`` is None, else from a multiple of the identity) or "adam".
     """
+    if method is None:
+        method = DEFAULT_METHOD
+    if method not in METHODS:
+        raise ParameterError(f"method is {method!r}; expected one of {METHODS}")
     if steps is None:
-        steps = DEFAULT_STEPS
+        steps = DEFAULT_STEPS if method == "adam" else DEFAULT_QN_STEPS
     if lr is None:
-        lr = DEFAULT_LR
+        lr = DEFAULT_LR if method == "adam" else DEFAULT_QN_FIRST_STEP
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ParameterError(f"steps is {steps!r}; expected a positive integer")
     if isinstance(lr, bool) or not isinstance(lr, Real) or not (float(lr) > 0) or not math.isfinite(float(lr)):
@@ -610,8 +629,13 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
         u0 = _initial(prob, basis, init_g, generator, gi.numel())
         objective = factory(primitive, rb)
         hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
-        res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                       history_fn=hist_fn)
+        if method == "adam":
+            res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
+                           history_fn=hist_fn)
+        else:
+            curv = gauss_newton_curvature(primitive, rb, prob) if objective_factory is None else None
+            res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
+                              history_fn=hist_fn, curvature=curv)
         with torch.no_grad():
             wts = prob.weights(res.u)
             q = basis.trajectory(wts).to(dtype)
@@ -646,7 +670,7 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
 
 
 def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
-             init="interpolate", tol=1e-6, generator=None, progress=False) -> GenerationResult:
+             init="interpolate", tol=1e-6, generator=None, progress=False, method=None) -> GenerationResult:
     """Natural movements for B requests: the most likely basis combination under the constraints.
 
     Args:
@@ -657,12 +681,16 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             gives B = 1 (results keep the batch dimension).
         joint_limits: None (each robot's limits), (J, 2) or (B, J, 2) [low, high] in rad (inf allowed).
         delta: weight box margin: |c_i| <= p_i,max (1 + delta); >= 0.
-        steps: maximum iterations (default 1500; most requests stop much earlier). lr: initial Adam step in
-            box-normalised weights (default 0.05). tol: relative improvement counted as progress.
+        steps: maximum objective evaluations per request (default 150 for "quasi-newton", 1500 for "adam";
+            most requests stop much earlier). lr: "adam": initial step in box-normalised weights (default
+            0.5); "quasi-newton": first step length when no curvature model is available (default 0.5).
+            tol: relative improvement counted as progress (scales the stopping tests).
         init: "interpolate" (paper eq. 4, projected onto the constraints), "mean" (zero component weights),
             "random" (uniform in the box, from ``generator``) or a (B, J, p + 1) weight tensor.
         generator: torch.Generator for init="random" (the result is deterministic for a given seed).
         progress: show a tqdm progress bar.
+        method: "quasi-newton" (default: projected BFGS from the Gauss-Newton matrix, ~35 evaluations per
+            request) or "adam" (projected Adam, the previous default, ~470 steps per request).
 
     Returns:
         :class:`GenerationResult` with q (B, M, J), weights (B, J, p + 1), log_likelihood (B,),
@@ -673,4 +701,4 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
     do not affect the other requests.
     """
     return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps, lr=lr,
-                 init=init, tol=tol, generator=generator, progress=progress)
+                 init=init, tol=tol, generator=generator, progress=progress, method=method)
