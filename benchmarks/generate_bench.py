@@ -26,12 +26,11 @@ import torch
 
 
 def requests(q, lim, B, seed=0, noise=0.03):
-    """Start/goal near a random demonstration's (elbow goal = start, as in the demonstrations)."""
+    """Start/goal near a random demonstration's start/goal (Gaussian noise, rad), clipped to the limits."""
     g = torch.Generator().manual_seed(seed)
     n = torch.randint(0, q.shape[0], (B,), generator=g)
     qs = q[n, 0] + noise * torch.randn(B, q.shape[-1], generator=g, dtype=q.dtype)
     qg = q[n, -1] + noise * torch.randn(B, q.shape[-1], generator=g, dtype=q.dtype)
-    qg[:, 3] = qs[:, 3]
     qs = torch.minimum(torch.maximum(qs, lim[:, 0]), lim[:, 1])
     qg = torch.minimum(torch.maximum(qg, lim[:, 0]), lim[:, 1])
     return qs, qg
@@ -117,12 +116,18 @@ def main(argv=None):
     qs, qg = requests(q, lim, nq, seed=12345)
     ours = generate(prim, robot, qs, qg, joint_limits=lim)
     ref = slsqp(prim, robot, qs, qg, joint_limits=lim)
-    d = ours.log_likelihood - ref.log_likelihood
+    # compare on the requests SLSQP solves feasibly (an infeasible request has no optimum to compare);
+    # one that torchmove leaves infeasible there counts as a failure
+    keep = ref.feasible
+    d = torch.where(ours.feasible, ours.log_likelihood - ref.log_likelihood,
+                    torch.full_like(ref.log_likelihood, -math.inf))[keep]
     frac = float((d >= -0.5).double().mean())
-    print(f"LL >= SLSQP - 0.5 on {100 * frac:.1f} % (bar 95 %); median torchmove {ours.log_likelihood.median():.4f} "
-          f"vs SLSQP {ref.log_likelihood.median():.4f} (bar: >=); paired median difference {d.median():.2e}; "
+    print(f"on the {int(keep.sum())} of {nq} requests SLSQP solves feasibly: LL >= SLSQP - 0.5 on {100 * frac:.1f} % "
+          f"(bar 95 %); median torchmove {ours.log_likelihood[keep].median():.4f} vs SLSQP "
+          f"{ref.log_likelihood[keep].median():.4f} (bar: >=); paired median difference {d.median():.2e}; "
           f"better by > 0.5 on {int((d > 0.5).sum())}, worse by > 0.5 on {int((d < -0.5).sum())}; "
           f"feasible {ours.feasible.double().mean():.3f} vs SLSQP {ref.feasible.double().mean():.3f}", flush=True)
+    d = d[torch.isfinite(d)]
     qd = d.quantile(torch.tensor([0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0], dtype=d.dtype))
     print("difference quantiles (0, 5, 25, 50, 75, 95, 100 %):", " ".join(f"{x:.3g}" for x in qd.tolist()))
 

@@ -48,8 +48,8 @@ class DemoReport:
             f"torchmove demo: {self.kind}, {self.n_demos} synthetic demonstrations on human_arm",
             f"learned in {self.learn_seconds:.1f} s: {self.n_states}-state left-right HMM, "
             f"{self.n_components} PCA components per joint",
-            f"training log-likelihood: mean demonstration {t['mean']:.1f}, most likely {t['max']:.1f}, "
-            f"least likely {t['min']:.1f}",
+            f"log-likelihood of the mean joint trajectory {t['mean']:.1f}; training demonstrations from "
+            f"{t['min']:.1f} (least likely) to {t['max']:.1f} (most likely)",
             "",
             f"{'robot':<22} {'replay':>9} {'interp.':>9} {'optimised':>10} {'bound. err':>10} {'limit viol.':>11}",
         ]
