@@ -51,11 +51,13 @@ class DemoReport:
             f"log-likelihood of the mean joint trajectory {t['mean']:.1f}; training demonstrations from "
             f"{t['min']:.1f} (least likely) to {t['max']:.1f} (most likely)",
             "",
-            f"{'robot':<22} {'replay':>9} {'interp.':>9} {'optimised':>10} {'bound. err':>10} {'limit viol.':>11}",
+            f"{'robot':<22} {'replay':>9} {'interp.':>9} {'optimised':>10} {'bound. err':>10} {'limit viol.':>11}"
+            f" {'feasible':>8}",
         ]
         for r in self.robots:
             lines.append(f"{r['robot']:<22} {r['replay']:>9.1f} {r['interpolate']:>9.1f} {r['optimised']:>10.1f} "
-                         f"{r['boundary_error']:>10.1e} {r['limit_violation']:>11.1e}")
+                         f"{r['boundary_error']:>10.1e} {r['limit_violation']:>11.1e} "
+                         f"{'yes' if r['feasible'] else 'NO':>8}")
         if self.criteria:
             lines += ["", "other criteria on humanoid1 (log-likelihood of the resulting hand path):",
                       "  " + "  ".join(f"{k} {v:.1f}" for k, v in self.criteria.items())]
@@ -113,7 +115,8 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
     elbow = model1.joint_names[-1]
     elbow_low = float(model1.joint_limits[-1, 0])
     targets.append(("humanoid1 elbow<=2pi/3", model1.with_limits({elbow: (elbow_low, 2 * math.pi / 3)})))
-    targets.append((f"humanoid1 elbow<={TIGHT_ELBOW}", model1.with_limits({elbow: (elbow_low, TIGHT_ELBOW)})))
+    if float(torch.maximum(q_start[-1], q_goal[-1])) < TIGHT_ELBOW:  # else the boundary values break it
+        targets.append((f"humanoid1 elbow<={TIGHT_ELBOW}", model1.with_limits({elbow: (elbow_low, TIGHT_ELBOW)})))
     optimised = {}
     for name, robot in targets:
         rep = baselines.replay(prim, robot, q)
@@ -124,7 +127,8 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
                               "interpolate": float(interp.log_likelihood[0]),
                               "optimised": float(res.log_likelihood[0]),
                               "boundary_error": float(res.boundary_error[0]),
-                              "limit_violation": float(res.limit_violation[0])})
+                              "limit_violation": float(res.limit_violation[0]),
+                              "feasible": bool(res.feasible[0])})
 
     crit = baselines.compare(prim, model1, q_start, q_goal)
     report.criteria = {"ours": float(crit["ours"].log_likelihood[0])}
