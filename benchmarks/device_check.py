@@ -1,0 +1,114 @@
+"""Device check: the whole pipeline on an accelerator against the CPU, in one short run.
+
+    python benchmarks/device_check.py                 # CUDA if available, else says so and checks the CPU path
+    python benchmarks/device_check.py --device cpu    # the same script on the CPU (smoke test)
+
+For a session that is lent a GPU: FK (float64/float32), HMM log_prob and its gradient, and generate()
+at B = 1,000 and 10,000 (float32 and float64) on the device, each compared with the CPU result and timed
+(CUDA-synchronised medians). Prints one table; exits non-zero if a device result disagrees with the CPU.
+Keep it under ~5 minutes so it fits a 15-minute device lease with room for a rerun.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import torch  # noqa: E402
+
+import torchmove as tm  # noqa: E402
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device, reps=3):
+    out = fn()
+    _sync(device)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        _sync(device)
+        ts.append(time.perf_counter() - t0)
+    return out, sorted(ts)[len(ts) // 2]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--quick", action="store_true", help="B = 1,000 only")
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    torch.set_num_threads(1)
+    print(f"torch {torch.__version__}, device {device}"
+          + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
+    ok = True
+    rows = []
+
+    def check(name, dev_val, cpu_val, tol, t_dev, t_cpu):
+        nonlocal ok
+        err = float((dev_val.detach().double().cpu() - cpu_val.detach().double()).abs().max())
+        good = err <= tol
+        ok &= good
+        rows.append((name, err, tol, t_dev, t_cpu, "ok" if good else "MISMATCH"))
+
+    demos = tm.data.synthetic("hand_raise", n=50, seed=0)
+    prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=5, n_components=4)
+    q = demos.to_tensor()
+
+    for dtype, tol, rtol in ((torch.float64, 1e-12, 1e-9), (torch.float32, 1e-5, 2e-4)):
+        robot_c = tm.robots.load("humanoid2", dtype=dtype)
+        robot_d = robot_c.to(device=device)
+        x = (torch.rand(100_000, 4, dtype=torch.float64) * 2 - 1).to(dtype)
+        p_cpu, t_cpu = timed(lambda: robot_c.fk(x), torch.device("cpu"))
+        p_dev, t_dev = timed(lambda: robot_d.fk(x.to(device)), device)
+        check(f"fk 1e5 {str(dtype)[6:]}", p_dev, p_cpu, tol, t_dev, t_cpu)
+
+        prim_c = prim.to(dtype=dtype)
+        prim_d = prim_c.to(device)
+        feats = robot_c.task_features(q.to(dtype).repeat(200, 1, 1), prim.duration)  # (10000, 100, 6)
+        ll_cpu, t_cpu = timed(lambda: prim_c.hmm.log_prob(feats), torch.device("cpu"))
+        ll_dev, t_dev = timed(lambda: prim_d.hmm.log_prob(feats.to(device)), device)
+        check(f"hmm log_prob 1e4 {str(dtype)[6:]}", ll_dev, ll_cpu, rtol * float(ll_cpu.abs().max()), t_dev, t_cpu)
+
+        def grad(h, f):
+            f = f.clone().requires_grad_(True)
+            h.log_prob(f).sum().backward()
+            return f.grad
+        g_cpu, t_cpu = timed(lambda: grad(prim_c.hmm, feats), torch.device("cpu"))
+        g_dev, t_dev = timed(lambda: grad(prim_d.hmm, feats.to(device)), device)
+        check(f"hmm grad 1e4 {str(dtype)[6:]}", g_dev, g_cpu, rtol * float(g_cpu.abs().max()), t_dev, t_cpu)
+
+        for B in ((1000,) if args.quick else (1000, 10_000)):
+            g = torch.Generator().manual_seed(B)
+            idx = torch.randint(0, q.shape[0], (B,), generator=g)
+            qs, qg = q[idx, 0].to(dtype), q[idx, -1].to(dtype)
+            if B == 1000:
+                r_cpu, t_cpu = timed(lambda: tm.generate(prim_c, robot_c, qs, qg), torch.device("cpu"), reps=1)
+            else:
+                r_cpu, t_cpu = None, float("nan")
+            r_dev, t_dev = timed(lambda: tm.generate(prim_d, robot_d, qs.to(device), qg.to(device)), device, reps=1)
+            feas = float(r_dev.feasible.double().mean())
+            bnd = float(r_dev.boundary_error.max())
+            if r_cpu is not None:
+                check(f"generate B={B} {str(dtype)[6:]} (median LL)", r_dev.log_likelihood.median(),
+                      r_cpu.log_likelihood.median(), 0.5, t_dev, t_cpu)
+            rows.append((f"  generate B={B} {str(dtype)[6:]}: feasible {feas:.3f}, boundary {bnd:.1e}",
+                         float("nan"), float("nan"), t_dev, t_cpu, ""))
+
+    print(f"{'check':<44} {'max |dev-cpu|':>14} {'tol':>9} {'device s':>9} {'cpu s':>9}")
+    for name, err, tol, t_dev, t_cpu, flag in rows:
+        print(f"{name:<44} {err:>14.2e} {tol:>9.1e} {t_dev:>9.4f} {t_cpu:>9.4f}  {flag}")
+    print("all device results agree with the CPU" if ok else "SOME DEVICE RESULTS DISAGREE")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
