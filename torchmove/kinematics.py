@@ -666,7 +666,10 @@ class Robot:
             (..., 3) metres, dtype and device of ``q``. Differentiable (also twice, and under torch.func
             transforms, where the non-finite check is skipped).
         """
-        q = self._as_q(q)
+        return self._fk_checked(self._as_q(q), analytic_grad)
+
+    def _fk_checked(self, q: torch.Tensor, analytic_grad: bool = True) -> torch.Tensor:
+        """:meth:`fk` of a ``q`` that :meth:`_as_q` has already validated (no second host sync)."""
         batch = q.shape[:-1]
         q2 = q.reshape(-1, self.dof)
         if analytic_grad and q2.requires_grad and torch.is_grad_enabled() and not _functorch_active():
@@ -742,7 +745,7 @@ class Robot:
         if not reach > 0:
             raise ModelFormatError(f"robot {self._name!r} has reach {reach}; task features need a positive reach")
         T = q.shape[-2]
-        p = self.fk(q) / reach
+        p = self._fk_checked(q) / reach
         dt = duration / (T - 1)
         if T == 2:
             d = (p[..., 1:, :] - p[..., :1, :]) / dt
