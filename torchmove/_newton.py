@@ -42,7 +42,7 @@ zero, such as the penalty while no limit is violated).
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
 
@@ -51,13 +51,17 @@ XTOL = 1e-9          # accepted step (max norm, normalised weights) below which 
 GTOL = 1e-10         # reduced-gradient max norm below which a request has converged
 ALPHA_MIN = 1e-6     # line-search step below which the iteration stops (rounding floor reached)
 FLOOR = 1e-14        # predicted decrease (relative) below which a rejected trial ends the iteration
-ACTIVE_EPS = 1e-10   # distance to a bound (normalised weights) counted as "at the bound"
+ACTIVE_EPS = 1e-10   # distance to a bound (normalised weights) always counted as "at the bound"
+ACTIVE_EPS_MAX = 1e-3  # ε-active set (Bertsekas): within min(this, last reduced-gradient norm) of a bound
 SLOW_FACTOR = 1e-5   # x tol: relative decrease of an accepted step counted as "slow"
 WINDOW = 10          # evaluations per window of the stall test
 WINDOW_FACTOR = 1.0  # x tol: relative decrease a window must achieve
 INNER_MAX = 25       # evaluations after which an infeasible request updates its multipliers anyway
 SLOW_STEPS = 2       # this many consecutive slow accepted steps end the inner iteration
 MAX_STEP = 0.5       # max-norm cap of a step (normalised weights): a trust region against long jumps
+RADIUS_MAX = 1.0     # largest step radius (max norm) after successful steps
+RADIUS_MIN = 1e-3    # smallest radius a shortened step sets
+RADIUS_GROWTH = 4.0  # radius growth after a full step that the radius cut
 FIRST_STEP = 0.5     # max-norm length of the first step without a curvature model (box is [-1, 1])
 PENALTY_INIT = 100.0
 PENALTY_GROWTH = 10.0
@@ -73,55 +77,119 @@ def _dot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return (x * y).sum(-1)
 
 
-def _subspace_projector(problem, u, g, idx, bind=None):
-    """Block-diagonal projector P (A, n, n) onto the directions that keep binding bounds, the goal
-    hyperplanes and binding slabs fixed; also returns the reduced gradient P g (A, n)."""
-    A, J, p = u.shape
+class _ActiveSet(NamedTuple):
+    free: torch.Tensor      # (A, J, p) bool: weights the step may change
+    bind_s: torch.Tensor    # (A, J) bool: offset slab held at its bound
+    pg: torch.Tensor        # (A, J, p) reduced gradient (projected on the feasible directions)
+    at_lo: torch.Tensor     # (A, J, p) bool
+    at_hi: torch.Tensor     # (A, J, p) bool
+    s_lo: torch.Tensor      # (A, J) slab bounds and value at u
+    s_hi: torch.Tensor
+    su: torch.Tensor
+    sc: torch.Tensor        # (A, J) slab activity tolerance
+
+
+def _reduce(x, fr, a, gs, bind_s):
+    """Per joint: x (A, J, p) projected on {v : v_i = 0 off ``fr``, a·v = 0, and g_s·v = 0 where ``bind_s``}
+    (Gram-Schmidt on the two constraint normals restricted to the free weights)."""
+    tiny = torch.finfo(x.dtype).tiny
+    frd = fr.to(x.dtype)
+    v = a * frd
+    vv = (v * v).sum(-1, keepdim=True)
+    vinv = torch.where(vv > tiny, 1.0 / torch.where(vv > tiny, vv, torch.ones_like(vv)), torch.zeros_like(vv))
+    xf = x * frd
+    x1 = xf - (xf * v).sum(-1, keepdim=True) * vinv * v
+    w = gs * frd
+    w = w - (w * v).sum(-1, keepdim=True) * vinv * v
+    ww = (w * w).sum(-1, keepdim=True)
+    winv = torch.where((ww > tiny) & bind_s[..., None], 1.0 / torch.where(ww > tiny, ww, torch.ones_like(ww)),
+                       torch.zeros_like(ww))
+    return x1 - (x1 * w).sum(-1, keepdim=True) * winv * w, v, w * (winv > 0).to(x.dtype)
+
+
+def _active_set(problem, u, g, idx, eps):
+    """Binding set at u (A, J, p) for the gradient g (A, J, p): masked slots and weights at a bound whose
+    Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier on the free weights) points out of
+    the box; an offset slab at its bound binds when the reduced descent direction leaves it."""
     lo, hi = problem.lo_u, problem.hi_u
-    a = problem.a_u.expand(A, J, p)
+    a = problem.a_u
     tiny = torch.finfo(u.dtype).tiny
     slot = hi > lo
-    at_lo = (u <= lo + ACTIVE_EPS) & slot
-    at_hi = (u >= hi - ACTIVE_EPS) & slot
+    e = eps[:, None, None]
+    at_lo = (u <= lo + e) & slot
+    at_hi = (u >= hi - e) & slot
     free0 = slot & ~at_lo & ~at_hi
-    af = torch.where(free0, a, torch.zeros_like(a))
+    af = torch.where(free0, a, torch.zeros_like(u))
     n2 = (af * af).sum(-1)
     lam = torch.where(n2 > tiny, -(af * g).sum(-1) / torch.where(n2 > tiny, n2, torch.ones_like(n2)),
                       torch.zeros_like(n2))
     gl = g + lam[..., None] * a                       # Lagrangian gradient (hyperplane multiplier)
-    release = (at_lo & (gl < 0)) | (at_hi & (gl > 0))
-    free = free0 | release
-    if bind is not None:
-        free = free & ~bind
-    eye = torch.eye(p, dtype=u.dtype, device=u.device)
-    fr = free.to(u.dtype)
-    P = eye * fr[..., None, :]                        # (A, J, p, p) diag(free)
-    v = a * fr
-    vv = (v * v).sum(-1)
-    okv = vv > tiny
-    P = P - torch.where(okv[..., None, None], v[..., :, None] * v[..., None, :]
-                        / torch.where(okv, vv, torch.ones_like(vv))[..., None, None], torch.zeros_like(P))
-    # offset slab (rarely active): binds when at its bound and the reduced descent direction leaves it
-    gs = problem.g_u.expand(A, J, p)
-    s_lo = problem.s_lo[idx]
-    s_hi = problem.s_hi[idx]
+    free = free0 | (at_lo & (gl < 0)) | (at_hi & (gl > 0))
+    gs = problem.g_u
+    s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
     su = (gs * u).sum(-1)
-    sc = 64 * torch.finfo(u.dtype).eps * ((gs.abs()).sum(-1) + torch.nan_to_num(s_hi.abs(), posinf=0.0) + 1.0) + 1e-12
-    dsc = -(P * g[..., None, :]).sum(-1)              # reduced descent direction (A, J, p)
-    w = (P * gs[..., None, :]).sum(-1)                # P g_s
-    ds = (gs * dsc).sum(-1)
+    sc = 64 * torch.finfo(u.dtype).eps * (gs.abs().sum(-1) + torch.nan_to_num(s_hi.abs(), posinf=0.0) + 1.0) + 1e-12
+    none = torch.zeros_like(su, dtype=torch.bool)
+    pg0, _, _ = _reduce(g, free, a, gs, none)
+    ds = -(gs * pg0).sum(-1)                          # slab change along the reduced descent direction
     bind_s = ((su >= s_hi - sc) & (ds > 0)) | ((su <= s_lo + sc) & (ds < 0))
-    ww = (w * w).sum(-1)
-    oks = bind_s & (ww > tiny)
-    P = P - torch.where(oks[..., None, None], w[..., :, None] * w[..., None, :]
-                        / torch.where(oks, ww, torch.ones_like(ww))[..., None, None], torch.zeros_like(P))
-    # assemble the block-diagonal (A, n, n)
+    pg = torch.where(bind_s[..., None], _reduce(g, free, a, gs, bind_s)[0], pg0)
+    return _ActiveSet(free, bind_s, pg, at_lo, at_hi, s_lo, s_hi, su, sc)
+
+
+def _kkt_step(H, g, free, bind_s, a, gs):
+    """Newton step d (A, n) minimising gᵀd + ½ dᵀHd with d = 0 off ``free`` (A, J, p), a_j·d_j = 0 for every
+    joint and g_s,j·d_j = 0 where ``bind_s`` (A, J): one Cholesky of H restricted to the free weights and
+    a (2J × 2J) Schur complement for the equality multipliers. Falls back to the reduced gradient step
+    where H restricted is not positive definite."""
+    A, J, p = free.shape
     n = J * p
-    Pf = torch.zeros(A, J, p, J, p, dtype=u.dtype, device=u.device)
-    jj = torch.arange(J, device=u.device)
-    Pf[:, jj, :, jj, :] = P.permute(1, 0, 2, 3)
-    Pf = Pf.reshape(A, n, n)
-    return Pf
+    pg, v, w = _reduce(g.reshape(A, J, p), free, a, gs, bind_s)
+    f = free.reshape(A, n).to(g.dtype)
+    Hr = H * (f[:, :, None] * f[:, None, :]) + torch.diag_embed(1.0 - f)
+    L, info = torch.linalg.cholesky_ex(Hr)
+    bad = info != 0
+    if bool(bad.any()):
+        L = torch.where(bad[:, None, None], torch.eye(n, dtype=g.dtype, device=g.device).expand(A, n, n), L)
+    eyeJ = torch.eye(J, dtype=g.dtype, device=g.device)
+    # constraint normals as columns (A, n, 2J): joint j's a (and slab) normal on its block
+    C = torch.cat([(v[:, :, :, None] * eyeJ[:, None, :]).reshape(A, n, J),
+                   (w[:, :, :, None] * eyeJ[:, None, :]).reshape(A, n, J)], -1)
+    X = torch.cholesky_solve(torch.cat([(g * f)[..., None], C], -1), L)
+    Xg, XC = X[..., :1], X[..., 1:]
+    S = C.transpose(1, 2) @ XC                         # (A, 2J, 2J)
+    used = (C * C).sum(1) > 0
+    S = S + torch.diag_embed((~used).to(g.dtype))
+    LS, info_s = torch.linalg.cholesky_ex(S)
+    bad = bad | (info_s != 0)
+    mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
+    d = -(Xg + XC @ mu)[..., 0]
+    ok = ~bad & torch.isfinite(d).all(-1)
+    return torch.where(ok[:, None], d, -pg.reshape(A, n))
+
+
+def _newton_step(problem, u, g, H, act, idx):
+    """Projected-Newton step (A, n) at u (A, J, p): the KKT step on the active set ``act``; a weight at a
+    bound that the (non-diagonal) step pushes out of the box, or a slab at its bound that it leaves, then
+    binds too and the step is recomputed (twice at most)."""
+    A, J, p = u.shape
+    a, gs = problem.a_u, problem.g_u
+    free, bind_s = act.free, act.bind_s
+    d = _kkt_step(H, g, free, bind_s, a, gs)
+    for _ in range(2):
+        dj = d.reshape(A, J, p)
+        out = free & ((act.at_lo & (dj < 0)) | (act.at_hi & (dj > 0)))
+        ds = (gs * dj).sum(-1)
+        s_out = ~bind_s & (((act.su >= act.s_hi - act.sc) & (ds > 0)) | ((act.su <= act.s_lo + act.sc) & (ds < 0)))
+        rows = out.flatten(1).any(-1) | s_out.any(-1)
+        if not bool(rows.any()):
+            break
+        free = free & ~out
+        bind_s = bind_s | s_out
+        r = rows.nonzero().flatten()
+        d = d.clone()
+        d[r] = _kkt_step(H[r], g[r], free[r], bind_s[r], a, gs)
+    return d
 
 
 def _penalty_hessian(problem, g, w, nu):
@@ -177,6 +245,8 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     Hb = torch.zeros(B, n, n, dtype=dtype, device=device)            # BFGS approximation (objective)
     d = torch.zeros(B, n, dtype=dtype, device=device)
     alpha = torch.ones(B, dtype=dtype, device=device)
+    radius = torch.full((B,), MAX_STEP, dtype=dtype, device=device)   # per-request step radius (max norm)
+    pg_last = torch.full((B,), math.inf, dtype=dtype, device=device)  # reduced-gradient max norm (ε-active set)
     dphi = torch.zeros(B, dtype=dtype, device=device)                # gᵀ(u_try − u) of the current trial
     fresh = torch.ones(B, dtype=torch.bool, device=device)           # next evaluation is accepted as is
     n_acc = torch.zeros(B, dtype=torch.long, device=device)          # accepted steps
@@ -195,7 +265,8 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     eye = torch.eye(n, dtype=dtype, device=device)
     slow = torch.zeros(B, dtype=torch.long, device=device)       # consecutive accepted steps with little decrease
     since_al = torch.zeros(B, dtype=torch.long, device=device)   # evaluations since the last AL update
-    gc_state = torch.zeros(B, M, J, 2, dtype=dtype, device=device)   # limit constraints at u
+    viol_state = torch.zeros(B, dtype=dtype, device=device)           # joint-limit violation at u
+    nu_any = torch.zeros(B, dtype=torch.bool, device=device)          # some multiplier is non-zero
     f_mark = torch.full((B,), math.inf, dtype=dtype, device=device)   # objective at the last window mark
     modelled = torch.zeros(B, dtype=torch.bool, device=device)   # started from the curvature model
     history = []
@@ -209,35 +280,32 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             k -= 1
             break
         A = idx.numel()
-        ua = u_try[idx].detach().requires_grad_(True)
-        q = problem.q(ua, idx)
-        obj = objective(q, idx)
-        wa, nua = w[idx], nu[idx]
+        ut = u_try[idx]
+        wa = w[idx]
         with torch.no_grad():
-            gcon = problem.constraint(q.detach(), idx)
-            # the penalty is exactly 0 (value, gradient, Hessian) while no limit is violated and ν = 0
-            pen_on = bool((gcon > 0).any()) or bool((nua > 0).any())
-        (gobj,) = torch.autograd.grad(obj.sum(), ua)
-        pen = torch.zeros_like(obj.detach())
-        gpen = torch.zeros_like(gobj)
-        if pen_on:   # only the rows with a violated limit or a multiplier (rows are independent)
-            with torch.no_grad():
-                pr = ((gcon > 0).flatten(1).any(-1) | (nua > 0).flatten(1).any(-1)).nonzero().flatten()
-            ub = ua.detach()[pr].requires_grad_(True)
-            pv = problem.penalty(problem.q(ub, idx[pr]), idx[pr], wa[pr], nua[pr])
-            (gp,) = torch.autograd.grad(pv.sum(), ub)
-            pen[pr] = pv.detach()
-            gpen[pr] = gp
-        total = obj + pen
-        gt = gobj + gpen
+            qv = problem.q(ut, idx)
+            viol = problem.violation(qv, idx)
+            # the penalty is exactly 0 (value, gradient, Hessian) while no limit is violated and ν = 0;
+            # the (A, M, J, 2) constraint and multiplier arrays are only touched on the other rows
+            pen_rows = (viol > 0) | nu_any[idx]
+            pen_on = bool(pen_rows.any())
+        # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
+        qg = qv.requires_grad_(True)
+        obj = objective(qg, idx)
+        (gq,) = torch.autograd.grad(obj.sum(), qg)
         with torch.no_grad():
             obj = obj.detach()
-            total = total.detach()
-            ut = ua.detach()
-            gt = torch.nan_to_num(gt, nan=0.0, posinf=0.0, neginf=0.0).reshape(A, n)
-            gobj = torch.nan_to_num(gobj, nan=0.0, posinf=0.0, neginf=0.0).reshape(A, n)
+            gq = torch.nan_to_num(gq, nan=0.0, posinf=0.0, neginf=0.0)
+            gobj = problem.grad_u(gq).reshape(A, n)
+            total, gt = obj, gobj
+            if pen_on:   # only the rows with a violated limit or a multiplier (rows are independent)
+                pr = pen_rows.nonzero().flatten()
+                pv, gpq = problem.penalty_and_grad(qv[pr], idx[pr], wa[pr], nu[idx[pr]])
+                total = obj.clone()
+                total[pr] = obj[pr] + pv
+                gt = gobj.clone()
+                gt[pr] = problem.grad_u(gq[pr] + gpq).reshape(-1, n)
             finite = torch.isfinite(total)
-            viol = gcon.clamp(min=0).amax((-3, -2, -1))
             req_steps[idx] += 1
             # --- best iterate (feasible first, then objective; else least violation)
             feas_now = (viol <= feas_tol) & torch.isfinite(obj)
@@ -288,7 +356,6 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             fo_new = torch.where(accept, obj, fo[idx])
             g_new = torch.where(accept[:, None], gt, g[idx])
             go_new = torch.where(accept[:, None], gobj, go[idx])
-            viol_u = torch.where(accept, viol, torch.zeros_like(viol))
             # --- inner convergence
             smax = s.abs().amax(-1)
             slow_a = slow[idx]
@@ -305,8 +372,10 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             # the line search cannot decrease the objective any further (rounding floor) or gives up
             ls_fail = ~accept & ((al <= ALPHA_MIN) | (dp.abs() <= FLOOR * (1 + fa.abs())))
             # --- direction at the (new) current point
-            P = _subspace_projector(problem, u_new, g_new.reshape(A, J, p), idx)
-            Pg = _mv(P, g_new)
+            eps = pg_last[idx].clamp(min=ACTIVE_EPS, max=ACTIVE_EPS_MAX)
+            act = _active_set(problem, u_new, g_new.reshape(A, J, p), idx, eps)
+            Pg = act.pg.reshape(A, n)
+            pg_last[idx] = Pg.abs().amax(-1)
             gsmall = Pg.abs().amax(-1) <= GTOL * (1 + f_new.abs())
             # initial matrix on a fresh start of a request that has no curvature yet
             init = accept & fr_ & (n_acc[idx] == 0)
@@ -317,41 +386,41 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 Hc = curvature(u_new[init], idx[init])
                 Hk[init] = torch.where(torch.isfinite(Hc).all(-1).all(-1)[:, None, None], Hc, Hk[init])
                 modelled[idx[init]] = True
-            gcon_u = torch.where(accept[:, None, None, None], gcon, gc_state[idx])
-            gc_state[idx] = gcon_u
-            Hp = _penalty_hessian(problem, gcon_u, wa, nua) if pen_on else torch.zeros_like(Hk)
-            Ht = Hk + Hp
-            dn = _direction(P, Pg, Ht, eye)
-            # a released weight at a bound that the (non-diagonal) Newton step pushes out of the box binds
-            # (projected-Newton rule); recompute the step with it fixed
-            ur = u_new.reshape(A, n)
-            lo_f = problem.lo_u.reshape(n)
-            hi_f = problem.hi_u.reshape(n)
-            out = ((ur <= lo_f + ACTIVE_EPS) & (dn < 0)) | ((ur >= hi_f - ACTIVE_EPS) & (dn > 0))
-            for _ in range(2):
-                if not bool(out.any()):
-                    break
-                bind = (out | bind_prev) if _ else out
-                bind_prev = bind
-                rows = out.any(-1)
-                P2 = _subspace_projector(problem, u_new, g_new.reshape(A, J, p), idx, bind.reshape(A, J, p))
-                Pg2 = _mv(P2, g_new)
-                dn2 = _direction(P2, Pg2, Ht, eye)
-                dn = torch.where(rows[:, None], dn2, dn)
-                out = rows[:, None] & (((ur <= lo_f + ACTIVE_EPS) & (dn < 0)) | ((ur >= hi_f - ACTIVE_EPS) & (dn > 0)))
+            viol_cur = torch.where(accept, viol, viol_state[idx])        # violation at the current point
+            viol_state[idx] = viol_cur
+            # rows with a penalty term at the current point: its exact Hessian, and the multiplier update
+            hr = ((viol_cur > 0) | nu_any[idx]).nonzero().flatten()
+            Ht = Hk
+            if hr.numel() > 0:
+                gcon_h = problem.constraint(problem.q(u_new[hr], idx[hr]), idx[hr])
+                nu_h = nu[idx[hr]]
+                Ht = Hk.clone()
+                Ht[hr] = Hk[hr] + _penalty_hessian(problem, gcon_h, wa[hr], nu_h)
+            dn = _newton_step(problem, u_new, g_new, Ht, act, idx)
+            # step radius: shrinks to the length of a step accepted after backtracking, grows after a
+            # full step that the radius had cut (no repeated long rejected trials in a bad model)
+            rad = radius[idx]
+            was_cut = d[idx].abs().amax(-1) >= rad * (1 - 1e-9)
+            moved = accept & ~fr_
+            rad = torch.where(moved & (al < 1), smax.clamp(min=RADIUS_MIN).minimum(rad), rad)
+            rad = torch.where(moved & (al >= 1) & was_cut, (rad * RADIUS_GROWTH).clamp(max=RADIUS_MAX), rad)
+            radius[idx] = rad
             dmax = dn.abs().amax(-1)
-            dn = dn * torch.where(dmax > MAX_STEP, MAX_STEP / torch.where(dmax > MAX_STEP, dmax, torch.ones_like(dmax)),
+            dn = dn * torch.where(dmax > rad, rad / torch.where(dmax > rad, dmax, torch.ones_like(dmax)),
                                   torch.ones_like(dmax))[:, None]
             # --- state of each request: inner converged -> AL update or finish
             inner = (accept & (small_step | gsmall)) | ls_fail | stalled
             since = since_al[idx] + 1
-            # violation at the current point
-            viol_cur = gcon_u.clamp(min=0).amax((-3, -2, -1))
             infeas = viol_cur > target
             # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
             al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
             since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)
-            nu_new = torch.where(al_upd[:, None, None, None], (nua + wa[:, None, None, None] * gcon_u).clamp(min=0), nua)
+            if bool(al_upd.any()):   # al_upd rows are infeasible, so they are among hr
+                sel = al_upd[hr]
+                ri = idx[hr[sel]]
+                nu_r = (nu_h[sel] + wa[hr[sel]][:, None, None, None] * gcon_h[sel]).clamp(min=0)
+                nu[ri] = nu_r
+                nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
             grow = al_upd & (viol_cur > 0.25 * last_viol[idx])
             w_new = torch.where(grow, (wa * PENALTY_GROWTH).clamp(max=PENALTY_MAX), wa)
             last_viol[idx] = torch.where(al_upd, viol_cur, last_viol[idx])
@@ -373,7 +442,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             sd = accept & (dphi_next >= 0)
             if bool(sd.any()):
                 gmax = g_new.abs().amax(-1)
-                dsd = -g_new * (MAX_STEP / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
+                dsd = -g_new * (rad / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
                 d_next = torch.where(sd[:, None], dsd, d_next)
                 tr2 = problem.project(base + d_next.reshape(A, J, p), idx).x
                 trial = torch.where(sd[:, None, None], tr2, trial)
@@ -398,7 +467,6 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             fresh[idx] = fresh_next
             n_acc[idx] = n_acc[idx] + (accept & ~fr_).long()
             w[idx] = w_new
-            nu[idx] = nu_new
             u_try[idx] = trial
             cur_obj[idx] = fo_new
             gave_up = inner & infeas & (wa >= PENALTY_MAX)
@@ -413,23 +481,6 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
     return OptimiseOutput(u=best_u, objective=best_obj, violation=best_viol, empty=empty, converged=converged,
                           steps=k, request_steps=req_steps, history=hist)
-
-
-def _direction(P, Pg, H, eye):
-    """d = −P (P H P + I − P)⁻¹ P g (A, n); falls back to −P g where the matrix is not positive definite."""
-    A, n = Pg.shape
-    K = _mv_mat(P, H) + (eye - P)
-    L, info = torch.linalg.cholesky_ex(K)
-    bad = info != 0
-    if bool(bad.any()):
-        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
-    dn = -_mv(P, torch.cholesky_solve(Pg[..., None], L)[..., 0])
-    return torch.where(bad[:, None], -Pg, dn)
-
-
-def _mv_mat(P: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
-    """P H P for (A, n, n) matrices (per-matrix products)."""
-    return torch.matmul(torch.matmul(P, H), P)
 
 
 # ------------------------------------------------------------------------------ Gauss-Newton curvature

@@ -167,9 +167,17 @@ class Problem:
     def q(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Trajectories (A, M, J) of normalised weights u (A, J, p) for requests idx (A,) (None = all)."""
         qs = self.q_start if idx is None else self.q_start[idx]
-        # broadcast-and-sum instead of einsum/bmm: the reduction order then does not depend on the batch
-        # size, so a request's result is bitwise independent of the other requests (up to other modules)
-        return qs[:, None, :] + self.base + (self.D * u[:, None]).sum(-1)
+        # per joint a (A, p) @ (p, M) product (a row's result is bitwise the same alone or in a batch)
+        return qs[:, None, :] + self.base + torch.bmm(u.transpose(0, 1), self._D_jpm).permute(1, 2, 0)
+
+    def grad_u(self, grad_q: torch.Tensor) -> torch.Tensor:
+        """Gradient (A, J, p) w.r.t. u of a function of q = :meth:`q` (u), from its gradient grad_q (A, M, J)
+        w.r.t. q (q is linear in u: d q_tj / d u_ji = D_tji)."""
+        return torch.bmm(grad_q.permute(2, 0, 1), self._D_jmp).permute(1, 0, 2)
+
+    def __post_init__(self):
+        self._D_jpm = self.D.permute(1, 2, 0).contiguous()   # (J, p, M)
+        self._D_jmp = self.D.permute(1, 0, 2).contiguous()   # (J, M, p)
 
     def project(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None):
         sel = (lambda t: t) if idx is None else (lambda t: t[idx])  # noqa: E731
@@ -191,6 +199,19 @@ class Problem:
         ww = w[:, None, None, None]
         s = nu / ww
         return (ww / 2 * ((s + g).clamp(min=0) ** 2 - s ** 2)).sum((-3, -2, -1)) / q.shape[-2]
+
+    def penalty_and_grad(self, q: torch.Tensor, idx: Optional[torch.Tensor], w: torch.Tensor,
+                         nu: torch.Tensor):
+        """:meth:`penalty` (A,) and its gradient (A, M, J) w.r.t. q, in closed form."""
+        lo = self.low if idx is None else self.low[idx]
+        hi = self.high if idx is None else self.high[idx]
+        M = q.shape[-2]
+        ww = w[:, None, None]
+        s = nu / ww[..., None]
+        up = (s[..., 0] + q - hi[:, None]).clamp(min=0)
+        dn = (s[..., 1] + lo[:, None] - q).clamp(min=0)
+        val = (ww / 2 * (up ** 2 + dn ** 2 - (s ** 2).sum(-1))).sum((-2, -1)) / M
+        return val, ww * (up - dn) / M
 
     def constraint(self, q: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
         """g (A, M, J, 2) = (q − high, low − q); feasible where <= 0."""
