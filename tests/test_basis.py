@@ -213,8 +213,11 @@ def test_interpolate_p3_meets_boundaries_exactly(seed):
     ends = torch.tensor([0.0, 1.0], dtype=F64)
     x = b.trajectory(w, ends)
     dx = b.trajectory(w, ends, derivative=1)
+    # exact up to the rounding of evaluating the weights (ill-conditioned boundary matrices give weights
+    # up to ~1e5 for random boundary values): measured <= 1.4e-15 (1 + max |w|) over seeds 0..1000
+    tol = 1e-13 * (1.0 + float(w.abs().max()))
     for got, want in ((x[:, 0], qs), (x[:, 1], qg), (dx[:, 0], vs), (dx[:, 1], vg)):
-        assert float((got - want).abs().max()) < 1e-10
+        assert float((got - want).abs().max()) < tol
 
 
 @pytest.mark.parametrize("p", [1, 2, 5])

@@ -192,6 +192,26 @@ def _newton_step(problem, u, g, H, act, idx):
     return d
 
 
+def _project_trial(problem, y, idx):
+    """:meth:`Problem.project` of trial points y (A, J, p), computed only for the rows that leave the box or
+    a slab or drift off a goal hyperplane by more than rounding (the others are feasible as they are:
+    steps keep the hyperplanes to rounding)."""
+    lo, hi = problem.lo_u, problem.hi_u
+    a, gs = problem.a_u, problem.g_u
+    tol = 8 * torch.finfo(y.dtype).eps
+    r = problem.r[idx]
+    ay = (a * y).sum(-1)
+    gy = (gs * y).sum(-1)
+    ok = (((y >= lo) & (y <= hi)).all(-1) & (gy >= problem.s_lo[idx]) & (gy <= problem.s_hi[idx])
+          & ((ay - r).abs() <= tol * ((a * y).abs().sum(-1) + r.abs() + 1.0)))
+    rows = (~ok.all(-1)).nonzero().flatten()
+    if rows.numel() == 0:
+        return y
+    out = y.clone()
+    out[rows] = problem.project(y[rows], idx[rows]).x
+    return out
+
+
 def _penalty_hessian(problem, g, w, nu):
     """Exact Hessian (A, n, n) of the PHR term w.r.t. u: (w/M) Σ_{active (t, j, side)} D_tj D_tjᵀ, for the
     limit constraints g (A, M, J, 2) (q − high, low − q) and multipliers nu (A, M, J, 2)."""
@@ -436,7 +456,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             al_next = torch.where(accept, torch.ones_like(al), al_rej)
             d_next = torch.where(accept[:, None], dn, d[idx])
             base = u_new
-            trial = problem.project(base + al_next[:, None, None] * d_next.reshape(A, J, p), idx).x
+            trial = _project_trial(problem, base + al_next[:, None, None] * d_next.reshape(A, J, p), idx)
             dphi_next = _dot(g_new, (trial - base).reshape(A, n))
             # not a descent direction after the projection: projected steepest descent (always descent)
             sd = accept & (dphi_next >= 0)
@@ -444,7 +464,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 gmax = g_new.abs().amax(-1)
                 dsd = -g_new * (rad / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
                 d_next = torch.where(sd[:, None], dsd, d_next)
-                tr2 = problem.project(base + d_next.reshape(A, J, p), idx).x
+                tr2 = _project_trial(problem, base + d_next.reshape(A, J, p), idx)
                 trial = torch.where(sd[:, None, None], tr2, trial)
                 dphi_next = _dot(g_new, (trial - base).reshape(A, n))
             # AL update: re-evaluate the current point with the new penalty (accepted as is)
@@ -497,6 +517,19 @@ def _fd_velocity(x: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.cat([first, mid, last], 1)
 
 
+def _fd_velocity_into(x: torch.Tensor, dt: float, out: torch.Tensor) -> None:
+    """:func:`_fd_velocity` written into ``out`` (same shape as x)."""
+    M = x.shape[1]
+    if M < 3:
+        out.copy_(_fd_velocity(x, dt))
+        return
+    h = 0.5 / dt
+    torch.sub(x[:, 2:], x[:, :-2], out=out[:, 1:-1])
+    out[:, 1:-1].mul_(h)
+    out[:, :1] = (-3.0 * x[:, 0:1] + 4.0 * x[:, 1:2] - x[:, 2:3]) * h
+    out[:, -1:] = (3.0 * x[:, -1:] - 4.0 * x[:, -2:-1] + x[:, -3:-2]) * h
+
+
 def gauss_newton_curvature(primitive, robot, problem):
     """``curvature(u (A, J, p), idx) -> (A, n, n)``: the Gauss-Newton / Fisher-scoring matrix of −log P / M.
 
@@ -534,9 +567,12 @@ def gauss_newton_curvature(primitive, robot, problem):
         with torch.no_grad():
             feats = robot.task_features(qq.detach(), duration)
             gam = hmm.posteriors(feats).to(u.dtype)                    # (A, M, K)
-            W = (gam[..., None, None] * prec).sum(2)                   # (A, M, 6, 6)
-            Jp = (Jq[..., None] * problem.D[:, None, :, :]).reshape(A, M, 3, n)
-            Jx = torch.cat([Jp, _fd_velocity(Jp, dt)], 2)              # (A, M, 6, n)
+            K = gam.shape[-1]
+            W = torch.mm(gam.reshape(A * M, K), prec.reshape(K, 36)).reshape(A, M, 6, 6)   # Σ_k γ_tk Σ_k⁻¹
+            Jx = torch.empty(A, M, 6, J, p, dtype=u.dtype, device=u.device)   # (A, M, 6, n) d features / d u
+            torch.mul(Jq[..., None], problem.D[:, None, :, :], out=Jx[:, :, :3])
+            Jx = Jx.view(A, M, 6, n)
+            _fd_velocity_into(Jx[:, :, :3], dt, Jx[:, :, 3:])
             WJ = torch.matmul(W, Jx)                                   # (A, M, 6, n)
             H = torch.matmul(Jx.reshape(A, M * 6, n).transpose(1, 2), WJ.reshape(A, M * 6, n)) / M
             return 0.5 * (H + H.transpose(1, 2))
