@@ -197,6 +197,40 @@ def _stack3(v, like: torch.Tensor) -> torch.Tensor:
     return torch.stack(cols, dim=-1)
 
 
+class _PositionVelocity(torch.autograd.Function):
+    """(..., T, 3) positions -> (..., T, 6) positions and second-order finite-difference velocities
+    (``h = 1 / (2 dt)``; central inside, one-sided at the ends), T >= 3, with the transposed stencil as
+    its backward (no autograd graph of slices and concatenations)."""
+
+    @staticmethod
+    def forward(ctx, p: torch.Tensor, h: float):
+        out = p.new_empty(p.shape[:-1] + (6,))
+        out[..., :3] = p
+        v = out[..., 3:]
+        torch.sub(p[..., 2:, :], p[..., :-2, :], out=v[..., 1:-1, :])
+        v[..., 1:-1, :].mul_(h)
+        v[..., 0:1, :] = (-3.0 * p[..., 0:1, :] + 4.0 * p[..., 1:2, :] - p[..., 2:3, :]) * h
+        v[..., -1:, :] = (3.0 * p[..., -1:, :] - 4.0 * p[..., -2:-1, :] + p[..., -3:-2, :]) * h
+        ctx.h = h
+        return out
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        h = ctx.h
+        gp = g[..., :3].clone()
+        gv = g[..., 3:] * h
+        gp[..., 2:, :] += gv[..., 1:-1, :]
+        gp[..., :-2, :] -= gv[..., 1:-1, :]
+        g0, g1 = gv[..., 0:1, :], gv[..., -1:, :]
+        gp[..., 0:1, :] -= 3.0 * g0
+        gp[..., 1:2, :] += 4.0 * g0
+        gp[..., 2:3, :] -= g0
+        gp[..., -1:, :] += 3.0 * g1
+        gp[..., -2:-1, :] -= 4.0 * g1
+        gp[..., -3:-2, :] += g1
+        return gp, None
+
+
 class _FKFunction(torch.autograd.Function):
     """FK with the analytic backward (geometric Jacobian applied to the incoming gradient)."""
 
@@ -751,9 +785,5 @@ class Robot:
             d = (p[..., 1:, :] - p[..., :1, :]) / dt
             v = torch.cat([d, d], dim=-2)
         else:
-            h = 0.5 / dt
-            mid = (p[..., 2:, :] - p[..., :-2, :]) * h
-            first = (-3.0 * p[..., 0:1, :] + 4.0 * p[..., 1:2, :] - p[..., 2:3, :]) * h
-            last = (3.0 * p[..., -1:, :] - 4.0 * p[..., -2:-1, :] + p[..., -3:-2, :]) * h
-            v = torch.cat([first, mid, last], dim=-2)
+            return _PositionVelocity.apply(p, 0.5 / dt)
         return torch.cat([p, v], dim=-1)
