@@ -366,3 +366,31 @@ def test_quasi_newton_few_evaluations_and_batch_independence(hand_raise):
         one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim)
         torch.testing.assert_close(one.q[0], res.q[b], atol=1e-10, rtol=0)
         assert int(one.request_steps[0]) == int(res.request_steps[b])
+
+
+def test_batch_last_objective_matches_generic_path(hand_raise, monkeypatch):
+    """The fused objective (layout (J, M, A), hand-written backward) equals Robot.task_features +
+    GaussianHMM.log_prob through autograd, and generation gives the same movements with either."""
+    import torchmove.generation as G
+    from torchmove._batch_last import batch_last_objective
+    prim, robot, lim, q = hand_raise
+    fast = batch_last_objective(prim, robot)
+    assert fast is not None
+    g = torch.Generator().manual_seed(0)
+    A = 7
+    ramp = torch.linspace(0, 1, prim.M, dtype=F64)[:, None]
+    qq = q[:A] + 0.2 * torch.randn(A, 1, 4, generator=g, dtype=F64) * ramp      # smooth perturbations
+    x = qq.clone().requires_grad_(True)
+    f = G.log_likelihood_objective(prim, robot)(x, None)
+    (gr,) = torch.autograd.grad(f.sum(), x)
+    f2, g2 = fast.value_and_grad(qq.permute(2, 1, 0).contiguous())
+    torch.testing.assert_close(f2, f.detach(), atol=1e-12, rtol=0)
+    torch.testing.assert_close(g2.permute(2, 1, 0), gr, atol=1e-10 * float(gr.abs().max()), rtol=0)
+    qs, qg = hand_raise_requests(q, lim, 6, seed=9)
+    res = generate(prim, robot, qs, qg, joint_limits=lim)
+    monkeypatch.setattr(G, "batch_last_objective", lambda p, r: None)
+    ref = generate(prim, robot, qs, qg, joint_limits=lim)
+    torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, atol=1e-6, rtol=0)
+    torch.testing.assert_close(res.q, ref.q, atol=1e-6, rtol=0)
+    # where it does not apply, generation uses the generic objective
+    assert batch_last_objective(FakePrimitive(), FakeRobot()) is None

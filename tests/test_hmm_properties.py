@@ -70,7 +70,9 @@ def test_sample_then_fit_recovers(K, ctype, seed):
             A[k, k + 1] = 0.1
     truth.transmat_ = A
     x, z = truth.sample(40, 10 * K, generator=torch.Generator().manual_seed(seed))
-    m = GaussianHMM(K, D, covariance_type=ctype).fit(x, n_iter=50)
+    # three restarts: a single EM run can end in a local optimum (hypothesis found K=4, full, seed 8496:
+    # score -5324 vs the truth's -4473 with one start, -4453 with three)
+    m = GaussianHMM(K, D, covariance_type=ctype).fit(x, n_iter=50, n_init=3)
     torch.testing.assert_close(m.means_, truth.means_, atol=0.6, rtol=0)
     # transitions: compare with the frequencies of the sampled paths (what the data says)
     counts = torch.zeros(K, K, dtype=torch.float64)

@@ -236,14 +236,16 @@ def _penalty_hessian(problem, g, w, nu):
 
 def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], u0: torch.Tensor,
                 steps: int, lr: float = FIRST_STEP, tol: float = 1e-6, feas_tol: Optional[float] = None,
-                progress: bool = False, history_fn=None, curvature=None):
+                progress: bool = False, history_fn=None, curvature=None, fast=None):
     """Projected BFGS with an augmented-Lagrangian joint-limit term, per request (see the module doc).
 
     Same arguments and result (:class:`torchmove.generation.OptimiseOutput`) as
     :func:`torchmove.generation.optimise`; ``steps`` caps the objective evaluations per request, ``lr``
     is the max-norm length of the first step when there is no curvature model, ``tol`` scales the
     relative-decrease stopping tests. ``curvature(u (A, J, p), idx) -> (A, n, n)``: the initial Hessian
-    model (e.g. :func:`gauss_newton_curvature`), None for a multiple of the identity.
+    model (e.g. :func:`gauss_newton_curvature`), None for a multiple of the identity. ``fast``: a
+    :class:`torchmove._batch_last.BatchLastObjective` computing the same objective (then ``objective``
+    is not called).
     """
     from .generation import OptimiseOutput, _feasibility_tol
 
@@ -302,29 +304,44 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
         A = idx.numel()
         ut = u_try[idx]
         wa = w[idx]
-        with torch.no_grad():
-            qv = problem.q(ut, idx)
-            viol = problem.violation(qv, idx)
-            # the penalty is exactly 0 (value, gradient, Hessian) while no limit is violated and ν = 0;
-            # the (A, M, J, 2) constraint and multiplier arrays are only touched on the other rows
-            pen_rows = (viol > 0) | nu_any[idx]
-            pen_on = bool(pen_rows.any())
-        # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
-        qg = qv.requires_grad_(True)
-        obj = objective(qg, idx)
-        (gq,) = torch.autograd.grad(obj.sum(), qg)
+        if fast is not None:   # the fused batch-last objective (layout (J, M, A), no autograd graph)
+            with torch.no_grad():
+                qT = problem.q_T(ut, idx)
+                viol = problem.violation_T(qT, idx)
+                pen_rows = (viol > 0) | nu_any[idx]
+                pen_on = bool(pen_rows.any())
+            obj, gqT = fast.value_and_grad(qT)
+        else:
+            with torch.no_grad():
+                qv = problem.q(ut, idx)
+                viol = problem.violation(qv, idx)
+                # the penalty is exactly 0 (value, gradient, Hessian) while no limit is violated and ν = 0;
+                # the (A, M, J, 2) constraint and multiplier arrays are only touched on the other rows
+                pen_rows = (viol > 0) | nu_any[idx]
+                pen_on = bool(pen_rows.any())
+            # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
+            qg = qv.requires_grad_(True)
+            obj = objective(qg, idx)
+            (gq,) = torch.autograd.grad(obj.sum(), qg)
         with torch.no_grad():
             obj = obj.detach()
-            gq = torch.nan_to_num(gq, nan=0.0, posinf=0.0, neginf=0.0)
-            gobj = problem.grad_u(gq).reshape(A, n)
+            if fast is not None:
+                gobj = problem.grad_u_T(gqT).reshape(A, n)
+            else:
+                gq = torch.nan_to_num(gq, nan=0.0, posinf=0.0, neginf=0.0)
+                gobj = problem.grad_u(gq).reshape(A, n)
             total, gt = obj, gobj
             if pen_on:   # only the rows with a violated limit or a multiplier (rows are independent)
                 pr = pen_rows.nonzero().flatten()
-                pv, gpq = problem.penalty_and_grad(qv[pr], idx[pr], wa[pr], nu[idx[pr]])
+                if fast is not None:
+                    q_pr, gq_pr = qT[:, :, pr].permute(2, 1, 0), gqT[:, :, pr].permute(2, 1, 0)
+                else:
+                    q_pr, gq_pr = qv[pr], gq[pr]
+                pv, gpq = problem.penalty_and_grad(q_pr, idx[pr], wa[pr], nu[idx[pr]])
                 total = obj.clone()
                 total[pr] = obj[pr] + pv
                 gt = gobj.clone()
-                gt[pr] = problem.grad_u(gq[pr] + gpq).reshape(-1, n)
+                gt[pr] = problem.grad_u(gq_pr + gpq).reshape(-1, n)
             finite = torch.isfinite(total)
             req_steps[idx] += 1
             # --- best iterate (feasible first, then objective; else least violation)

@@ -60,6 +60,7 @@ import torch
 
 from .errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError, require_finite
 from .projection import project_box_hyperplane_slab
+from ._batch_last import batch_last_objective
 from ._newton import gauss_newton_curvature, optimise_qn
 
 __all__ = ["generate", "GenerationResult", "Problem", "optimise", "log_likelihood_objective"]
@@ -178,6 +179,22 @@ class Problem:
     def __post_init__(self):
         self._D_jpm = self.D.permute(1, 2, 0).contiguous()   # (J, p, M)
         self._D_jmp = self.D.permute(1, 0, 2).contiguous()   # (J, M, p)
+        self._base_T = self.base.t().unsqueeze(-1).contiguous()   # (J, M, 1)
+
+    # batch-last layout (J, M, A) of the fused objective (:mod:`torchmove._batch_last`)
+    def q_T(self, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """:meth:`q` in the layout (J, M, A)."""
+        return self.q_start[idx].t().unsqueeze(1) + self._base_T + torch.bmm(self._D_jmp, u.permute(1, 2, 0))
+
+    def grad_u_T(self, grad_qT: torch.Tensor) -> torch.Tensor:
+        """:meth:`grad_u` of a gradient in the layout (J, M, A); returns (A, J, p)."""
+        return torch.bmm(grad_qT.transpose(1, 2), self._D_jmp).permute(1, 0, 2)
+
+    def violation_T(self, qT: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """:meth:`violation` (A,) of trajectories in the layout (J, M, A)."""
+        lo = self.low[idx].t().unsqueeze(1)
+        hi = self.high[idx].t().unsqueeze(1)
+        return torch.maximum((qT - hi).clamp(min=0), (lo - qT).clamp(min=0)).amax((0, 1))
 
     def project(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None):
         sel = (lambda t: t) if idx is None else (lambda t: t[idx])  # noqa: E731
@@ -655,8 +672,9 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                            history_fn=hist_fn)
         else:
             curv = gauss_newton_curvature(primitive, rb, prob) if objective_factory is None else None
+            fast = batch_last_objective(primitive, rb) if objective_factory is None else None
             res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                              history_fn=hist_fn, curvature=curv)
+                              history_fn=hist_fn, curvature=curv, fast=fast)
         with torch.no_grad():
             wts = prob.weights(res.u)
             q = basis.trajectory(wts).to(dtype)
