@@ -60,7 +60,8 @@ class BatchLastObjective:
             (gx,) = torch.autograd.grad(ll.sum(), x)
         with torch.no_grad():
             f = ll.detach() * (-1.0 / M)
-            gx = torch.nan_to_num(gx, nan=0.0, posinf=0.0, neginf=0.0)
+            if not torch.isfinite(gx.sum()):   # one reduction; the element-wise clean-up only when needed
+                gx = torch.nan_to_num(gx, nan=0.0, posinf=0.0, neginf=0.0)
             # d f / d positions: the position rows plus the transposed velocity stencil, then / reach
             gp = gx[:, :3].clone()
             gv = gx[:, 3:] * h

@@ -57,7 +57,7 @@ SLOW_FACTOR = 1e-5   # x tol: relative decrease of an accepted step counted as "
 WINDOW = 10          # evaluations per window of the stall test
 WINDOW_FACTOR = 1.0  # x tol: relative decrease a window must achieve
 INNER_MAX = 25       # evaluations after which an infeasible request updates its multipliers anyway
-SLOW_STEPS = 2       # this many consecutive slow accepted steps end the inner iteration
+SLOW_STEPS = 1       # this many consecutive slow accepted steps end the inner iteration
 MAX_STEP = 0.5       # max-norm cap of a step (normalised weights): a trust region against long jumps
 RADIUS_MAX = 1.0     # largest step radius (max norm) after successful steps
 RADIUS_MIN = 1e-3    # smallest radius a shortened step sets
@@ -66,6 +66,7 @@ FIRST_STEP = 0.5     # max-norm length of the first step without a curvature mod
 PENALTY_INIT = 100.0
 PENALTY_GROWTH = 10.0
 PENALTY_MAX = 1e10
+AL_STALL = 0.9     # a multiplier update that leaves > this fraction of the violation has stalled
 
 
 def _mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -448,7 +449,10 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             # --- state of each request: inner converged -> AL update or finish
             inner = (accept & (small_step | gsmall)) | ls_fail | stalled
             since = since_al[idx] + 1
-            infeas = viol_cur > target
+            # within the feasibility tolerance and the last multiplier update no longer reduced the
+            # violation (by AL_STALL): more updates only grow the penalty, the request is done
+            stalled_al = (viol_cur <= feas_tol) & (viol_cur > AL_STALL * last_viol[idx])
+            infeas = (viol_cur > target) & ~stalled_al
             # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
             al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
             since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)

@@ -192,9 +192,10 @@ class Problem:
 
     def violation_T(self, qT: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """:meth:`violation` (A,) of trajectories in the layout (J, M, A)."""
-        lo = self.low[idx].t().unsqueeze(1)
-        hi = self.high[idx].t().unsqueeze(1)
-        return torch.maximum((qT - hi).clamp(min=0), (lo - qT).clamp(min=0)).amax((0, 1))
+        lo = self.low[idx].t()
+        hi = self.high[idx].t()
+        # the extremes over time first (two reductions over the (J, M, A) array), then the bounds
+        return torch.maximum((qT.amax(1) - hi).clamp(min=0), (lo - qT.amin(1)).clamp(min=0)).amax(0)
 
     def project(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None):
         sel = (lambda t: t) if idx is None else (lambda t: t[idx])  # noqa: E731
