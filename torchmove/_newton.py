@@ -551,8 +551,15 @@ def _fd_velocity_into(x: torch.Tensor, dt: float, out: torch.Tensor) -> None:
     out[:, -1:] = (3.0 * x[:, -1:] - 4.0 * x[:, -2:-1] + x[:, -3:-2]) * h
 
 
-def gauss_newton_curvature(primitive, robot, problem):
+def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
     """``curvature(u (A, J, p), idx) -> (A, n, n)``: the Gauss-Newton / Fisher-scoring matrix of −log P / M.
+
+    ``reference=True`` (what generation uses): the matrix at the primitive's mean movement
+    ``q(t) = mean(t)`` on this robot, computed once and shared by every request (it depends on the
+    problem's basis, box scaling and robot only, not on the requests). Measured on the hand-raising
+    requests it is a better initial model than the matrix at each request's own (poor) initial point:
+    28.2 instead of 29.1 evaluations per request, and it costs one trajectory instead of B.
+    ``reference=False``: the matrix at each request's u.
 
     With the HMM posteriors γ fixed, −log P is a γ-weighted Gaussian least-squares in the features
     x_t = (fk(q_t) / reach, d/dt fk / reach); its Hessian in the features is Σ_k γ_tk Σ_k⁻¹ and
@@ -578,19 +585,20 @@ def gauss_newton_curvature(primitive, robot, problem):
         return None
     prec = torch.linalg.inv(cov)                                     # (K, 6, 6)
 
-    def curvature(u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        A = u.shape[0]
+    def matrix(q: torch.Tensor) -> torch.Tensor:
+        """The matrix (A, n, n) at trajectories q (A, M, J)."""
+        A = q.shape[0]
         with torch.enable_grad():
-            qq = problem.q(u.detach(), idx).detach().requires_grad_(True)
+            qq = q.detach().requires_grad_(True)
             pos = robot.fk(qq)
             Jq = torch.stack([torch.autograd.grad(pos[..., i].sum(), qq, retain_graph=i < 2)[0] for i in range(3)],
                              -2) / reach                               # (A, M, 3, J)
         with torch.no_grad():
             feats = robot.task_features(qq.detach(), duration)
-            gam = hmm.posteriors(feats).to(u.dtype)                    # (A, M, K)
+            gam = hmm.posteriors(feats).to(q.dtype)                    # (A, M, K)
             K = gam.shape[-1]
             W = torch.mm(gam.reshape(A * M, K), prec.reshape(K, 36)).reshape(A, M, 6, 6)   # Σ_k γ_tk Σ_k⁻¹
-            Jx = torch.empty(A, M, 6, J, p, dtype=u.dtype, device=u.device)   # (A, M, 6, n) d features / d u
+            Jx = torch.empty(A, M, 6, J, p, dtype=q.dtype, device=q.device)   # (A, M, 6, n) d features / d u
             torch.mul(Jq[..., None], problem.D[:, None, :, :], out=Jx[:, :, :3])
             Jx = Jx.view(A, M, 6, n)
             _fd_velocity_into(Jx[:, :, :3], dt, Jx[:, :, 3:])
@@ -598,4 +606,13 @@ def gauss_newton_curvature(primitive, robot, problem):
             H = torch.matmul(Jx.reshape(A, M * 6, n).transpose(1, 2), WJ.reshape(A, M * 6, n)) / M
             return 0.5 * (H + H.transpose(1, 2))
 
-    return curvature
+    if not reference:
+        return lambda u, idx: matrix(problem.q(u.detach(), idx))
+    cache = []
+
+    def shared(u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        if not cache:
+            cache.append(matrix((problem.mean0 + problem.base)[None]))
+        return cache[0].expand(u.shape[0], n, n).clone()
+
+    return shared
