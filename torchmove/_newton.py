@@ -145,22 +145,29 @@ def _kkt_step(H, g, free, bind_s, a, gs):
     where H restricted is not positive definite."""
     A, J, p = free.shape
     n = J * p
+    dt = g.dtype
     pg, v, w = _reduce(g.reshape(A, J, p), free, a, gs, bind_s)
-    f = free.reshape(A, n).to(g.dtype)
-    Hr = H * (f[:, :, None] * f[:, None, :]) + torch.diag_embed(1.0 - f)
+    f = free.reshape(A, n)
+    eye = torch.eye(n, dtype=dt, device=g.device)
+    Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)   # identity rows / columns for fixed weights
     L, info = torch.linalg.cholesky_ex(Hr)
     bad = info != 0
     if bool(bad.any()):
-        L = torch.where(bad[:, None, None], torch.eye(n, dtype=g.dtype, device=g.device).expand(A, n, n), L)
-    eyeJ = torch.eye(J, dtype=g.dtype, device=g.device)
-    # constraint normals as columns (A, n, 2J): joint j's a (and slab) normal on its block
-    C = torch.cat([(v[:, :, :, None] * eyeJ[:, None, :]).reshape(A, n, J),
-                   (w[:, :, :, None] * eyeJ[:, None, :]).reshape(A, n, J)], -1)
-    X = torch.cholesky_solve(torch.cat([(g * f)[..., None], C], -1), L)
+        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
+    # slab) normal on its block as columns 1 + j (and 1 + J + j)
+    jj = torch.arange(J, device=g.device)
+    R = torch.zeros(A, J, p, 1 + 2 * J, dtype=dt, device=g.device)
+    R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
+    R[:, jj, :, 1 + jj] = v.transpose(0, 1)
+    R[:, jj, :, 1 + J + jj] = w.transpose(0, 1)
+    R = R.view(A, n, 1 + 2 * J)
+    C = R[..., 1:]
+    X = torch.cholesky_solve(R, L)
     Xg, XC = X[..., :1], X[..., 1:]
     S = C.transpose(1, 2) @ XC                         # (A, 2J, 2J)
-    used = (C * C).sum(1) > 0
-    S = S + torch.diag_embed((~used).to(g.dtype))
+    unused = torch.cat([(v * v).sum(-1) == 0, (w * w).sum(-1) == 0], -1)
+    S.diagonal(dim1=-2, dim2=-1).add_(unused.to(dt))
     LS, info_s = torch.linalg.cholesky_ex(S)
     bad = bad | (info_s != 0)
     mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
