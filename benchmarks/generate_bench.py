@@ -81,7 +81,8 @@ def main(argv=None):
     torch.set_num_threads(1)
     prim, robot, lim, q = setup()
     print("\n## 1. batch size (1 thread; 2 threads up to B = 100: on the shared 2-core machine 2 threads are ~10x slower)")
-    print("| threads | B | total s | ms / request | iterations | mean iterations | feasible |")
+    print("| threads | B | total s (median of 3 up to B = 1000) | ms / request | iterations | mean evaluations "
+          "per request | feasible |")
     print("|---|---|---|---|---|---|---|")
     times = {}
     for threads in (1, 2):
@@ -92,7 +93,10 @@ def main(argv=None):
             qs, qg = requests(q, lim, B, seed=B)
             generate(prim, robot, qs[:1], qg[:1], joint_limits=lim, steps=5)  # warm-up
             before = rss_mb()
-            res, dt = timed(lambda: generate(prim, robot, qs, qg, joint_limits=lim))
+            # the median of 3 runs up to B = 1000 (the shared machine's timings vary by ~10 %)
+            runs = [timed(lambda: generate(prim, robot, qs, qg, joint_limits=lim)) for _ in range(3 if B <= 1000 else 1)]
+            res = runs[0][0]
+            dt = sorted(t for _, t in runs)[len(runs) // 2]
             times[(threads, B)] = dt
             extra = ""
             if B == max(Bs) and threads == 1:
@@ -105,12 +109,27 @@ def main(argv=None):
     print(f"\n## 2. SLSQP one by one on {subset} random requests of the B = {Bref} batch, scaled to {Bref}")
     qs, qg = requests(q, lim, Bref, seed=Bref)
     pick = torch.randperm(Bref, generator=torch.Generator().manual_seed(0))[:subset]
-    ref, dt_ref = timed(lambda: slsqp(prim, robot, qs[pick], qg[pick], joint_limits=lim))
+    # one request at a time (as a user of SLSQP would), each timed: a run that stops at SLSQP's iteration
+    # cap (500) costs ~15 ordinary ones and whether one occurs in the subset is luck (rounding-level changes
+    # of the objective move a request in and out of it), so the ratio is also given without such runs
+    per, iters = [], []
+    for b in pick.tolist():
+        r1, t1 = timed(lambda: slsqp(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim))
+        per.append(t1)
+        iters.append(int(r1.request_steps[0]))
+    per_t = torch.tensor(per, dtype=torch.float64)
+    it_t = torch.tensor(iters)
+    capped = it_t >= 500
+    dt_ref = float(per_t.sum())
     scaled = dt_ref / subset * Bref
+    scaled_ok = float(per_t[~capped].mean()) * Bref
     ours_t = times[(1, Bref)]
-    print(f"SLSQP: {dt_ref:.1f} s for {subset} ({1e3 * dt_ref / subset:.0f} ms / request, mean "
-          f"{ref.request_steps.double().mean():.0f} iterations) -> {scaled:.0f} s for {Bref}; torchmove "
-          f"(1 thread) {ours_t:.1f} s: speed-up {scaled / ours_t:.1f}x", flush=True)
+    print(f"SLSQP: {dt_ref:.1f} s for {subset} ({1e3 * dt_ref / subset:.0f} ms / request, median "
+          f"{1e3 * float(per_t.median()):.0f} ms; mean {it_t.double().mean():.1f} iterations, "
+          f"{int(capped.sum())} run(s) at the 500-iteration cap) -> {scaled:.0f} s for {Bref}; torchmove "
+          f"(1 thread, median of 3) {ours_t:.2f} s: speed-up {scaled / ours_t:.1f}x; without the capped "
+          f"run(s): {1e3 * scaled_ok / Bref:.0f} ms / request -> {scaled_ok:.0f} s, speed-up {scaled_ok / ours_t:.1f}x; "
+          f"from the median: {float(per_t.median()) * Bref / ours_t:.1f}x", flush=True)
 
     print(f"\n## 3. quality on {nq} requests (torchmove batch vs SLSQP one by one)")
     qs, qg = requests(q, lim, nq, seed=12345)

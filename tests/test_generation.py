@@ -394,3 +394,15 @@ def test_batch_last_objective_matches_generic_path(hand_raise, monkeypatch):
     torch.testing.assert_close(res.q, ref.q, atol=1e-6, rtol=0)
     # where it does not apply, generation uses the generic objective
     assert batch_last_objective(FakePrimitive(), FakeRobot()) is None
+
+
+@pytest.mark.slow
+def test_hand_raise_alone_equals_batch_of_1000(hand_raise):
+    """The issue's bar: a request gives the same result (to 1e-10) alone or inside a batch of 1,000."""
+    prim, robot, lim, q = hand_raise
+    qs, qg = hand_raise_requests(q, lim, 1000, seed=11)
+    big = generate(prim, robot, qs, qg, joint_limits=lim)
+    for b in (0, 499, 999):
+        one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim)
+        torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10, rtol=0)
+        assert int(one.request_steps[0]) == int(big.request_steps[b])

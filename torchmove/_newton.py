@@ -488,13 +488,17 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             dphi_next = _dot(g_new, (trial - base).reshape(A, n))
             # not a descent direction after the projection: projected steepest descent (always descent)
             sd = accept & (dphi_next >= 0)
-            if bool(sd.any()):
-                gmax = g_new.abs().amax(-1)
-                dsd = -g_new * (rad / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
-                d_next = torch.where(sd[:, None], dsd, d_next)
-                tr2 = _project_trial(problem, base + d_next.reshape(A, J, p), idx)
-                trial = torch.where(sd[:, None, None], tr2, trial)
-                dphi_next = _dot(g_new, (trial - base).reshape(A, n))
+            if bool(sd.any()):   # only those rows
+                si = sd.nonzero().flatten()
+                gs_ = g_new[si]
+                gmax = gs_.abs().amax(-1)
+                dsd = -gs_ * (rad[si] / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
+                d_next = d_next.clone()
+                d_next[si] = dsd
+                trial = trial.clone()
+                trial[si] = _project_trial(problem, base[si] + dsd.reshape(-1, J, p), idx[si])
+                dphi_next = dphi_next.clone()
+                dphi_next[si] = _dot(gs_, (trial[si] - base[si]).reshape(-1, n))
             # AL update: re-evaluate the current point with the new penalty (accepted as is)
             trial = torch.where(al_upd[:, None, None], u_new, trial)
             fresh_next = al_upd
