@@ -8,20 +8,25 @@ augmented-Lagrangian (PHR) term as the Adam path, whose Hessian is exact and add
 Iteration (per request, batched over the requests still running; ONE objective + gradient evaluation per
 iteration and request, trial points of all requests evaluated in one call):
 
-1. Binding set: masked slots, and weights at a bound whose Lagrangian gradient ``g + λ a`` (λ the goal
-   hyperplane multiplier estimated on the free weights) points out of the box, plus (projected-Newton rule)
-   weights at a bound that the Newton step would push out; an offset slab at its bound binds when the
-   reduced descent direction leaves it. ``P`` (n, n, block-diagonal over joints) projects on the directions
-   that keep binding weights, goal hyperplanes and binding slabs fixed.
-2. Direction ``d = −P (P H P + I − P)⁻¹ P g`` (batched Cholesky), ``H = B + H_pen``: B a dense n × n
+1. Binding set (ε-active, Bertsekas): masked slots, and weights within ε = min(1e-3, last reduced-gradient
+   norm) of a bound whose Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier estimated on
+   the free weights) points out of the box; an offset slab at its bound binds when the reduced descent
+   direction leaves it.
+2. Direction: the Newton step of the model ``gᵀd + ½ dᵀHd`` with the binding weights fixed and the goal
+   hyperplane (and binding slab) of every joint held, by one Cholesky of H on the free weights and a
+   (2J × 2J) Schur complement for the equality multipliers (:func:`_kkt_step`); a weight at a bound that
+   this step pushes out of the box, or a slab that it leaves, then binds too and the step is recomputed
+   for those requests (projected-Newton rule, twice at most). ``H = B + H_pen``: B a dense n × n
    (Powell-damped) BFGS approximation of the Hessian of −log P / M, started from the Gauss-Newton /
-   Fisher-scoring matrix at the first iterate (:func:`gauss_newton_curvature`: with the HMM posteriors
-   fixed the objective is a posterior-weighted Gaussian least-squares in the task features, so
-   ``H ≈ Σ_t J_tᵀ (Σ_k γ_tk Σ_k⁻¹) J_t / M``; measured on the hand-raising problem the eigenvalues of
-   ``H_GN⁻¹ ∇²f`` lie in [0.16, 1.4] while ∇²f itself has a condition number ~5e4), or from a multiple of
-   the identity for other objectives; H_pen the exact Hessian of the penalty. The step is capped at
-   ``MAX_STEP`` in the max norm (a trust region against long jumps into other basins).
-3. Trial ``u(α) = Proj(u + α d)``, α = 1 first; Armijo test on the projection arc
+   Fisher-scoring matrix of the HMM objective at the primitive's mean movement, shared by all requests
+   (:func:`gauss_newton_curvature`: with the HMM posteriors fixed the objective is a posterior-weighted
+   Gaussian least-squares in the task features, so ``H ≈ Σ_t J_tᵀ (Σ_k γ_tk Σ_k⁻¹) J_t / M``), or from a
+   multiple of the identity for other objectives; H_pen the exact Hessian of the penalty. The step is
+   capped by a per-request radius in the max norm (``MAX_STEP`` at first; set to the length of a step
+   accepted after backtracking, grown ``RADIUS_GROWTH``-fold up to ``RADIUS_MAX`` after a full step the
+   radius had cut).
+3. Trial ``u(α) = Proj(u + α d)``, α = 1 first (projected only where the point leaves the box or a slab
+   or drifts off a hyperplane by more than rounding); Armijo test on the projection arc
    ``f(u(α)) <= f(u) + 1e-4 gᵀ(u(α) − u)``; a rejected trial is retried at the next evaluation with a
    safeguarded quadratic-interpolation step (in [0.1, 0.5] α). If a projected step is not a descent
    direction, the projected steepest-descent arc is used instead (always descent).
@@ -30,12 +35,17 @@ iteration and request, trial points of all requests evaluated in one call):
    ``WINDOW_FACTOR·tol`` relative decrease over ``WINDOW`` evaluations, or a line search at the rounding
    floor. Then, if the joint limits are violated by more than half the feasibility tolerance (also after
    ``INNER_MAX`` evaluations without inner convergence), the PHR multipliers are updated (and the penalty
-   weight grown 10x when the violation did not shrink 4x) and the iteration goes on; otherwise the request
+   weight grown 10x when the violation did not shrink 4x) and the iteration goes on, unless the violation
+   is within the tolerance and the last update no longer reduced it (``AL_STALL``); otherwise the request
    is finished and dropped from the computation. The best iterate (feasible first, then the objective) is
    returned.
 
+The paper's objective is evaluated by :class:`torchmove._batch_last.BatchLastObjective` (joint values in
+the layout (J, M, A) straight into the kinematics kernel, features in the HMM's layout, hand-written
+backward); other objectives through autograd, differentiated w.r.t. q and mapped to u (q is linear in u).
+
 Everything (step, line search, model, multipliers, convergence) is per request; contractions are
-broadcast-and-sum or per-matrix products, so a request's iterates do not depend on the other requests in
+per-row or per-matrix products, so a request's iterates do not depend on the other requests in
 the batch (no batch-global quantities: the only batch-level decisions skip work whose result is exactly
 zero, such as the penalty while no limit is violated).
 """

@@ -26,14 +26,16 @@ Formulation (per request, per joint j; ``mean``, ``b`` the basis at the M traini
 Optimisers (``method``):
 
 * ``"quasi-newton"`` (default, :mod:`torchmove._newton`): a per-request projected quasi-Newton method.
-  Active set for the box bounds (projected-Newton binding rule) in the tangent space of the goal
+  ε-active set for the box bounds (projected-Newton binding rule) in the tangent space of the goal
   hyperplanes; a dense BFGS model of the Hessian (n = J p, 16 for the bundled primitives) started from the
-  Gauss-Newton / Fisher-scoring matrix of the HMM objective (posteriors fixed: a posterior-weighted
-  Gaussian least squares in the task features, whose Jacobian is exact because q is linear in u), plus
-  the penalty's exact Hessian; a batched Cholesky solve per iteration; per-request Armijo backtracking on
-  the projection arc (all trial points evaluated in one objective call, accepted per request). About 35
-  objective + gradient evaluations per request on the hand-raising requests (Adam: ~470), and tightly
-  converged (on 200 hand-raising requests its median log-likelihood is SLSQP's + 8e-11).
+  Gauss-Newton / Fisher-scoring matrix of the HMM objective at the primitive's mean movement (posteriors
+  fixed: a posterior-weighted Gaussian least squares in the task features, whose Jacobian is exact
+  because q is linear in u), plus the penalty's exact Hessian; a KKT step by batched Cholesky per
+  iteration, a per-request step radius; per-request Armijo backtracking on the projection arc (all trial
+  points evaluated in one objective call, accepted per request). About 28 objective + gradient
+  evaluations per request on the hand-raising requests (Adam: ~470), and tightly converged (on 200
+  hand-raising requests its paired median log-likelihood difference to SLSQP is +3e-10). The paper's
+  objective is evaluated by a fused batch-last kernel (:mod:`torchmove._batch_last`).
 * ``"adam"``: projected Adam in an orthonormal basis of each joint's goal-hyperplane directions
   (``Problem.N``), ``lr`` (default 0.5 in normalised weights) halved per request after ``PATIENCE``
   steps without relative improvement ``tol``, then a polish with the momentum step normalised by one
@@ -67,7 +69,7 @@ __all__ = ["generate", "GenerationResult", "Problem", "optimise", "log_likelihoo
 
 METHODS = ("quasi-newton", "adam")
 DEFAULT_METHOD = "quasi-newton"
-DEFAULT_QN_STEPS = 150      # objective + gradient evaluations per request (mean ~35; the rest keep their best)
+DEFAULT_QN_STEPS = 150      # objective + gradient evaluations per request (mean ~28; the rest keep their best)
 DEFAULT_QN_FIRST_STEP = 0.5  # max-norm length of the first quasi-Newton step (normalised weights)
 # Defaults (tuned on the bundled hand-raising primitive and humanoid robots, float64 and float32)
 DEFAULT_STEPS = 1500
@@ -729,7 +731,7 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             "random" (uniform in the box, from ``generator``) or a (B, J, p + 1) weight tensor.
         generator: torch.Generator for init="random" (the result is deterministic for a given seed).
         progress: show a tqdm progress bar.
-        method: "quasi-newton" (default: projected BFGS from the Gauss-Newton matrix, ~35 evaluations per
+        method: "quasi-newton" (default: projected BFGS from the Gauss-Newton matrix, ~28 evaluations per
             request) or "adam" (projected Adam, the previous default, ~470 steps per request).
 
     Returns:
