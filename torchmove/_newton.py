@@ -73,7 +73,7 @@ RADIUS_MAX = 1.0     # largest step radius (max norm) after successful steps
 RADIUS_MIN = 1e-3    # smallest radius a shortened step sets
 RADIUS_GROWTH = 4.0  # radius growth after a full step that the radius cut
 FIRST_STEP = 0.5     # max-norm length of the first step without a curvature model (box is [-1, 1])
-PENALTY_INIT = 100.0
+PENALTY_INIT = 1e4          # augmented-Lagrangian weight at the start (objective per rad^2 per instant)
 PENALTY_GROWTH = 10.0
 PENALTY_MAX = 1e10
 AL_STALL = 0.9     # a multiplier update that leaves > this fraction of the violation has stalled
@@ -228,6 +228,39 @@ def _project_trial(problem, y, idx):
     out = y.clone()
     out[rows] = problem.project(y[rows], idx[rows]).x
     return out
+
+
+def _fallback_step(problem, u, g, d, rad, idx):
+    """Trial for rows whose projected step ``Proj(u + d)`` is not a descent direction (the projection bent
+    it across bounds that d runs into): the step d itself up to the first bound or slab it reaches (a
+    descent step wherever gᵀd < 0, and the bound it stops at binds at the next iteration); rows where d
+    is not a descent direction at all take projected steepest descent of max-norm length ``rad``.
+    u (R, J, p), g and d (R, n), rad (R,). Returns (direction (R, n), trial (R, J, p), gᵀ(trial − u) (R,))."""
+    R, J, p = u.shape
+    n = J * p
+    dj = d.reshape(R, J, p)
+    tiny = torch.finfo(u.dtype).tiny
+    inf = torch.full_like(u, math.inf)
+    # largest α in (0, 1] with lo <= u + α d <= hi and the slabs kept
+    up = torch.where(dj > tiny, (problem.hi_u - u) / torch.where(dj > tiny, dj, torch.ones_like(dj)), inf)
+    dn = torch.where(dj < -tiny, (problem.lo_u - u) / torch.where(dj < -tiny, dj, -torch.ones_like(dj)), inf)
+    a_box = torch.minimum(up, dn).clamp(min=0).amin((-2, -1))
+    gs = problem.g_u
+    sd_ = (gs * dj).sum(-1)
+    su = (gs * u).sum(-1)
+    s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
+    a_s = torch.where(sd_ > tiny, (s_hi - su) / torch.where(sd_ > tiny, sd_, torch.ones_like(sd_)),
+                      torch.where(sd_ < -tiny, (s_lo - su) / torch.where(sd_ < -tiny, sd_, -torch.ones_like(sd_)),
+                                  torch.full_like(sd_, math.inf)))
+    alpha = torch.minimum(a_box, a_s.clamp(min=0).amin(-1)).clamp(max=1.0)
+    gd = _dot(g, d)
+    ok = (gd < 0) & (alpha > 0)
+    d_b = d * alpha[:, None]
+    gmax = g.abs().amax(-1)
+    d_sd = -g * (rad / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
+    d_out = torch.where(ok[:, None], d_b, d_sd)
+    trial = _project_trial(problem, u + d_out.reshape(R, J, p), idx)
+    return d_out, trial, _dot(g, (trial - u).reshape(R, n))
 
 
 def _penalty_hessian(problem, g, w, nu):
@@ -500,25 +533,61 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             sd = accept & (dphi_next >= 0)
             if bool(sd.any()):   # only those rows
                 si = sd.nonzero().flatten()
-                gs_ = g_new[si]
-                gmax = gs_.abs().amax(-1)
-                dsd = -gs_ * (rad[si] / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
+                d_s, tr_s, dp_s = _fallback_step(problem, base[si], g_new[si], d_next[si], rad[si], idx[si])
                 d_next = d_next.clone()
-                d_next[si] = dsd
+                d_next[si] = d_s
                 trial = trial.clone()
-                trial[si] = _project_trial(problem, base[si] + dsd.reshape(-1, J, p), idx[si])
+                trial[si] = tr_s
                 dphi_next = dphi_next.clone()
-                dphi_next[si] = _dot(gs_, (trial[si] - base[si]).reshape(-1, n))
-            # AL update: re-evaluate the current point with the new penalty (accepted as is)
-            trial = torch.where(al_upd[:, None, None], u_new, trial)
-            fresh_next = al_upd
+                dphi_next[si] = dp_s
+            # AL update: the penalised objective, its gradient and the step at the current point with the
+            # new multipliers / weight in closed form (the objective part is unchanged: no re-evaluation)
+            if bool(al_upd.any()):
+                ai = al_upd.nonzero().flatten()
+                ri = idx[ai]
+                ua_ = u_new[ai]
+                qa = problem.q(ua_, ri)
+                nu_a = nu[ri]
+                w_a = w_new[ai]
+                pv, gpq = problem.penalty_and_grad(qa, ri, w_a, nu_a)
+                f_new = f_new.clone()
+                g_new = g_new.clone()
+                f_new[ai] = fo_new[ai] + pv
+                g_new[ai] = go_new[ai] + problem.grad_u(gpq).reshape(-1, n)
+                ga = g_new[ai]
+                act_a = _active_set(problem, ua_, ga.reshape(-1, J, p), ri, eps[ai])
+                Ht_a = Hk[ai] + _penalty_hessian(problem, problem.constraint(qa, ri), w_a, nu_a)
+                dn_a = _newton_step(problem, ua_, ga, Ht_a, act_a, ri)
+                ra = rad[ai]
+                dm = dn_a.abs().amax(-1)
+                dn_a = dn_a * torch.where(dm > ra, ra / torch.where(dm > ra, dm, torch.ones_like(dm)),
+                                          torch.ones_like(dm))[:, None]
+                tr_a = _project_trial(problem, ua_ + dn_a.reshape(-1, J, p), ri)
+                dp_a = _dot(ga, (tr_a - ua_).reshape(-1, n))
+                down = dp_a >= 0            # not descent after the projection (see _fallback_step)
+                if bool(down.any()):
+                    d2, tr2, dp2 = _fallback_step(problem, ua_, ga, dn_a, ra, ri)
+                    dn_a = torch.where(down[:, None], d2, dn_a)
+                    tr_a = torch.where(down[:, None, None], tr2, tr_a)
+                    dp_a = torch.where(down, dp2, dp_a)
+                d_next = d_next.clone()
+                trial = trial.clone()
+                dphi_next = dphi_next.clone()
+                al_next = al_next.clone()
+                d_next[ai] = dn_a
+                trial[ai] = tr_a
+                dphi_next[ai] = dp_a
+                al_next[ai] = 1.0
+                f_mark[ri] = math.inf        # the window test restarts with the new penalty
+                slow[ri] = 0
+            fresh_next = torch.zeros_like(al_upd)
             # a trial that does not move (direction ~ 0 after projection) ends the inner iteration
             nomove = ~al_upd & ((trial - base).abs().amax((-2, -1)) == 0)
             finish = finish | (nomove & ~infeas)
             converged[idx] = converged[idx] | (nomove & ~infeas)
             # write back
             u[idx] = u_new
-            f[idx] = torch.where(al_upd, torch.full_like(f_new, math.inf), f_new)
+            f[idx] = f_new
             fo[idx] = fo_new
             g[idx] = g_new
             go[idx] = go_new
