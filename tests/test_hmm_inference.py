@@ -213,3 +213,46 @@ def test_chunked_emission_paths_agree(monkeypatch):
     torch.testing.assert_close(a, b, rtol=1e-13, atol=0)
     with torch.no_grad():
         torch.testing.assert_close(m.log_prob(x, L), a.detach(), rtol=1e-13, atol=0)
+
+
+def test_log_prob_exact_for_observations_far_from_every_state():
+    """Sequences that jump between states with emission gaps of thousands of nats: the scaled recursion
+    must not add spurious mass (an exp floor once did: 135 nats too high) nor silently drop a path that
+    later dominates (up to 692 nats too low before the underflow threshold was raised); gradients finite."""
+    from hmmlearn.hmm import GaussianHMM as HL
+    from torchmove.hmm import GaussianHMM
+    K, D = 5, 2
+    m = GaussianHMM(K, D, covariance_type="full", dtype=torch.float64)
+    A = np.zeros((K, K))
+    for k in range(K):
+        A[k, k] = 0.9 if k < K - 1 else 1.0
+        if k < K - 1:
+            A[k, k + 1] = 0.1
+    m.transmat_ = A
+    m.startprob_ = np.eye(K)[0]
+    m.means_ = np.arange(K)[:, None].repeat(D, 1) * 6.0
+    m.covars_ = np.tile(0.05 * np.eye(D), (K, 1, 1))
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-10, 35, size=(40, 60, D)),                       # jumps anywhere
+                        np.cumsum(rng.normal(0, 3, size=(40, 60, D)), 1)], 0)        # wandering
+    # the path that stays in state 0 falls > 700 nats behind (flushed to zero by the scaled recursion) and
+    # then wins by 1,200 nats, 200 nats per step: every scale c_t ~ 1e-87 (was above the old threshold)
+    m2 = GaussianHMM(2, 1, covariance_type="full", dtype=torch.float64)
+    m2.transmat_ = np.array([[0.9, 0.1], [0.0, 1.0]])
+    m2.startprob_ = np.array([1.0, 0.0])
+    m2.means_ = np.array([[0.0], [10.0]])
+    m2.covars_ = np.ones((2, 1, 1))
+    swing = np.array([25.0] * 5 + [-15.0] * 10)[None, :, None]
+    ref2 = HL(n_components=2, covariance_type="full", init_params="", params="")
+    ref2.startprob_, ref2.transmat_ = m2.startprob_.numpy(), m2.transmat_.numpy()
+    ref2.means_, ref2.covars_ = m2.means_.numpy(), m2.covars_.numpy()
+    np.testing.assert_allclose(m2.log_prob(torch.tensor(swing)).detach().numpy(), [ref2.score(swing[0])], rtol=1e-9)
+    ref = HL(n_components=K, covariance_type="full", init_params="", params="")
+    ref.startprob_, ref.transmat_ = m.startprob_.numpy(), m.transmat_.numpy()
+    ref.means_, ref.covars_ = m.means_.numpy(), m.covars_.numpy()
+    want = np.array([ref.score(s) for s in x])
+    xt = torch.tensor(x, requires_grad=True)
+    got = m.log_prob(xt)
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-9, atol=0)
+    (g,) = torch.autograd.grad(got.sum(), xt)
+    assert torch.isfinite(g).all()

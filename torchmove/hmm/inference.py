@@ -125,16 +125,26 @@ def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 def _underflow_threshold(dtype) -> float:
-    """Scales c_t below this send a sequence to the exact log-space recursion."""
-    return 1e-15 if dtype in (torch.float32, torch.float16, torch.bfloat16) else 1e-150
+    """Scales c_t below this send a sequence to the exact log-space recursion.
+
+    A small c_t means the step's best-explaining states got little of the predicted forward mass: the
+    mass of a path that the scaled recursion has flushed to zero (more than ~700 nats below the others)
+    may then be what the exact answer consists of. 1e-60 (float64) sends every such step of the cases
+    we found to the exact path (at 1e-150, 2 of 1,000 sequences far from the model came out up to 692
+    nats low); sequences near the model have c_t ~ 1e-2..1 (the hand-raising demonstrations: >= 0.057),
+    so it costs nothing there. Not a proof: a flushed path regaining ~700 nats spread over many steps,
+    none below the threshold, would still be missed."""
+    return 1e-15 if dtype in (torch.float32, torch.float16, torch.bfloat16) else 1e-60
 
 
 def _exp_floor(dtype) -> float:
-    """Shifted log-likelihoods are clamped here before exp: keeps exp and the products of the
-    recursion out of the (very slow) subnormal range. The spurious mass this can add is below
-    K * exp(floor) / threshold (<= 1e-15 relative in float32, 1e-60 in float64); anything that
-    depends on more goes to the exact log-space path because its scale c_t is below the threshold."""
-    return -80.0 if dtype in (torch.float32, torch.float16, torch.bfloat16) else -500.0
+    """Shifted log-likelihoods are clamped here before exp; exp of it is exactly 0 in every dtype, so an
+    emission more than ~700 (float64) / ~100 (float32) nats below the step's best state contributes
+    exactly nothing (the recursion runs with subnormals flushed to zero, which keeps it fast). An earlier
+    floor of -500 (float64) / -80 (float32) with a non-zero exp added spurious forward mass that later
+    steps could amplify: on an observation sequence far from the model (emissions down to -4.4e5) the log
+    normaliser came out 135 nats too high without the scales ever reaching the underflow threshold."""
+    return -1.0e4
 
 
 # ----------------------------------------------------------------------------------------------
@@ -364,9 +374,16 @@ def _backward_tm(log_startprob, log_transmat, logB, lengths, lat: _Lattice, weig
     valid_next = valid[1:]
     transmat = log_transmat.exp()
     beta, W = _scaled_backward(transmat, lat.E, lat.c, valid_next)
-    any_bad = bool(lat.bad.any())
+    # the scaled betas of a state with a tiny forward mass can overflow although the forward scales did
+    # not underflow (seen with observations far from every state: c ~ 1e-145, beta -> inf, inf * 0 = NaN
+    # in the posteriors); such sequences are redone exactly in log space like the underflowed ones
+    overflow = ~torch.isfinite(beta.sum((0, 1)))
+    if T > 1:
+        overflow |= ~torch.isfinite(W.sum((0, 1)))
+    bad = lat.bad | overflow
+    any_bad = bool(bad.any())
     if any_bad:
-        idx = lat.bad.nonzero().squeeze(-1)
+        idx = bad.nonzero().squeeze(-1)
         lat.alpha[:, :, idx] = 0.0
         W[:, :, idx] = 0.0
         beta[:, :, idx] = 0.0
