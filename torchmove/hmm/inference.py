@@ -20,6 +20,8 @@ log-likelihoods = state posteriors, w.r.t. ``log_transmat`` = expected transitio
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Optional
 
@@ -138,13 +140,20 @@ def _underflow_threshold(dtype) -> float:
 
 
 def _exp_floor(dtype) -> float:
-    """Shifted log-likelihoods are clamped here before exp; exp of it is exactly 0 in every dtype, so an
-    emission more than ~700 (float64) / ~100 (float32) nats below the step's best state contributes
-    exactly nothing (the recursion runs with subnormals flushed to zero, which keeps it fast). An earlier
-    floor of -500 (float64) / -80 (float32) with a non-zero exp added spurious forward mass that later
-    steps could amplify: on an observation sequence far from the model (emissions down to -4.4e5) the log
-    normaliser came out 135 nats too high without the scales ever reaching the underflow threshold."""
-    return -1.0e4
+    """Shifted log-likelihoods are clamped here before exp (an exp whose result underflows takes a slow
+    path: 5-7x slower) and the clamped entries are then set to exactly 0 (:func:`_exp_shifted`), so an
+    emission more than 700 (float64) / 85 (float32) nats below the step's best state contributes nothing.
+    An earlier version kept exp(floor) (floor -500 / -80) as the emission: that spurious forward mass could
+    be amplified by later steps, and on a sequence far from the model the log normaliser came out 135
+    nats too high without the scales ever reaching the underflow threshold."""
+    return -85.0 if dtype in (torch.float32, torch.float16, torch.bfloat16) else -700.0
+
+
+def _exp_shifted(x: torch.Tensor, floor: float) -> torch.Tensor:
+    """In place: ``x <- exp(x)``, 0 where x < floor (x: shifted log-likelihoods, <= 0). exp(floor) is
+    subtracted from every entry, which is exact at 0 and 1 and changes entries within a few nats of the
+    floor (weights ~e^-700 of the step's best) negligibly."""
+    return x.clamp_min_(floor).exp_().sub_(math.exp(floor)).clamp_min_(0.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -169,7 +178,7 @@ def _scaled_forward_stepped(startprob, transmat, step, T, K, N, dtype, device):
     for t in range(T):
         step(t, lb)
         torch.amax(lb, 0, out=ms[t])
-        lb.sub_(ms[t]).clamp_min_(floor).exp_()
+        _exp_shifted(lb.sub_(ms[t]), floor)
         if t == 0:
             torch.mul(lb, sp, out=tmp)
         else:
@@ -245,7 +254,7 @@ def _scaled_forward(startprob, transmat, logB, store: bool = True):
     if whole:
         torch.amax(logB, 1, out=m)
         torch.sub(logB, m.unsqueeze(1), out=E)
-        E.clamp_min_(floor).exp_()
+        _exp_shifted(E, floor)
     Es = E.unbind(0) if store else [E[0]] * T
     als = alpha.unbind(0) if store else [alpha[t & 1] for t in range(2)] * ((T + 1) // 2)
     cs, ms, lbs = c.unbind(0), m.unbind(0), logB.unbind(0)
@@ -255,7 +264,7 @@ def _scaled_forward(startprob, transmat, logB, store: bool = True):
             lb = lbs[t]
             torch.amax(lb, 0, out=ms[t])
             torch.sub(lb, ms[t], out=e)
-            e.clamp_min_(floor).exp_()
+            _exp_shifted(e, floor)
         if t == 0:
             torch.mul(e, sp, out=tmp)
         else:
