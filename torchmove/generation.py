@@ -56,7 +56,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from numbers import Real
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional
 
 import torch
 
@@ -361,7 +361,6 @@ def optimise(problem: Problem, objective: Callable[[torch.Tensor, torch.Tensor],
     idx = torch.arange(B, device=device)
     history = []
     lr_min = float(lr) * LR_MIN_FACTOR
-    tiny = torch.finfo(dtype).tiny
     bar = None
     if progress:
         from tqdm.auto import tqdm
