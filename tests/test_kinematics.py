@@ -719,3 +719,20 @@ def test_mimic_chains_and_errors():
         Robot.from_urdf(early, "h")
     with pytest.raises(ModelFormatError, match="not defined"):
         Robot.from_urdf(urdf(joint("a", "revolute", "b", "h", extra='<mimic joint="zz"/>')), "h")
+
+
+@pytest.mark.parametrize("T", [2, 3, 7])
+def test_fd_velocity_stencil_and_its_transpose(T):
+    """The one finite-difference stencil (task features, fused objective, Gauss-Newton model): forward as
+    torch.gradient(edge_order=2) (first order for T = 2), and fd_velocity_grad_add is its exact transpose."""
+    from torchmove.kinematics import fd_velocity_grad_add, fd_velocity_into
+    g = torch.Generator().manual_seed(T)
+    dt = 0.37
+    p = torch.randn(T, 4, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    v = fd_velocity_into(p.detach(), 0.5 / dt, torch.empty(T, 4, 3, dtype=torch.float64))
+    ref = (p[1:] - p[:1]).expand(2, 4, 3) / dt if T == 2 else torch.gradient(p, spacing=dt, dim=0, edge_order=2)[0]
+    torch.testing.assert_close(v, ref, atol=1e-12, rtol=0)
+    w = torch.randn(T, 4, 3, generator=g, dtype=torch.float64)
+    (auto,) = torch.autograd.grad((ref * w).sum(), p)
+    got = fd_velocity_grad_add(w, 0.5 / dt, torch.zeros(T, 4, 3, dtype=torch.float64))
+    torch.testing.assert_close(got, auto, atol=1e-12, rtol=0)

@@ -17,6 +17,7 @@ from typing import Optional
 import torch
 
 from .hmm import inference as _inf
+from .kinematics import fd_velocity_grad_add, fd_velocity_into
 
 
 class BatchLastObjective:
@@ -44,12 +45,7 @@ class BatchLastObjective:
                 torch.mul(v[c].view(M, A), inv_r, out=xt[:, c])
             else:
                 xt[:, c].fill_(float(v[c]) * inv_r)
-        p = xt[:, :3]
-        vel = xt[:, 3:]
-        torch.sub(p[2:], p[:-2], out=vel[1:-1])
-        vel[1:-1].mul_(h)
-        vel[0] = (-3.0 * p[0] + 4.0 * p[1] - p[2]) * h
-        vel[-1] = (3.0 * p[-1] - 4.0 * p[-2] + p[-3]) * h
+        fd_velocity_into(xt[:, :3], h, xt[:, 3:])
         hmm = self.hmm
         lengths = torch.full((A,), M, dtype=torch.long, device=qT.device)
         with torch.enable_grad():
@@ -63,16 +59,7 @@ class BatchLastObjective:
             if not torch.isfinite(gx.sum()):   # one reduction; the element-wise clean-up only when needed
                 gx = torch.nan_to_num(gx, nan=0.0, posinf=0.0, neginf=0.0)
             # d f / d positions: the position rows plus the transposed velocity stencil, then / reach
-            gp = gx[:, :3].clone()
-            gv = gx[:, 3:] * h
-            gp[2:] += gv[1:-1]
-            gp[:-2] -= gv[1:-1]
-            gp[0] -= 3.0 * gv[0]
-            gp[1] += 4.0 * gv[0]
-            gp[2] -= gv[0]
-            gp[-1] += 3.0 * gv[-1]
-            gp[-2] -= 4.0 * gv[-1]
-            gp[-3] += gv[-1]
+            gp = fd_velocity_grad_add(gx[:, 3:], h, gx[:, :3].clone())
             gp.mul_(-inv_r / M)
             g = [gp[:, c].reshape(M * A) for c in range(3)]
             dq = self.kernel.backward(saved, g)

@@ -56,6 +56,8 @@ from typing import Callable, NamedTuple, Optional
 
 import torch
 
+from .kinematics import fd_velocity_into
+
 ARMIJO = 1e-4
 XTOL = 1e-9          # accepted step (max norm, normalised weights) below which a request has converged
 GTOL = 1e-10         # reduced-gradient max norm below which a request has converged
@@ -298,7 +300,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     :class:`torchmove._batch_last.BatchLastObjective` computing the same objective (then ``objective``
     is not called).
     """
-    from .generation import OptimiseOutput, _feasibility_tol
+    from .generation import BestIterate, OptimiseOutput, _feasibility_tol
 
     B, J, p = u0.shape
     n = J * p
@@ -326,10 +328,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     w = torch.full((B,), PENALTY_INIT, dtype=dtype, device=device)
     nu = torch.zeros(B, M, J, 2, dtype=dtype, device=device)
     last_viol = torch.full((B,), math.inf, dtype=dtype, device=device)
-    best_u = u.clone()
-    best_obj = torch.full((B,), math.inf, dtype=dtype, device=device)
-    best_viol = torch.full((B,), math.inf, dtype=dtype, device=device)
-    have_feas = torch.zeros(B, dtype=torch.bool, device=device)
+    best = BestIterate(u, feas_tol)
     cur_obj = torch.zeros(B, dtype=dtype, device=device)
     converged = torch.zeros(B, dtype=torch.bool, device=device)
     done = empty.clone()
@@ -395,15 +394,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 gt[pr] = problem.grad_u(gq_pr + gpq).reshape(-1, n)
             finite = torch.isfinite(total)
             req_steps[idx] += 1
-            # --- best iterate (feasible first, then objective; else least violation)
-            feas_now = (viol <= feas_tol) & torch.isfinite(obj)
-            hf = have_feas[idx]
-            better = (feas_now & (~hf | (obj < best_obj[idx]))) | (~feas_now & ~hf & (viol < best_viol[idx]))
-            bi = idx[better]
-            best_u[bi] = ut[better]
-            best_obj[bi] = obj[better]
-            best_viol[bi] = viol[better]
-            have_feas[bi] = hf[better] | feas_now[better]
+            best.update(idx, ut, obj, viol)
             # --- line search decision
             fa = f[idx]
             fr_ = fresh[idx]
@@ -610,37 +601,11 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
         bar.close()
     # a request that is still running at the step cap keeps its best iterate
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
-    return OptimiseOutput(u=best_u, objective=best_obj, violation=best_viol, empty=empty, converged=converged,
+    return OptimiseOutput(u=best.u, objective=best.objective, violation=best.violation, empty=empty, converged=converged,
                           steps=k, request_steps=req_steps, history=hist)
 
 
 # ------------------------------------------------------------------------------ Gauss-Newton curvature
-def _fd_velocity(x: torch.Tensor, dt: float) -> torch.Tensor:
-    """d/dt along dim 1 of x (A, M, ...) by the finite differences of Robot.task_features."""
-    M = x.shape[1]
-    if M == 2:
-        dd = (x[:, 1:] - x[:, :1]) / dt
-        return torch.cat([dd, dd], 1)
-    h = 0.5 / dt
-    mid = (x[:, 2:] - x[:, :-2]) * h
-    first = (-3.0 * x[:, 0:1] + 4.0 * x[:, 1:2] - x[:, 2:3]) * h
-    last = (3.0 * x[:, -1:] - 4.0 * x[:, -2:-1] + x[:, -3:-2]) * h
-    return torch.cat([first, mid, last], 1)
-
-
-def _fd_velocity_into(x: torch.Tensor, dt: float, out: torch.Tensor) -> None:
-    """:func:`_fd_velocity` written into ``out`` (same shape as x)."""
-    M = x.shape[1]
-    if M < 3:
-        out.copy_(_fd_velocity(x, dt))
-        return
-    h = 0.5 / dt
-    torch.sub(x[:, 2:], x[:, :-2], out=out[:, 1:-1])
-    out[:, 1:-1].mul_(h)
-    out[:, :1] = (-3.0 * x[:, 0:1] + 4.0 * x[:, 1:2] - x[:, 2:3]) * h
-    out[:, -1:] = (3.0 * x[:, -1:] - 4.0 * x[:, -2:-1] + x[:, -3:-2]) * h
-
-
 def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
     """``curvature(u (A, J, p), idx) -> (A, n, n)``: the Gauss-Newton / Fisher-scoring matrix of −log P / M.
 
@@ -691,7 +656,7 @@ def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
             Jx = torch.empty(A, M, 6, J, p, dtype=q.dtype, device=q.device)   # (A, M, 6, n) d features / d u
             torch.mul(Jq[..., None], problem.D[:, None, :, :], out=Jx[:, :, :3])
             Jx = Jx.view(A, M, 6, n)
-            _fd_velocity_into(Jx[:, :, :3], dt, Jx[:, :, 3:])
+            fd_velocity_into(Jx[:, :, :3].transpose(0, 1), 0.5 / dt, Jx[:, :, 3:].transpose(0, 1))
             WJ = torch.matmul(W, Jx)                                   # (A, M, 6, n)
             H = torch.matmul(Jx.reshape(A, M * 6, n).transpose(1, 2), WJ.reshape(A, M * 6, n)) / M
             return 0.5 * (H + H.transpose(1, 2))

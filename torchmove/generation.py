@@ -316,6 +316,32 @@ class OptimiseOutput:
     history: list
 
 
+class BestIterate:
+    """Per request the best iterate seen so far: feasible ones (violation <= ``feas_tol``, finite
+    objective) first, among them the lowest objective; while none is feasible, the least violation.
+
+    Shared by both optimisers; ``u`` (B, J, p), ``objective`` and ``violation`` (B,) hold the result."""
+
+    def __init__(self, u0: torch.Tensor, feas_tol: float):
+        B = u0.shape[0]
+        self.u = u0.clone()
+        self.objective = torch.full((B,), math.inf, dtype=u0.dtype, device=u0.device)
+        self.violation = torch.full((B,), math.inf, dtype=u0.dtype, device=u0.device)
+        self.feasible = torch.zeros(B, dtype=torch.bool, device=u0.device)
+        self.feas_tol = feas_tol
+
+    def update(self, idx: torch.Tensor, u: torch.Tensor, obj: torch.Tensor, viol: torch.Tensor) -> None:
+        """Offer the iterates u (A, J, p) with objective and violation (A,) of requests idx (A,)."""
+        feas_now = (viol <= self.feas_tol) & torch.isfinite(obj)
+        hf = self.feasible[idx]
+        better = (feas_now & (~hf | (obj < self.objective[idx]))) | (~feas_now & ~hf & (viol < self.violation[idx]))
+        bi = idx[better]
+        self.u[bi] = u[better]
+        self.objective[bi] = obj[better]
+        self.violation[bi] = viol[better]
+        self.feasible[bi] = hf[better] | feas_now[better]
+
+
 def optimise(problem: Problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
              u0: torch.Tensor, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, tol: float = 1e-6,
              feas_tol: Optional[float] = None, progress: bool = False, history_fn=None) -> OptimiseOutput:
@@ -348,10 +374,7 @@ def optimise(problem: Problem, objective: Callable[[torch.Tensor, torch.Tensor],
     last_viol = torch.full((B,), math.inf, dtype=dtype, device=device)
     ref = torch.full((B,), math.inf, dtype=dtype, device=device)
     stall = torch.zeros(B, dtype=torch.long, device=device)
-    best_u = u.clone()
-    best_obj = torch.full((B,), math.inf, dtype=dtype, device=device)
-    best_viol = torch.full((B,), math.inf, dtype=dtype, device=device)
-    have_feas = torch.zeros(B, dtype=torch.bool, device=device)
+    best = BestIterate(u, feas_tol)
     cur_obj = torch.zeros(B, dtype=dtype, device=device)
     converged = torch.zeros(B, dtype=torch.bool, device=device)
     done = torch.zeros(B, dtype=torch.bool, device=device)
@@ -380,15 +403,7 @@ def optimise(problem: Problem, objective: Callable[[torch.Tensor, torch.Tensor],
             viol = gcon.clamp(min=0).amax((-3, -2, -1))
             grad_u = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
             grad = (problem.N * grad_u[..., None]).sum(-2)                # tangent coordinates
-            # --- best iterate (feasible first, then objective; else least violation)
-            feas_now = (viol <= feas_tol) & torch.isfinite(obj)
-            hf = have_feas[idx]
-            better = (feas_now & (~hf | (obj < best_obj[idx]))) | (~feas_now & ~hf & (viol < best_viol[idx]))
-            bi = idx[better]
-            best_u[bi] = ua.detach()[better]
-            best_obj[bi] = obj[better]
-            best_viol[bi] = viol[better]
-            have_feas[bi] = hf[better] | feas_now[better]
+            best.update(idx, ua.detach(), obj, viol)
             cur_obj[idx] = obj
             req_steps[idx] += 1
             # --- Adam step in tangent coordinates (per element; every active request started at step 1)
@@ -461,7 +476,7 @@ def optimise(problem: Problem, objective: Callable[[torch.Tensor, torch.Tensor],
     if bar is not None:
         bar.close()
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
-    return OptimiseOutput(u=best_u, objective=best_obj, violation=best_viol, empty=empty, converged=converged,
+    return OptimiseOutput(u=best.u, objective=best.objective, violation=best.violation, empty=empty, converged=converged,
                           steps=k, request_steps=req_steps, history=hist)
 
 

@@ -197,37 +197,61 @@ def _stack3(v, like: torch.Tensor) -> torch.Tensor:
     return torch.stack(cols, dim=-1)
 
 
+def fd_velocity_into(p: torch.Tensor, h: float, out: torch.Tensor) -> torch.Tensor:
+    """Finite-difference velocities of ``p`` along dim 0 written into ``out`` (same shape; views allowed),
+    ``h = 1 / (2 dt)``: central ``(p[t+1] - p[t-1]) h`` inside, second-order one-sided
+    ``(-3 p0 + 4 p1 - p2) h`` and ``(3 p[-1] - 4 p[-2] + p[-3]) h`` at the ends (as
+    ``torch.gradient(..., edge_order=2)``); T = 2: the first-order difference at both instants.
+    The one stencil of :meth:`Robot.task_features`, the fused generation objective and the Gauss-Newton
+    model."""
+    if p.shape[0] == 2:
+        d = (p[1] - p[0]) * (2.0 * h)
+        out[0] = d
+        out[1] = d
+        return out
+    torch.sub(p[2:], p[:-2], out=out[1:-1])
+    out[1:-1].mul_(h)
+    out[0] = (-3.0 * p[0] + 4.0 * p[1] - p[2]) * h
+    out[-1] = (3.0 * p[-1] - 4.0 * p[-2] + p[-3]) * h
+    return out
+
+
+def fd_velocity_grad_add(g: torch.Tensor, h: float, gp: torch.Tensor) -> torch.Tensor:
+    """``gp += (d velocity / d p)^T g`` along dim 0: the transposed stencil of :func:`fd_velocity_into`
+    (g: gradient w.r.t. the velocities, gp: accumulated gradient w.r.t. the positions, same shape)."""
+    gv = g * h
+    if g.shape[0] == 2:
+        s = (gv[0] + gv[1]) * 2.0
+        gp[1] += s
+        gp[0] -= s
+        return gp
+    gp[2:] += gv[1:-1]
+    gp[:-2] -= gv[1:-1]
+    gp[0] -= 3.0 * gv[0]
+    gp[1] += 4.0 * gv[0]
+    gp[2] -= gv[0]
+    gp[-1] += 3.0 * gv[-1]
+    gp[-2] -= 4.0 * gv[-1]
+    gp[-3] += gv[-1]
+    return gp
+
+
 class _PositionVelocity(torch.autograd.Function):
-    """(..., T, 3) positions -> (..., T, 6) positions and second-order finite-difference velocities
-    (``h = 1 / (2 dt)``; central inside, one-sided at the ends), T >= 3, with the transposed stencil as
-    its backward (no autograd graph of slices and concatenations)."""
+    """(..., T, 3) positions -> (..., T, 6) positions and :func:`fd_velocity_into` velocities, T >= 3, with
+    the transposed stencil as its backward (no autograd graph of slices and concatenations)."""
 
     @staticmethod
     def forward(ctx, p: torch.Tensor, h: float):
         out = p.new_empty(p.shape[:-1] + (6,))
         out[..., :3] = p
-        v = out[..., 3:]
-        torch.sub(p[..., 2:, :], p[..., :-2, :], out=v[..., 1:-1, :])
-        v[..., 1:-1, :].mul_(h)
-        v[..., 0:1, :] = (-3.0 * p[..., 0:1, :] + 4.0 * p[..., 1:2, :] - p[..., 2:3, :]) * h
-        v[..., -1:, :] = (3.0 * p[..., -1:, :] - 4.0 * p[..., -2:-1, :] + p[..., -3:-2, :]) * h
+        fd_velocity_into(p.movedim(-2, 0), h, out[..., 3:].movedim(-2, 0))
         ctx.h = h
         return out
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        h = ctx.h
         gp = g[..., :3].clone()
-        gv = g[..., 3:] * h
-        gp[..., 2:, :] += gv[..., 1:-1, :]
-        gp[..., :-2, :] -= gv[..., 1:-1, :]
-        g0, g1 = gv[..., 0:1, :], gv[..., -1:, :]
-        gp[..., 0:1, :] -= 3.0 * g0
-        gp[..., 1:2, :] += 4.0 * g0
-        gp[..., 2:3, :] -= g0
-        gp[..., -1:, :] += 3.0 * g1
-        gp[..., -2:-1, :] -= 4.0 * g1
-        gp[..., -3:-2, :] += g1
+        fd_velocity_grad_add(g[..., 3:].movedim(-2, 0), ctx.h, gp.movedim(-2, 0))
         return gp, None
 
 
