@@ -146,7 +146,7 @@ def _active_set(problem, u, g, idx, eps):
     pg0, _, _ = _reduce(g, free, a, gs, none)
     ds = -(gs * pg0).sum(-1)                          # slab change along the reduced descent direction
     bind_s = ((su >= s_hi - sc) & (ds > 0)) | ((su <= s_lo + sc) & (ds < 0))
-    pg = torch.where(bind_s[..., None], _reduce(g, free, a, gs, bind_s)[0], pg0)
+    pg = torch.where(bind_s[..., None], _reduce(g, free, a, gs, bind_s)[0], pg0) if bool(bind_s.any()) else pg0
     return _ActiveSet(free, bind_s, pg, at_lo, at_hi, s_lo, s_hi, su, sc)
 
 
