@@ -50,9 +50,9 @@ class BatchLastObjective:
         lengths = torch.full((A,), M, dtype=torch.long, device=qT.device)
         with torch.enable_grad():
             x = xt.requires_grad_(True)
-            logB = hmm._emission_log_likelihood(x)
-            lp, lA = hmm._log_params()
-            ll = _inf._forward_time_major(lp.detach(), lA.detach(), logB, lengths)
+            logB = hmm.emission_log_likelihood(x)
+            lp, lA = hmm.log_params()
+            ll = _inf.forward_time_major(lp.detach(), lA.detach(), logB, lengths)
             (gx,) = torch.autograd.grad(ll.sum(), x)
         with torch.no_grad():
             f = ll.detach() * (-1.0 / M)
@@ -70,9 +70,9 @@ def batch_last_objective(primitive, robot) -> Optional[BatchLastObjective]:
     """A :class:`BatchLastObjective` for the paper's objective on ``robot``, or None where this path does
     not apply (not a torchmove Robot / GaussianHMM pair of one dtype, fewer than 3 instants, 6 features)."""
     hmm = getattr(primitive, "hmm", None)
-    kernel = getattr(robot, "_kernel", None)
+    kernel = getattr(robot, "kernel", None)
     M = int(getattr(primitive, "M", 0))
-    needed = ("_emission_log_likelihood", "_log_params", "dtype")
+    needed = ("emission_log_likelihood", "log_params", "dtype")
     if kernel is None or hmm is None or not all(hasattr(hmm, a) for a in needed) or M < 3:
         return None
     if getattr(hmm, "_D", None) != 6 or hmm.dtype != robot.dtype or any(p.requires_grad for p in hmm.parameters()):

@@ -36,6 +36,14 @@ class DataFormatError(TorchmoveError, ValueError):
     """A recording or a saved file is missing, truncated, malformed or from an unknown version."""
 
 
+class TorchmoveWarning(UserWarning):
+    """Base class of every warning torchmove issues (filter it with ``warnings.filterwarnings``)."""
+
+
+class GenerationWarning(TorchmoveWarning):
+    """Some requests of a :func:`torchmove.generate` call did not come back with status "ok"."""
+
+
 def require_finite(x: torch.Tensor, name: str) -> None:
     """Raise :class:`NonFiniteError` naming ``name`` and the first bad index if ``x`` is not finite."""
     if x.is_floating_point() or x.is_complex():

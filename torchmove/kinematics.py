@@ -528,6 +528,14 @@ class Robot:
 
     # ------------------------------------------------------------------------------------- attributes
     @property
+    def kernel(self):
+        """The position-only FK kernel on transposed joint values: ``kernel.forward(qT (dof, N), save)``
+        -> (3 coordinates, saved) and ``kernel.backward(saved, grad_coords)`` -> (dof, N); no input checks
+        (callers validate once). Positions are in the base frame, metres, relative to the shoulder origin
+        as :meth:`fk` returns them."""
+        return self._kernel
+
+    @property
     def name(self) -> str:
         return self._name
 

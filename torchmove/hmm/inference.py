@@ -462,8 +462,9 @@ class _LogNormalizer(torch.autograd.Function):
         return g_pi, g_A, g_B, None
 
 
-def _forward_time_major(log_startprob, log_transmat, logB_tm, lengths):
-    """Differentiable log normaliser (N,) of logB in the internal layout (T, K, N)."""
+def forward_time_major(log_startprob, log_transmat, logB_tm, lengths):
+    """Differentiable log normaliser (N,) of emission log-likelihoods ``logB_tm`` in the internal layout
+    (T, K, N) (time, states, sequences), ``lengths`` (N,) long. Its backward is the beta recursion."""
     return _LogNormalizer.apply(log_startprob, log_transmat, logB_tm, lengths)
 
 
@@ -486,7 +487,7 @@ def forward(log_startprob, log_transmat, log_likelihoods, lengths=None) -> torch
     three tensor arguments (the backward pass is the beta recursion)."""
     log_startprob, log_transmat = _check_params(log_startprob, log_transmat, log_likelihoods)
     logB, lengths, batch_shape = _time_major(log_likelihoods, lengths)
-    return _forward_time_major(log_startprob, log_transmat, logB, lengths).reshape(batch_shape)
+    return forward_time_major(log_startprob, log_transmat, logB, lengths).reshape(batch_shape)
 
 
 def backward(log_startprob, log_transmat, log_likelihoods, lengths=None) -> torch.Tensor:

@@ -274,7 +274,9 @@ class GaussianHMM(nn.Module):
     # ------------------------------------------------------------------------------------------
     # log-parameters and emissions
     # ------------------------------------------------------------------------------------------
-    def _log_params(self):
+    def log_params(self):
+        """(log_startprob (K,), log_transmat (K, K)) normalised over the topology's allowed entries
+        (differentiable w.r.t. the module's parameters)."""
         lp = torch.log_softmax(self.log_startprob.masked_fill(~self.startprob_mask, _NEG_INF), -1)
         lA = torch.log_softmax(self.log_transmat.masked_fill(~self.transmat_mask, _NEG_INF), -1)
         return lp, lA
@@ -288,8 +290,11 @@ class GaussianHMM(nn.Module):
         U, const = precision_cholesky(covars, self.covariance_type)
         return gaussian_log_density(x, means, U, const)
 
-    def _emission_log_likelihood(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, D, n) -> (B, K, n) per-state emission log-likelihoods."""
+    def emission_log_likelihood(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-state emission log-likelihoods in the internal blocked layout.
+
+        x: (B, D, n) observations as :func:`torchmove.hmm.inference.transpose_to_internal` lays them out
+        (time-major blocks B, features D, n sequences) -> (B, K, n)."""
         lc = self._component_log_density(x)
         if self._M == 1:
             return lc
@@ -367,9 +372,9 @@ class GaussianHMM(nn.Module):
         if not needs_grad and self._M == 1:
             res = self._log_prob_fused(xt, lengths)
         else:
-            logB = self._emission_log_likelihood(xt)
-            lp, lA = self._log_params()
-            res = inf._forward_time_major(lp, lA, logB, lengths)
+            logB = self.emission_log_likelihood(xt)
+            lp, lA = self.log_params()
+            res = inf.forward_time_major(lp, lA, logB, lengths)
         self._check_result(res.detach(), xt)
         return res.reshape(batch)
 
@@ -382,7 +387,7 @@ class GaussianHMM(nn.Module):
         U, const = precision_cholesky(covars, self.covariance_type)
         means = self.means.reshape(-1, D)
         step = gaussian_log_density_stepper(xt, means, U, const)
-        lp, lA = self._log_params()
+        lp, lA = self.log_params()
 
         def full(idx):
             return gaussian_log_density(xt[:, :, idx], means, U, const)
@@ -398,7 +403,7 @@ class GaussianHMM(nn.Module):
     def _loglik_tm(self, obs, lengths):
         with torch.no_grad():
             xt, lengths, valid, batch = self._prepare(obs, lengths)
-            logB = self._emission_log_likelihood(xt)
+            logB = self.emission_log_likelihood(xt)
             if not bool(torch.isfinite(logB).all()):
                 require_finite(xt.permute(2, 0, 1), "obs")
         return logB, lengths, valid, batch
@@ -406,7 +411,7 @@ class GaussianHMM(nn.Module):
     def posteriors(self, obs, lengths=None) -> torch.Tensor:
         """State marginals P(z_t = k | obs): (..., T, K), zero past each sequence's end."""
         logB, lengths, valid, batch = self._loglik_tm(obs, lengths)
-        lp, lA = (t.detach() for t in self._log_params())
+        lp, lA = (t.detach() for t in self.log_params())
         with torch.no_grad():
             lat = inf._forward_tm(lp, lA, logB, lengths)
             gamma, _ = inf._backward_tm(lp, lA, logB, lengths, lat)
@@ -416,7 +421,7 @@ class GaussianHMM(nn.Module):
         """Most probable state paths: ``(paths (..., T) long, -1 past each end; log P(obs, path)
         (...,))``."""
         logB, lengths, valid, batch = self._loglik_tm(obs, lengths)
-        lp, lA = (t.detach() for t in self._log_params())
+        lp, lA = (t.detach() for t in self.log_params())
         paths, logp = inf._viterbi_tm(lp, lA, logB, lengths)
         T = logB.shape[0]
         return paths.T.reshape(*batch, T), logp.reshape(batch)
@@ -436,7 +441,7 @@ class GaussianHMM(nn.Module):
             raise ParameterError(f"sample needs integers n >= 1 and T >= 1; got n={n!r}, T={T!r}")
         dev, dt = self.device, self.dtype
         K, D, Mx = self._K, self._D, self._M
-        lp, lA = self._log_params()
+        lp, lA = self.log_params()
         A = lA.exp().to(torch.float64)
         states = torch.empty(n, T, dtype=torch.long, device=dev)
         states[:, 0] = torch.multinomial(lp.exp().to(torch.float64).expand(n, K), 1, True,
@@ -585,7 +590,7 @@ class GaussianHMM(nn.Module):
             logB = torch.logsumexp(lcw, 2)
         else:
             logB = lc
-        lp, lA = self._log_params()
+        lp, lA = self.log_params()
         lat = inf._forward_tm(lp, lA, logB, L)
         ll = lat.log_norm.sum()
         if not stats:
@@ -691,7 +696,7 @@ class GaussianHMM(nn.Module):
             for lab0 in (uni, km):
                 means, covars, lab = self._segmental_kmeans(xt, x, L, valid, lab0, G)
                 U, c = precision_cholesky(covars, ctype)      # one Gaussian per state
-                lp, lA = self._log_params()
+                lp, lA = self.log_params()
                 ll = float(inf._forward_tm(lp, lA, gaussian_log_density(xt, means, U, c), L,
                                            store=False).log_norm.sum())
                 if best is None or ll > best[0]:
@@ -733,7 +738,7 @@ class GaussianHMM(nn.Module):
             pooled = (covars * w.view(-1, *[1] * (covars.dim() - 1))).sum(0) / w.sum()
             U, c = precision_cholesky(pooled.expand_as(covars).contiguous(), ctype)
             logB = gaussian_log_density(xt, means, U, c)            # (T, K, N)
-            lp, lA = self._log_params()
+            lp, lA = self.log_params()
             newlab, _ = inf._viterbi_tm(lp, lA, logB, L)            # (T, N)
             if bool((torch.bincount(newlab[valid], minlength=K) == 0).any()):
                 break
