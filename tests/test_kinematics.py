@@ -20,7 +20,7 @@ from hypothesis import given, settings, strategies as st
 
 import torchmove as tm
 from torchmove.errors import (DataFormatError, IncompatibleError, ModelFormatError, NonFiniteError,
-                              ParameterError, ShapeError, TorchmoveError)
+                              ParameterError, ShapeError, TorchmoveError, TorchmoveWarning)
 from torchmove.kinematics import Robot
 
 torch.set_num_threads(1)
@@ -577,14 +577,14 @@ def test_malformed_xml():
 
 
 def test_missing_links():
-    with pytest.raises(ModelFormatError, match="end link 'hnd' is not a link"):
+    with pytest.raises(ModelFormatError, match="end_link 'hnd' is not a link"):
         Robot.from_urdf(arm_text(), "hnd")
-    with pytest.raises(ModelFormatError, match="base link 'trso' is not a link"):
+    with pytest.raises(ModelFormatError, match="base_link 'trso' is not a link"):
         Robot.from_urdf(arm_text(), "hand", base_link="trso")
 
 
 def test_end_not_below_base():
-    with pytest.raises(ModelFormatError, match="not below base link"):
+    with pytest.raises(ModelFormatError, match="not below base_link"):
         Robot.from_urdf(arm_text(), "upper_arm", base_link="forearm")
     text = urdf(joint("j1", "revolute", "b", "l") + joint("j2", "revolute", "b", "r"))
     with pytest.raises(ModelFormatError, match="not below"):
@@ -600,14 +600,104 @@ def test_no_movable_joint():
 
 @pytest.mark.parametrize("kind", ["floating", "planar"])
 def test_floating_or_planar_on_chain(kind):
-    text = urdf(joint("free", kind, "world", "b", limit=None) + joint("j", "revolute", "b", "h", xyz="0 0 0.1"))
-    with pytest.raises(ModelFormatError, match=f"is {kind}"):
-        Robot.from_urdf(text, "h")
+    """A multi-axis joint on the chain cannot be a column of q: it is held at its zero pose (warned), which
+    is what pytorch-kinematics computes for the same file with it fixed (pk 0.10 cannot move it either)."""
+    text = urdf(joint("free", kind, "world", "b", xyz="0.1 -0.2 0.3", rpy="0.3 0.2 0.1", limit=None)
+                + joint("j", "revolute", "b", "l", xyz="0 0 0.1", axis="0 1 0")
+                + joint("e", "revolute", "l", "h", xyz="0.2 0 -0.25", axis="1 0 0"))
+    with pytest.warns(TorchmoveWarning, match=f"{kind} joint 'free'.*held at its zero pose"):
+        r = Robot.from_urdf(text, "h")
+    assert r.joint_names == ["j", "e"] and not r.uses_pk and r.base_link == "world"
+    q = random_q(r, 50, seed=30)
+    pk_p, _, _ = pk_positions(r, q)
+    assert (r.fk(q) - pk_p).abs().max() <= 1e-6  # pk's float32 constants
+    with pytest.warns(TorchmoveWarning):
+        rp = Robot.from_urdf(text, "h", kernel="pk")
+    assert rp.uses_pk
+    torch.testing.assert_close(rp.fk(q), r.fk(q), atol=1e-14, rtol=0)
+    ref = ref_fk(text.replace(f'type="{kind}"', 'type="fixed"'), "world", "h", ["j", "e"], q.numpy())
+    assert np.abs(r.fk(q).numpy() - (ref - r.shoulder_position.numpy())).max() <= 1e-14
     import warnings
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # pk gets the off-chain joint as fixed: no fallback warning
-        r = Robot.from_urdf(text, "h", base_link="b")  # below it is fine
-    assert r.joint_names == ["j"]
+        warnings.simplefilter("error")  # off the chain: no warning
+        r2 = Robot.from_urdf(text, "h", base_link="b")
+    assert r2.joint_names == ["j", "e"]
+
+
+def _contract(robot, q, w):
+    """fk, grad of (fk * w).sum() through Robot.kernel's forward(save)/backward contract (the fused path)."""
+    qT = q.t().contiguous()
+    v, saved = robot.kernel.forward(qT, save=True)
+    p = torch.stack([x if isinstance(x, torch.Tensor) else torch.full((q.shape[0],), float(x), dtype=q.dtype)
+                     for x in v], -1)
+    g = robot.kernel.backward(saved, [w[:, 0].contiguous(), w[:, 1].contiguous(), w[:, 2].contiguous()])
+    return p, g.t()
+
+
+def test_pk_fallback_for_a_chain_the_fast_kernel_refuses():
+    """A mimic joint moving before the first active joint moves the shoulder: the fast kernel refuses the
+    chain, auto falls back to pytorch-kinematics (warned); values, gradients and the kernel contract hold."""
+    text = urdf(joint("m", "revolute", "b", "l1", xyz="0 0 0.05", axis="0 0 1",
+                      extra='<mimic joint="a" multiplier="0.5" offset="0.2"/>')
+                + joint("a", "revolute", "l1", "l2", xyz="0.1 0 0", axis="0 1 0")
+                + joint("e", "prismatic", "l2", "l3", xyz="0 0 -0.3", axis="0 0.6 -0.8", limit=(-0.1, 0.1))
+                + joint("f", "fixed", "l3", "h", xyz="0.02 0.01 -0.1", rpy="0.1 0.2 0.3"))
+    with pytest.raises(ModelFormatError, match="before the first active joint"):
+        Robot.from_urdf(text, "h", kernel="fast")
+    with pytest.warns(TorchmoveWarning, match="pytorch-kinematics"):
+        r = Robot.from_urdf(text, "h")
+    assert r.uses_pk and r.joint_names == ["a", "e"] and "kernel=pk" in repr(r)
+    q = random_q(r, 40, seed=31)
+    ref = ref_fk(text, "b", "h", ["a", "e"], q.numpy())
+    # the shoulder: the first active joint's origin at q = 0 (m sits at its offset 0.2 there)
+    sh = ref_fk(text, "b", "l1", [], np.zeros((1, 0)))[0] + _rot([0, 0, 1], 0.2) @ [0.1, 0, 0]
+    np.testing.assert_allclose(r.shoulder_position.numpy(), sh, atol=1e-15, rtol=0)
+    assert np.abs(r.fk(q).numpy() - (ref - sh)).max() <= 1e-14
+    qg = q[:8].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(r.fk, (qg,), eps=1e-6, atol=1e-9)
+    assert torch.autograd.gradgradcheck(r.fk, (qg,), eps=1e-6, atol=1e-8)
+    w = torch.randn(40, 2 + 1, dtype=torch.float64)
+    p, g = _contract(r, q, w)
+    qg = q.clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad((r.fk(qg, analytic_grad=False) * w).sum(), qg)
+    torch.testing.assert_close(p, r.fk(q), atol=0, rtol=0)
+    torch.testing.assert_close(g, g_ref, atol=1e-14, rtol=0)
+    f = r.task_features(q.reshape(4, 10, 2), 2.0)
+    torch.testing.assert_close(f[..., :3], r.fk(q).reshape(4, 10, 3) / r.reach, atol=0, rtol=0)
+    jp = r.joint_positions(q)
+    torch.testing.assert_close(jp[:, -1], r.fk(q), atol=1e-14, rtol=0)
+    torch.testing.assert_close(jp[:, 0], torch.zeros(40, 3, dtype=torch.float64) + (
+        torch.as_tensor(ref_fk(text, "b", "l1", [], np.zeros((1, 0)))[0]) - r.shoulder_position)
+        + torch.stack([0.1 * torch.cos(0.5 * q[:, 0] + 0.2), 0.1 * torch.sin(0.5 * q[:, 0] + 0.2),
+                       torch.zeros(40, dtype=torch.float64)], -1), atol=1e-14, rtol=0)
+    d = json.loads(json.dumps(r.to_dict(), allow_nan=False))
+    with pytest.warns(TorchmoveWarning):
+        r2 = Robot.from_dict(d)
+    torch.testing.assert_close(r2.fk(q), r.fk(q), atol=0, rtol=0)
+    r32 = r.fk(q.float())
+    assert r32.dtype == torch.float32 and (r32.double() - r.fk(q)).abs().max() <= 1e-6
+
+
+def _fast_and_pk(name):
+    if name in REAL:
+        path, base, end, joints = real(name)
+        return (Robot.from_urdf(path, end, base, joints), Robot.from_urdf(path, end, base, joints, kernel="pk"))
+    return tm.robots.load(name), tm.robots.load(name, kernel="pk")
+
+
+@pytest.mark.parametrize("name", tm.robots.names() + list(REAL))
+def test_fast_kernel_agrees_with_pk_kernel(name):
+    """The fast kernel against pytorch-kinematics' own FK as the oracle (float64 constants from the same
+    reading): positions, gradients through the kernel contract, joint positions."""
+    fast, pkr = _fast_and_pk(name)
+    assert not fast.uses_pk and pkr.uses_pk
+    q = random_q(fast, 300, seed=32)
+    w = torch.randn(300, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    pf, gf = _contract(fast, q, w)
+    pp, gp = _contract(pkr, q, w)
+    assert (pf - pp).abs().max() <= 1e-13
+    assert (gf - gp).abs().max() <= 1e-13
+    torch.testing.assert_close(fast.joint_positions(q[:20]), pkr.joint_positions(q[:20]), atol=1e-13, rtol=0)
 
 
 def test_bad_q():
@@ -716,7 +806,7 @@ def test_mimic_chains_and_errors():
     early = urdf(joint("m", "revolute", "b", "l1", extra='<mimic joint="a"/>')
                  + joint("a", "revolute", "l1", "h", xyz="0 0 -0.1"))
     with pytest.raises(ModelFormatError, match="before the first active joint"):
-        Robot.from_urdf(early, "h")
+        Robot.from_urdf(early, "h", kernel="fast")
     with pytest.raises(ModelFormatError, match="not defined"):
         Robot.from_urdf(urdf(joint("a", "revolute", "b", "h", extra='<mimic joint="zz"/>')), "h")
 
