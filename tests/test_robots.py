@@ -84,7 +84,7 @@ def test_urdf_files_are_simple():
 
 
 def test_readme_table_matches_files():
-    readme = (REPO / "torchmove" / "robots" / "README.md").read_text()
+    readme = (REPO / "robots" / "README.md").read_text()
     assert resources.files("torchmove.robots").joinpath("README.md").is_file()
     for n in NAMES:
         row = next(l for l in readme.splitlines() if l.startswith(f"| `{n}` |"))
@@ -115,8 +115,9 @@ def test_wheel_ships_urdfs(tmp_path):
     package imported from it finds and loads them through importlib.resources (no repository on the path)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PIP_NO_INDEX="1")
     src = tmp_path / "src"  # build from a copy: setuptools writes build/ and *.egg-info into the source tree
-    shutil.copytree(REPO / "torchmove", src / "torchmove", ignore=shutil.ignore_patterns("__pycache__"))
-    for f in ("pyproject.toml", "README.md"):
+    for d in ("torchmove", "robots"):
+        shutil.copytree(REPO / d, src / d, ignore=shutil.ignore_patterns("__pycache__"))
+    for f in ("pyproject.toml", "setup.py", "README.md"):
         if (REPO / f).is_file():
             shutil.copy(REPO / f, src / f)
     out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
@@ -156,3 +157,15 @@ def test_urdf_with_a_byte_order_mark_loads_as_text_file_and_dict(tmp_path):
     q = torch.zeros(4, dtype=torch.float64)
     for other in (r2, r3):
         torch.testing.assert_close(other.fk(q), r.fk(q))
+
+
+def test_source_checkout_uses_the_top_level_robots_folder():
+    """Run from a checkout, torchmove.robots is the top-level robots/ folder (installed, the same files are
+    the package torchmove.robots; test_wheel_ships_urdfs checks that)."""
+    import torchmove.robots as R
+
+    if pathlib.Path(tm.__file__).resolve().parent != REPO / "torchmove":
+        pytest.skip("torchmove is not imported from this checkout")
+    assert pathlib.Path(R.__file__).resolve() == REPO / "robots" / "__init__.py"
+    assert R.path("kibo").resolve() == REPO / "robots" / "kibo.urdf"
+    assert not (REPO / "torchmove" / "robots").exists()

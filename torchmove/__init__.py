@@ -44,3 +44,33 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return __all__
+
+
+def _find_robots_in_source_checkout() -> None:
+    """Installed, the bundled robots are the package ``torchmove.robots``; in a source checkout (or an old
+    editable install) its files are the top-level ``robots/`` folder beside ``torchmove/``
+    (pyproject.toml's ``[tool.setuptools.package-dir]``): let ``import torchmove.robots`` find them there."""
+    import importlib.abc
+    import importlib.util
+    import pathlib
+    import sys
+
+    here = pathlib.Path(__file__).resolve().parent
+    top = here.parent / "robots"
+    if (here / "robots").is_dir() or not (top / "__init__.py").is_file() or not (here.parent / "pyproject.toml").is_file():
+        return
+
+    class _Finder(importlib.abc.MetaPathFinder):
+        def find_spec(self, fullname, path=None, target=None):
+            if fullname != "torchmove.robots":
+                return None
+            return importlib.util.spec_from_file_location(fullname, top / "__init__.py",
+                                                          submodule_search_locations=[str(top)])
+
+    if not any(type(f).__name__ == "_Finder" and getattr(f, "top", None) == top for f in sys.meta_path):
+        finder = _Finder()
+        finder.top = top
+        sys.meta_path.insert(0, finder)  # before an editable install of another checkout
+
+
+_find_robots_in_source_checkout()

@@ -1,4 +1,5 @@
-"""The bundled robot arms (URDF files shipped as package data).
+"""The bundled robot arms: URDF files in the repository's top-level robots/ folder, installed as the package data of
+torchmove.robots (see pyproject.toml and setup.py).
 
 All five share one joint convention (see ``README.md`` in this folder): right arm, ROS base frame (x forward,
 y left, z up), zero pose arm hanging down with the elbow straight, active joints ``shoulder_abduction``,
