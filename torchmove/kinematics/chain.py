@@ -152,7 +152,7 @@ def _active_joints(model, path, movable, by_name, joints, chain_desc) -> list:
         raise ParameterError("joints is empty; expected at least one joint name (or None for all)")
     for n in active:
         if not isinstance(n, str):
-            raise ParameterError(f"joints must be joint names (str); got {n!r}")
+            raise ParameterError(f"joints must be joint names (str); got {n!r}; expected e.g. joints=['elbow']")
     dup = sorted({n for n in active if active.count(n) > 1})
     if dup:
         raise ParameterError(f"joints names {dup} more than once; expected each joint once")

@@ -31,7 +31,7 @@ def check_duration(duration) -> float:
     if isinstance(duration, torch.Tensor):
         if duration.numel() != 1:
             raise ParameterError(f"duration must be one number (seconds); got a tensor of shape "
-                                 f"{tuple(duration.shape)}")
+                                 f"{tuple(duration.shape)}; expected a positive number of seconds")
         duration = float(duration)
     if isinstance(duration, bool):
         raise ParameterError(f"duration = {duration!r}; expected a positive number of seconds")

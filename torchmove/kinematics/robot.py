@@ -75,11 +75,13 @@ class Robot:
         dtype = _check_dtype(dtype)
         dev = _check_device(device)
         if base_link is not None and not isinstance(base_link, str):
-            raise ParameterError(f"base_link must be a link name (str) or None; got {base_link!r}")
+            raise ParameterError(f"base_link must be a link name (str) or None; got {base_link!r}; expected e.g. "
+                                 f"base_link='torso'")
         if not isinstance(end_link, str):
-            raise ParameterError(f"end_link must be a link name (str); got {end_link!r}")
+            raise ParameterError(f"end_link must be a link name (str); got {end_link!r}; expected e.g. end_link='hand'")
         if name is not None and not isinstance(name, str):
-            raise ParameterError(f"name must be a str or None; got {name!r}")
+            raise ParameterError(f"name must be a str or None; got {name!r}; expected a robot name (default: the "
+                                 f"URDF's <robot name>)")
         if kernel not in _KERNELS:
             raise ParameterError(f"kernel = {kernel!r}; expected one of {list(_KERNELS)}")
         text = _urdf.read_source(source)
@@ -447,8 +449,8 @@ class Robot:
         duration = check_duration(duration)
         reach = self.reach
         if not reach > 0:
-            raise ModelFormatError(f"robot {self._name!r} has reach {reach}; task features need a positive reach "
-                                   f"(a chain whose joints and end link do not all sit at one point)")
+            raise ModelFormatError(f"robot {self._name!r} has reach {reach}; task features need a positive reach; "
+                                   f"expected a chain whose joints and end link do not all sit at one point")
         if q.dtype in (torch.float16, torch.bfloat16):
             return self.task_features(q.float(), duration).to(q.dtype)
         return features_from_positions(self._fk_checked(q) / reach, duration)

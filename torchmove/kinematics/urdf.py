@@ -158,6 +158,10 @@ def read_source(source: Union[str, bytes, os.PathLike]) -> str:
 def read_urdf(text: str) -> URDFModel:
     """Parse and check the URDF text. Raises ModelFormatError naming the element and field at fault."""
     node = _xml_root(text)
+    for el in node.iterchildren("joint"):  # pk's parser would say only "Invalid joint type"
+        if el.get("type") not in KNOWN_TYPES:
+            raise ModelFormatError(f"URDF joint {el.get('name')!r} has type {el.get('type')!r}; expected one of "
+                                   f"{list(KNOWN_TYPES)}")
     robot, stripped = _parse_pk(node)
     return _to_model(robot, stripped)
 
