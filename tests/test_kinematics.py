@@ -185,7 +185,7 @@ def test_bundled_fk_matches_reference_and_pk(name):
     r = tm.robots.load(name)
     q = random_q(r, 300, seed=1)
     p = r.fk(q)
-    ref = ref_fk(r.urdf, "torso", "hand", r.joint_names, q.numpy()) - r.shoulder_position.numpy()
+    ref = ref_fk(r.urdf, r.base_link, r.end_link, r.joint_names, q.numpy()) - r.shoulder_position.numpy()
     assert np.abs(p.numpy() - ref).max() <= 1e-12
     pk_p, _, _ = pk_positions(r, q)
     assert (p - pk_p).abs().max() <= 1e-6  # pk's float32 constants

@@ -23,7 +23,9 @@ from torchmove.kinematics import Robot
 torch.set_num_threads(1)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-NAMES = ["human_arm", "humanoid1", "humanoid2", "humanoid3", "kibo"]
+NAMES = ["human_arm", "humanoid1", "humanoid2", "humanoid3", "kibo"]  # the demonstrator's convention
+ALL = NAMES + ["g1_right_arm"]
+SHARED_G1 = REPO.parent / "shared" / "robots" / "g1_29dof_rev_1_0.urdf"
 JOINTS = ["shoulder_abduction", "shoulder_flexion", "shoulder_rotation", "elbow_flexion"]
 SPEC = {  # contract: L_upper, L_fore, elbow limits
     "human_arm": (0.28, 0.29, (-0.05, 2.6)),
@@ -35,8 +37,12 @@ SPEC = {  # contract: L_upper, L_fore, elbow limits
 
 
 def test_names_and_paths():
-    assert tm.robots.names() == NAMES
-    for n in NAMES:
+    assert tm.robots.names() == ALL
+    assert tm.robots.names(convention="demonstrator") == NAMES
+    assert tm.robots.names(convention="unitree_g1") == ["g1_right_arm"]
+    with pytest.raises(ParameterError, match="convention = 'human'"):
+        tm.robots.names(convention="human")
+    for n in ALL:
         p = tm.robots.path(n)
         assert isinstance(p, pathlib.Path) and p.is_file() and p.name == f"{n}.urdf"
         assert resources.files("torchmove.robots").joinpath(f"{n}.urdf").read_text() == p.read_text()
@@ -75,7 +81,7 @@ def test_convention(name):
 
 
 def test_urdf_files_are_simple():
-    for n in NAMES:
+    for n in ALL:
         text = tm.robots.path(n).read_text()
         assert text.startswith('<?xml version="1.0" encoding="utf-8"?>')
         for tag in ("<inertial", "<mesh", "<visual", "<collision"):
@@ -129,20 +135,20 @@ def test_wheel_ships_urdfs(tmp_path):
     with zipfile.ZipFile(whl) as z:
         members = set(z.namelist())
         z.extractall(tmp_path / "site")
-    for n in NAMES:
+    for n in ALL:
         assert f"torchmove/robots/{n}.urdf" in members
-    assert "torchmove/robots/README.md" in members
+    assert "torchmove/robots/README.md" in members and "torchmove/robots/LICENSE.g1_right_arm" in members
     code = ("import torchmove, torchmove.robots as R, pathlib, sys; "
             "site = pathlib.Path(sys.argv[1]).resolve(); "
             "assert pathlib.Path(torchmove.__file__).resolve().is_relative_to(site), torchmove.__file__; "
             "ps = [R.path(n) for n in R.names()]; "
             "assert all(p.is_file() and p.resolve().is_relative_to(site) for p in ps), ps; "
-            "r = R.load('kibo'); print(r.reach, r.dof)")
+            "r = R.load('kibo'); g = R.load('g1_right_arm'); print(r.reach, r.dof, g.dof)")
     env["PYTHONPATH"] = str(tmp_path / "site")
     res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "site")], capture_output=True, text=True,
                          env=env, cwd=tmp_path, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["0.24", "4"]
+    assert res.stdout.split() == ["0.24", "4", "6"]
 
 
 def test_urdf_with_a_byte_order_mark_loads_as_text_file_and_dict(tmp_path):
@@ -169,3 +175,25 @@ def test_source_checkout_uses_the_top_level_robots_folder():
     assert pathlib.Path(R.__file__).resolve() == REPO / "robots" / "__init__.py"
     assert R.path("kibo").resolve() == REPO / "robots" / "kibo.urdf"
     assert not (REPO / "torchmove" / "robots").exists()
+
+
+def test_g1_right_arm_is_the_chain_of_the_upstream_urdf():
+    """The bundled kinematics-only extract gives the same robot as the full upstream G1 URDF's chain
+    torso_link -> right_wrist_pitch_link (same joints, limits, shoulder, FK bit for bit), and carries its
+    licence."""
+    g = tm.robots.load("g1_right_arm")
+    assert g.joint_names == ["right_shoulder_pitch_joint", "right_shoulder_roll_joint", "right_shoulder_yaw_joint",
+                             "right_elbow_joint", "right_wrist_roll_joint", "right_wrist_pitch_joint"]
+    assert g.base_link == "torso_link" and g.end_link == "right_wrist_pitch_link" == tm.robots.end_link("g1_right_arm")
+    assert g.reach == pytest.approx(0.3644, abs=5e-5) and not g.uses_pk
+    lic = resources.files("torchmove.robots").joinpath("LICENSE.g1_right_arm").read_text()
+    assert "BSD 3-Clause" in lic and "Unitree Robotics" in lic
+    assert "g1_right_arm" in (REPO / "robots" / "README.md").read_text()
+    if not SHARED_G1.is_file():
+        pytest.skip(f"{SHARED_G1} not found (needs ../shared/robots beside the repository)")
+    s = Robot.from_urdf(SHARED_G1, "right_wrist_pitch_link", "torso_link")
+    assert s.joint_names == g.joint_names
+    assert torch.equal(s.joint_limits, g.joint_limits) and torch.equal(s.shoulder_position, g.shoulder_position)
+    q = torch.rand(500, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 4 - 2
+    assert torch.equal(g.fk(q), s.fk(q))
+    assert torch.equal(g.link_lengths, s.link_lengths)
