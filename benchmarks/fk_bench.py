@@ -10,6 +10,8 @@ Methods
                  analytical backward, the default when the input requires grad); the hand translation is taken
                  from the result
   closed-form    the contract's closed form of this arm written out in torch ops (plain autograd): the floor
+  torchmove-pk   Robot.fk with kernel="pk": the fallback for chains the fast kernel does not cover
+                 (pytorch-kinematics' FK on float64 constants behind the kernel contract)
 
 Forward+backward = p = fk(q) for q.requires_grad, then p.backward(w) with a fixed random w (same for all).
 
@@ -60,7 +62,7 @@ _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _REPO not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, _REPO)
 
-METHODS = ("torchmove", "torchmove-ad", "pk", "closed-form")
+METHODS = ("torchmove", "torchmove-ad", "pk", "closed-form", "torchmove-pk")
 L_UPPER, L_FORE = 0.28, 0.29
 
 
@@ -106,6 +108,8 @@ def worker(method: str, n: int, dtype_name: str, mode: str, min_time: float, max
         fk = lambda x: robot.fk(x, analytic_grad=False)  # noqa: E731
     elif method == "closed-form":
         fk = closed_form
+    elif method == "torchmove-pk":
+        fk = tm.robots.load("human_arm", kernel="pk").fk
     else:
         raise SystemExit(f"unknown method {method}")
 
@@ -204,16 +208,16 @@ def main(argv=None):
     print("\nSummary (best-of-reps ns per configuration; speedup = pk time / torchmove time; "
           "memory = pk peak / torchmove peak)")
     print(f"{'dtype':8s} {'mode':8s} {'n':>8s} {'torchmove':>10s} {'tm-autograd':>11s} {'closed-form':>11s} "
-          f"{'pk':>10s} {'speedup':>8s} {'memory':>8s}")
+          f"{'pk':>10s} {'tm-pk':>10s} {'speedup':>8s} {'memory':>8s}")
     for dt in dtypes:
         for mode in ("fwd", "fwd+bwd"):
             for n in sizes:
-                t, ad, pk, cf = (get(m, n, dt, mode) for m in METHODS)
+                t, ad, pk, cf, tpk = (get(m, n, dt, mode) for m in METHODS)
                 f = lambda r: f"{r['ns_per_config']:.1f}" if r else "-"  # noqa: E731
                 sp = f"{pk['min_s'] / t['min_s']:.1f}x" if (t and pk) else "-"
                 mem = (f"{pk['peak_mib'] / t['peak_mib']:.1f}x" if (t and pk and t["peak_mib"] > 0.5) else
                        ("-" if not (t and pk) else f"({pk['peak_mib']:.0f}/{t['peak_mib']:.1f} MiB)"))
-                print(f"{dt:8s} {mode:8s} {n:>8d} {f(t):>10s} {f(ad):>11s} {f(cf):>11s} {f(pk):>10s} {sp:>8s} "
+                print(f"{dt:8s} {mode:8s} {n:>8d} {f(t):>10s} {f(ad):>11s} {f(cf):>11s} {f(pk):>10s} {f(tpk):>10s} {sp:>8s} "
                       f"{mem:>8s}")
     if a.json:
         with open(a.json, "w") as fh:

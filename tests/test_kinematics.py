@@ -826,3 +826,19 @@ def test_fd_velocity_stencil_and_its_transpose(T):
     (auto,) = torch.autograd.grad((ref * w).sum(), p)
     got = fd_velocity_grad_add(w, 0.5 / dt, torch.zeros(T, 4, 3, dtype=torch.float64))
     torch.testing.assert_close(got, auto, atol=1e-12, rtol=0)
+
+
+@pytest.mark.slow
+def test_generation_through_the_pk_kernel():
+    """The fused generation objective reaches FK only through Robot.kernel: with the pk-backed kernel it
+    gives what the fast kernel gives (slower)."""
+    demos = tm.data.synthetic("hand_raise", n=12, seed=3)
+    prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=3, n_components=3,
+                                      progress=False)
+    q = demos.resample(prim.M).to_tensor(dtype=prim.dtype)
+    qs, qg = q[:3, 0], q[:3, -1]
+    out = [tm.generate(prim, tm.robots.load("humanoid2", kernel=k), qs, qg,
+                       generator=torch.Generator().manual_seed(0)) for k in ("fast", "pk")]
+    assert out[0].feasible.all() and out[1].feasible.all()
+    torch.testing.assert_close(out[1].log_likelihood, out[0].log_likelihood, atol=1e-7, rtol=0)
+    torch.testing.assert_close(out[1].q, out[0].q, atol=1e-7, rtol=0)
