@@ -666,6 +666,10 @@ def test_pk_fallback_for_a_chain_the_fast_kernel_refuses():
     torch.testing.assert_close(f[..., :3], r.fk(q).reshape(4, 10, 3) / r.reach, atol=0, rtol=0)
     jp = r.joint_positions(q)
     torch.testing.assert_close(jp[:, -1], r.fk(q), atol=1e-14, rtol=0)
+    q_e0 = q.clone()
+    q_e0[:, 1] = 0.0  # the prismatic joint's origin: its child frame at zero slide
+    e_origin = ref_fk(text, "b", "l3", ["a", "e"], q_e0.numpy()) - sh
+    assert np.abs(jp[:, 1].numpy() - e_origin).max() <= 1e-14
     torch.testing.assert_close(jp[:, 0], torch.zeros(40, 3, dtype=torch.float64) + (
         torch.as_tensor(ref_fk(text, "b", "l1", [], np.zeros((1, 0)))[0]) - r.shoulder_position)
         + torch.stack([0.1 * torch.cos(0.5 * q[:, 0] + 0.2), 0.1 * torch.sin(0.5 * q[:, 0] + 0.2),

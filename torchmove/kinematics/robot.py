@@ -117,6 +117,7 @@ class Robot:
         self._kernel = fk_kernel
         self._kernel_arg = kernel
         self._revolute = {j.name: j.type != "prismatic" for j in spec.path if j.name in spec.active}
+        self._chain_children = {j.name: (j.child, j.axis) for j in spec.path if j.name in spec.active}
         self._shoulder = spec.shoulder
         self._link_lengths = link_lengths
         self._chain_joint_order = list(spec.chain_joint_order)
@@ -404,21 +405,21 @@ class Robot:
         return torch.stack(out, dim=-2)
 
     def _joint_positions_pk(self, q: torch.Tensor) -> torch.Tensor:
-        """:meth:`joint_positions` through pk's all-frame FK: a joint's origin is its child frame's
-        translation less the joint's own slide (prismatic)."""
+        """:meth:`joint_positions` through pk's all-frame FK: a joint's origin is its child link's frame
+        origin less the joint's own slide (prismatic joints)."""
         kern: PKKernel = self._kernel
         chain, M, c, sh = kern._on(q.dtype, q.device)
-        q2 = q.reshape(-1, self.dof)
-        th = torch.addmm(c, q2, M)
+        th = torch.addmm(c, q.reshape(-1, self.dof), M)
         frames = chain.forward_kinematics(th, end_only=False)
         names = chain.get_joint_parameter_names()
         out = []
         for jn in self._chain_joint_order:
-            f = next(fr for fr in chain._serial_frames if fr.joint.name == jn)
-            m = frames[f.name].get_matrix()
+            child, axis = self._chain_children[jn]
+            m = frames[child].get_matrix()
             pos = m[:, :3, 3]
-            if f.joint.joint_type == "prismatic":
-                pos = pos - (m[:, :3, :3] @ f.joint.axis.to(q.dtype)) * th[:, names.index(jn), None]
+            if not self._revolute[jn]:
+                w = torch.tensor(axis, dtype=q.dtype, device=q.device)
+                pos = pos - (m[:, :3, :3] @ w) * th[:, names.index(jn), None]
             out.append(pos - sh)
         out.append(frames[self._end_link].get_matrix()[:, :3, 3] - sh)
         return torch.stack(out, dim=-2).reshape(*q.shape[:-1], self.dof + 1, 3)
