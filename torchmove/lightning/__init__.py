@@ -13,12 +13,13 @@
 """
 from __future__ import annotations
 
-from .amortized import AmortizedGenerator
+from .amortized import AmortizedData, AmortizedGenerator, robot_features
 from .data import GenerationRequests, RequestDataModule, RequestShards
+from .learn import DemonstrationData, PrimitiveLearner
 from .loss import NaturalnessLoss
 from .predict import GenerationModule, ShardWriter, generate_many, read_results, write_index
 from .requests import read_request_files, sample_requests
 
-__all__ = ["NaturalnessLoss", "RequestDataModule", "AmortizedGenerator", "GenerationRequests", "RequestShards",
+__all__ = ["NaturalnessLoss", "RequestDataModule", "AmortizedGenerator", "AmortizedData", "robot_features", "GenerationRequests", "RequestShards",
            "GenerationModule", "ShardWriter", "generate_many", "read_results", "write_index",
-           "sample_requests", "read_request_files"]
+           "sample_requests", "read_request_files", "PrimitiveLearner", "DemonstrationData"]

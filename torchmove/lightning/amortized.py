@@ -1,71 +1,234 @@
-"""The amortized generator: a network from requests to basis weights (see the class docstring)."""
+"""The amortized generator: one forward pass from a request (and optionally the robot) to basis weights.
+
+A small MLP predicts a correction to the paper's interpolation weights (eq. 4) in box-normalised weights
+u (J, p); the result is then projected exactly onto box ∩ goal hyperplane ∩ offset slab with the same
+Euclidean projection :func:`torchmove.generate` uses, so the boundary values q(0) = q_start,
+q(1) = q_goal and the weight box hold by construction (to rounding); joint limits are penalised in
+training and reported (:meth:`AmortizedGenerator.evaluate`). Training (:class:`AmortizedData`):
+requests sampled over the region the primitive serves (:func:`~torchmove.lightning.sample_requests`,
+per robot, clamped to its limits), regressed onto :func:`torchmove.generate`'s optimal weights (a fast,
+well-conditioned target) and/or trained directly on the naturalness loss; validation on requests of
+another seed (unseen). With ``condition_on_robot`` the robot's proportions, reach and joint limits are
+inputs, so one network serves several arms.
+
+Uses: thousands of movements per millisecond, and a warm start,
+``tm.generate(..., init=amortized.initial_weights(q_start, q_goal, robot))``.
+"""
 from __future__ import annotations
 
+import math
+import os
+from typing import Optional, Sequence
+
+import numpy as np
 import torch
 from torch import nn
 
 from ..errors import ParameterError, ShapeError
-from ._lightning import LightningModule as _LightningModule, require_lightning as _require_lightning
+from ._lightning import LightningDataModule, LightningModule, require_lightning
+from ._specs import as_dtype, load_primitive, load_robot
 from .loss import NaturalnessLoss
+from .requests import sample_requests
 
-__all__ = ["AmortizedGenerator"]
+try:  # the projection may move into torchmove.generation
+    from ..projection import project_box_hyperplane_slab
+except ImportError:  # pragma: no cover
+    from ..generation import project_box_hyperplane_slab  # type: ignore
+
+__all__ = ["AmortizedGenerator", "AmortizedData", "robot_features"]
+
+_NORM_SEED = 2_147_483_647   # requests that set the input standardisation (never a training seed)
 
 
-class AmortizedGenerator(_LightningModule):
-    """MLP (q_start, q_goal) -> basis weights; boundary values and weight box exact, limits penalized.
+def robot_features(robot, dtype=None) -> torch.Tensor:
+    """(3 J + 1,) description of an arm: link proportions (link_lengths / reach), reach (m), and the joint
+    limits clipped to [-pi, pi] (rad)."""
+    ll = robot.link_lengths
+    reach = ll.sum()
+    lim = robot.joint_limits.clamp(-math.pi, math.pi)
+    f = torch.cat([ll / reach, reach[None], lim.flatten()])
+    return f if dtype is None else f.to(dtype)
+
+
+def _build_problem():
+    try:
+        from ..generation import build_problem
+    except ImportError:  # pragma: no cover - the generation package may name it differently
+        from ..generation.problem import build_problem  # type: ignore
+    return build_problem
+
+
+class AmortizedGenerator(LightningModule):
+    """MLP (q_start, q_goal[, robot]) -> basis weights; boundary values and weight box exact.
 
     Args:
-        primitive: the movement primitive (its basis, HMM and M).
-        robot: the target robot (its joint limits are the penalized inequalities).
-        hidden: hidden layer width. delta: weight-box margin as in :func:`torchmove.generate`.
-        limit_weight: weight of the squared joint-limit violation (rad^2, mean over instants).
-        lr: Adam learning rate.
+        primitive: the movement primitive (its basis, HMM and M), or a spec string (see ``load_primitive``).
+        robot: the default target robot (a Robot or bundled name).
+        hidden, depth: hidden layer width and number of hidden layers.
+        delta: weight-box margin as in :func:`torchmove.generate`.
+        limit_weight: weight of the squared joint-limit violation (rad², summed over joints, mean over instants).
+        lr: Adam learning rate. condition_on_robot: the robot's :func:`robot_features` are inputs.
+        distill_weight: weight of the squared error to the target normalised weights (batches with "u").
+        likelihood_weight: weight of ``-log P / M`` (the naturalness loss).
+        robots: the robots a batch's ``robot`` index refers to (names or Robots; default [robot]).
     """
 
-    def __init__(self, primitive, robot, hidden: int = 128, delta: float = 0.3, limit_weight: float = 100.0,
-                 lr: float = 1e-3):
-        _require_lightning()
+    def __init__(self, primitive, robot="humanoid2", hidden: int = 128, delta: float = 0.3,
+                 limit_weight: float = 100.0, lr: float = 1e-3, depth: int = 2, condition_on_robot: bool = False,
+                 distill_weight: float = 0.0, likelihood_weight: float = 1.0, robots: Optional[Sequence] = None,
+                 dtype: str = "float64"):
+        require_lightning()
         super().__init__()
+        ignore = [k for k, v in (("primitive", primitive), ("robot", robot)) if not isinstance(v, (str, type(None)))]
+        if robots is not None and not all(isinstance(r, str) for r in robots):
+            ignore.append("robots")
+        self.save_hyperparameters(ignore=ignore)
+        if isinstance(primitive, str):
+            primitive = load_primitive(primitive, dtype)
         self.primitive = primitive
-        self.robot = robot
-        self.delta = float(delta)
-        self.limit_weight = float(limit_weight)
-        self.lr = float(lr)
-        J = len(primitive.joint_names)
-        p = int(primitive.basis.n_components)
+        rdt = "float64" if primitive.dtype == torch.float64 else "float32"
+        self.robots = [load_robot(r, rdt) for r in (list(robots) if robots else [robot])]
+        self.robot = load_robot(robot, rdt) if robot is not None else self.robots[0]
+        self.delta, self.limit_weight, self.lr = float(delta), float(limit_weight), float(lr)
+        self.distill_weight, self.likelihood_weight = float(distill_weight), float(likelihood_weight)
+        self.condition_on_robot = bool(condition_on_robot)
+        J, p = len(primitive.joint_names), int(primitive.basis.n_components)
         self.J, self.p = J, p
-        dtype = primitive.dtype
-        self.net = nn.Sequential(nn.Linear(2 * J, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
-                                 nn.Linear(hidden, J * p)).to(dtype)
-        nn.init.zeros_(self.net[-1].weight)
+        dt = primitive.dtype
+        # input standardisation from requests over the primitive's region (seed reserved for this)
+        qs, qg = sample_requests(primitive, 4096, seed=_NORM_SEED)
+        x = torch.cat([qs, qg], -1)
+        self.register_buffer("in_mean", x.mean(0))
+        self.register_buffer("in_std", x.std(0).clamp(min=1e-3))
+        n_in = 2 * J + (3 * J + 1 if self.condition_on_robot else 0)
+        layers, width = [], n_in
+        for _ in range(int(depth)):
+            layers += [nn.Linear(width, hidden), nn.SiLU()]
+            width = hidden
+        self.net = nn.Sequential(*layers, nn.Linear(width, J * p)).to(dt)
+        nn.init.zeros_(self.net[-1].weight)   # starts as the projected interpolation (generate's start)
         nn.init.zeros_(self.net[-1].bias)
-        self.loss_fn = NaturalnessLoss(primitive, robot, reduction="none")
+        self._static = None
 
-    def _problem(self, q_start, q_goal):
-        from ..generation import build_problem
+    # ---------------------------------------------------------------- the constraint data (request-independent)
+    def _statics(self, dtype, device):
+        key = (dtype, device)
+        if self._static is None or self._static[0] != key:
+            basis = self.primitive.basis
+            z = torch.zeros(1, self.J, dtype=dtype, device=device)
+            inf = torch.full_like(z, math.inf)
+            P = _build_problem()(basis, z, z, -inf, inf, self.delta)
+            mean_t, _ = basis.evaluate(None)
+            lo_w, hi_w = basis.bounds(self.delta)
+            st = dict(a_u=P.a_u, g_u=P.g_u, lo_u=P.lo_u, hi_u=P.hi_u, scale=P.scale, mean0=P.mean0, comp0=P.comp0,
+                      dmean=(mean_t[-1] - mean_t[0]).to(dtype), o_lo=lo_w[:, self.p].to(dtype),
+                      o_hi=hi_w[:, self.p].to(dtype))
+            self._static = (key, st)
+        return self._static[1]
 
-        lim = self.robot.joint_limits.to(q_start)
+    def _features(self, q_start, q_goal, robot=None):
+        x = (torch.cat([q_start, q_goal], -1) - self.in_mean.to(q_start)) / self.in_std.to(q_start)
+        if self.condition_on_robot:
+            rb = robot if robot is not None else self.robot
+            if torch.is_tensor(rb):
+                f = rb.to(q_start)
+                f = f.expand(q_start.shape[0], -1) if f.dim() == 1 else f
+            else:
+                f = robot_features(rb, q_start.dtype).to(q_start.device).expand(q_start.shape[0], -1)
+            x = torch.cat([x, f], -1)
+        return x
+
+    def normalised_weights(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None) -> torch.Tensor:
+        """u (B, J, p): box-normalised component weights, exactly on box ∩ goal hyperplane ∩ offset slab.
+
+        ``robot``: a Robot, or (B, 3 J + 1) / (3 J + 1,) :func:`robot_features` (conditioned networks)."""
+        if q_start.shape != q_goal.shape or q_start.dim() != 2 or q_start.shape[-1] != self.J:
+            raise ShapeError(f"q_start {tuple(q_start.shape)} and q_goal {tuple(q_goal.shape)}; expected both "
+                             f"(B, {self.J}) rad")
+        st = self._statics(q_start.dtype, q_start.device)
+        w0 = self.primitive.basis.interpolate(q_start, q_goal).to(q_start.dtype)
+        free = st["hi_u"] > st["lo_u"]
+        u0 = torch.where(free, w0[..., : self.p] / st["scale"], torch.zeros_like(w0[..., : self.p]))
+        u = u0 + self.net(self._features(q_start, q_goal, robot)).view(-1, self.J, self.p)
+        r = q_goal - q_start - st["dmean"]
+        s_lo = q_start - st["mean0"] - st["o_hi"]
+        s_hi = q_start - st["mean0"] - st["o_lo"]
+        return project_box_hyperplane_slab(u, st["a_u"], r, st["g_u"], s_lo, s_hi, st["lo_u"], st["hi_u"]).x
+
+    def weights_from_normalised(self, u: torch.Tensor, q_start: torch.Tensor) -> torch.Tensor:
+        """Full weights (B, J, p + 1): components u h and the offset that makes q(0) = q_start."""
+        st = self._statics(u.dtype, u.device)
+        c = u * st["scale"]
+        off = q_start - st["mean0"] - (c * st["comp0"]).sum(-1)
+        return torch.cat([c, off[..., None]], -1)
+
+    @torch.no_grad()
+    def initial_weights(self, q_start, q_goal, robot=None) -> torch.Tensor:
+        """Basis weights (B, J, p + 1) for requests (B, J) rad: the amortized movement, e.g. as
+        ``tm.generate(..., init=...)``. ``robot``: see :meth:`normalised_weights`."""
+        dt = self.primitive.dtype
+        qs = torch.as_tensor(q_start, dtype=dt, device=self.in_mean.device)
+        qg = torch.as_tensor(q_goal, dtype=dt, device=self.in_mean.device)
+        if qs.dim() == 1:
+            qs, qg = qs[None], qg[None]
+        return self.weights_from_normalised(self.normalised_weights(qs, qg, robot), qs)
+
+    def forward(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None):
+        """Trajectories (B, M, J), full weights (B, J, p+1) and the generation problem (limits of ``robot``)."""
+        rb = robot if robot is not None and not torch.is_tensor(robot) else self.robot
+        lim = rb.joint_limits.to(q_start)
         B = q_start.shape[0]
-        return build_problem(self.primitive.basis, q_start, q_goal, lim[:, 0].expand(B, -1),
-                             lim[:, 1].expand(B, -1), self.delta)
-
-    def forward(self, q_start: torch.Tensor, q_goal: torch.Tensor):
-        """Trajectories (B, M, J) and full weights (B, J, p+1) for requests (B, J); boundaries exact."""
-        problem = self._problem(q_start, q_goal)
-        u_raw = torch.tanh(self.net(torch.cat([q_start, q_goal], -1))).view(-1, self.J, self.p)
-        u = problem.lo_u + (problem.hi_u - problem.lo_u) * (u_raw + 1) / 2   # inside the box
-        u = problem.project(u).x                                              # exact goal hyperplane + slab
+        problem = _build_problem()(self.primitive.basis, q_start, q_goal, lim[:, 0].expand(B, -1),
+                                   lim[:, 1].expand(B, -1), self.delta)
+        u = self.normalised_weights(q_start, q_goal, robot)
         return problem.q(u), problem.weights(u), problem
 
+    @torch.no_grad()
+    def evaluate(self, q_start, q_goal, robot=None) -> dict:
+        """Per request (B,): log_likelihood, boundary_error (rad), limit_violation (rad), feasible."""
+        rb = robot if robot is not None else self.robot
+        w = self.initial_weights(q_start, q_goal, rb)
+        q = self.primitive.basis.trajectory(w)
+        lim = rb.joint_limits.to(q)
+        viol = torch.maximum((q - lim[:, 1]).clamp(min=0), (lim[:, 0] - q).clamp(min=0)).amax((-2, -1))
+        berr = torch.maximum((q[:, 0] - q_start).abs().amax(-1), (q[:, -1] - q_goal).abs().amax(-1))
+        ll = self.primitive.log_likelihood(q, rb)
+        tol = 1e-4 if q.dtype == torch.float64 else 1e-3
+        return {"log_likelihood": ll, "boundary_error": berr, "limit_violation": viol,
+                "feasible": (viol <= tol) & torch.isfinite(ll), "weights": w}
+
+    # ---------------------------------------------------------------- training
     def _loss(self, batch, stage: str):
-        q_start, q_goal = batch
-        q, _, problem = self(q_start, q_goal)
-        nll = self.loss_fn(q)
-        viol = problem.constraint(q).clamp(min=0)
-        limit = (viol ** 2).sum((-1, -2)).mean(-1)
-        loss = (nll + self.limit_weight * limit).mean()
-        self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=q.shape[0])
-        self.log(f"{stage}/log_likelihood", -nll.mean() * q.shape[-2], batch_size=q.shape[0])
+        if isinstance(batch, (list, tuple)):
+            batch = {"q_start": batch[0], "q_goal": batch[1]}
+        qs, qg = batch["q_start"], batch["q_goal"]
+        ridx = batch.get("robot")
+        groups = [(0, torch.arange(qs.shape[0], device=qs.device))] if ridx is None else \
+            [(int(k), (ridx == k).nonzero().flatten()) for k in torch.unique(ridx)]
+        total, n, lls, gaps = 0.0, qs.shape[0], [], []
+        for k, gi in groups:
+            rb = self.robots[k]
+            q, _, problem = self(qs[gi], qg[gi], rb)
+            u = self.normalised_weights(qs[gi], qg[gi], rb) if "u" in batch else None
+            viol = problem.constraint(q).clamp(min=0)
+            loss = self.limit_weight * (viol ** 2).sum((-1, -2)).mean(-1)
+            need_ll = self.likelihood_weight > 0 or stage != "train"
+            if need_ll:
+                ll = self.primitive.log_likelihood(q, rb)
+                lls.append(ll.detach())
+                if "log_likelihood" in batch:
+                    gaps.append((batch["log_likelihood"][gi] - ll).detach())
+                if self.likelihood_weight > 0:
+                    loss = loss - self.likelihood_weight * ll / q.shape[-2]
+            if u is not None and self.distill_weight > 0:
+                loss = loss + self.distill_weight * ((u - batch["u"][gi]) ** 2).sum((-1, -2))
+            total = total + loss.sum()
+        loss = total / n
+        self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=n)
+        if lls:
+            self.log(f"{stage}/log_likelihood", torch.cat(lls).mean(), batch_size=n)
+        if gaps:
+            self.log(f"{stage}/gap_median", torch.cat(gaps).median(), batch_size=n, prog_bar=True)
         return loss
 
     def training_step(self, batch, batch_idx):
@@ -75,4 +238,79 @@ class AmortizedGenerator(_LightningModule):
         return self._loss(batch, "val")
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        opt = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        if self.trainer is None or not self.trainer.max_epochs or self.trainer.max_epochs < 1:
+            return opt
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=self.trainer.max_epochs)
+        return {"optimizer": opt, "lr_scheduler": sched}
+
+
+class AmortizedData(LightningDataModule):
+    """Training and validation requests for :class:`AmortizedGenerator`, with generate's optimal weights.
+
+    Per robot: ``n_train`` requests of ``seed`` and ``n_val`` requests of ``seed + 1`` (unseen), sampled by
+    :func:`~torchmove.lightning.sample_requests` (``spread``) and clamped to the robot's limits, each
+    solved by :func:`torchmove.generate` (targets "u", "log_likelihood"; cached in ``cache`` (.pt) when
+    given). Batches are dicts with q_start, q_goal, robot (index into ``robots``), u, log_likelihood.
+    """
+
+    def __init__(self, primitive: str = "synthetic:hand_raise", robots: Sequence[str] = ("humanoid2",),
+                 n_train: int = 2000, n_val: int = 500, seed: int = 0, spread: float = 1.0, batch_size: int = 256,
+                 delta: float = 0.3, cache: Optional[str] = None, dtype: str = "float64"):
+        require_lightning()
+        super().__init__()
+        self.primitive_spec, self.robots = primitive, list(robots)
+        self.n_train, self.n_val, self.seed, self.spread = int(n_train), int(n_val), int(seed), float(spread)
+        self.batch_size, self.delta, self.cache, self.dtype = int(batch_size), float(delta), cache, dtype
+        self._sets = None
+
+    def _solve(self, seed: int, n: int) -> dict:
+        import torchmove as tm
+
+        prim = load_primitive(self.primitive_spec, self.dtype)
+        parts = []
+        for k, name in enumerate(self.robots):
+            rb = load_robot(name, self.dtype)
+            qs, qg = sample_requests(prim, n, seed=seed + 1000 * k, spread=self.spread, joint_limits=rb.joint_limits)
+            res = tm.generate(prim, rb, qs, qg, delta=self.delta)
+            P = _build_problem()(prim.basis, qs, qg, rb.joint_limits[:, 0].expand(n, -1),
+                                 rb.joint_limits[:, 1].expand(n, -1), self.delta)
+            u = res.weights[..., :-1] / P.scale
+            parts.append({"q_start": qs, "q_goal": qg, "robot": torch.full((n,), k, dtype=torch.long), "u": u,
+                          "log_likelihood": res.log_likelihood, "request_steps": res.request_steps})
+        return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
+
+    def setup(self, stage: Optional[str] = None) -> None:
+        if self._sets is not None:
+            return
+        if self.cache and os.path.exists(self.cache):
+            self._sets = torch.load(self.cache, weights_only=True)
+            return
+        self._sets = {"train": self._solve(self.seed, self.n_train), "val": self._solve(self.seed + 1, self.n_val)}
+        if self.cache:
+            os.makedirs(os.path.dirname(os.path.abspath(self.cache)), exist_ok=True)
+            torch.save(self._sets, self.cache)
+
+    def _loader(self, name: str, shuffle: bool):
+        d = self._sets[name]
+        keys = list(d)
+        ds = _DictDataset(d, keys)
+        return torch.utils.data.DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle,
+                                           collate_fn=lambda rows: {k: torch.stack([r[k] for r in rows]) for k in keys})
+
+    def train_dataloader(self):
+        return self._loader("train", True)
+
+    def val_dataloader(self):
+        return self._loader("val", False)
+
+
+class _DictDataset(torch.utils.data.Dataset):
+    def __init__(self, d, keys):
+        self.d, self.keys, self.n = d, keys, int(d[keys[0]].shape[0])
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        return {k: self.d[k][i] for k in self.keys}

@@ -1,0 +1,24 @@
+# Generate natural figure "3" movements for humanoid2 over requests sampled around the demonstrations.
+#   python train/generate.py --config train/configs/generate_figure3.yaml [--trainer.devices=2 --trainer.strategy=ddp]
+# primitive: a saved .pt (train/learn_primitive.py) or "synthetic:figure3" (learned on the fly, ~10 s).
+model:
+  primitive: synthetic:figure3
+  robot: humanoid2
+  delta: 0.3
+  method: quasi-newton
+  dtype: float64
+data:
+  primitive: synthetic:figure3
+  n: 2000
+  seed: 0
+  spread: 1.0
+  shard_size: 100
+  clamp_robot: humanoid2
+trainer:
+  accelerator: cpu
+  devices: 1
+  enable_progress_bar: false
+  callbacks:
+    - class_path: torchmove.lightning.ShardWriter
+      init_args:
+        output_dir: generated/figure3
