@@ -13,6 +13,7 @@ pytest.importorskip("jsonargparse")
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "train" / "configs"
 KINDS = ["hand_raise", "figure3"]
+AMORTIZED = ["hand_raise", "figure3", "multi_robot"]
 
 
 def _script(name):
@@ -43,10 +44,10 @@ def test_learn_primitive_script(kind, tmp_path):
     assert "val/log_likelihood" in metrics and "train/log_likelihood" in metrics
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", AMORTIZED)
 def test_train_amortized_script(kind, tmp_path, primitive_files):
     main = _script("train_amortized.py")["main"]
-    cli = main(["fit", "--config", str(CONFIGS / f"amortized_{kind}.yaml"), f"--data.primitive={primitive_files[kind]}",
+    cli = main(["fit", "--config", str(CONFIGS / f"amortized_{kind}.yaml"), f"--data.primitive={primitive_files[kind if kind in KINDS else 'hand_raise']}",
                 "--data.n_train=12", "--data.n_val=6", "--data.batch_size=6", f"--data.cache={tmp_path / 'c.pt'}",
                 "--trainer.max_epochs=2", f"--trainer.default_root_dir={tmp_path}",
                 f"--trainer.logger.init_args.save_dir={tmp_path}"])

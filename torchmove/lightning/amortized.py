@@ -58,6 +58,27 @@ def _build_problem():
     return build_problem
 
 
+def _project(u, st, r, s_lo, s_hi):
+    """Exact projection of u (B, J, p) onto box ∩ hyperplane ∩ slab, per (request, joint).
+
+    When the Euclidean projection onto the hyperplane alone lies in the box and the slab it is the
+    projection onto their intersection (a subset of the hyperplane); only the other (request, joint) pairs
+    go through :func:`torchmove.projection.project_box_hyperplane_slab`."""
+    a, g, lo, hi = st["a_u"], st["g_u"], st["lo_u"], st["hi_u"]
+    free = hi > lo
+    y = torch.where(free, u, torch.zeros_like(u))
+    aa = (a * a).sum(-1)                                                  # (J,)
+    x = y - (((a * y).sum(-1) - r) / aa.clamp(min=torch.finfo(u.dtype).tiny))[..., None] * a
+    gx = (g * x).sum(-1)
+    ok = (x >= lo).all(-1) & (x <= hi).all(-1) & (gx >= s_lo) & (gx <= s_hi) & (aa > 0)
+    if bool(ok.all()):
+        return x
+    bi, ji = (~ok).nonzero(as_tuple=True)
+    sub = project_box_hyperplane_slab(y[bi, ji], a[ji], r[bi, ji], g[ji], s_lo[bi, ji], s_hi[bi, ji], lo[ji],
+                                      hi[ji]).x
+    return x.index_put((bi, ji), sub)
+
+
 class AmortizedGenerator(LightningModule):
     """MLP (q_start, q_goal[, robot]) -> basis weights; boundary values and weight box exact.
 
@@ -153,7 +174,7 @@ class AmortizedGenerator(LightningModule):
         r = q_goal - q_start - st["dmean"]
         s_lo = q_start - st["mean0"] - st["o_hi"]
         s_hi = q_start - st["mean0"] - st["o_lo"]
-        return project_box_hyperplane_slab(u, st["a_u"], r, st["g_u"], s_lo, s_hi, st["lo_u"], st["hi_u"]).x
+        return _project(u, st, r, s_lo, s_hi)
 
     def weights_from_normalised(self, u: torch.Tensor, q_start: torch.Tensor) -> torch.Tensor:
         """Full weights (B, J, p + 1): components u h and the offset that makes q(0) = q_start."""
@@ -283,10 +304,15 @@ class AmortizedData(LightningDataModule):
     def setup(self, stage: Optional[str] = None) -> None:
         if self._sets is not None:
             return
+        key = repr((str(self.primitive_spec), self.robots, self.n_train, self.n_val, self.seed, self.spread,
+                    self.delta, self.dtype))
         if self.cache and os.path.exists(self.cache):
-            self._sets = torch.load(self.cache, weights_only=True)
-            return
-        self._sets = {"train": self._solve(self.seed, self.n_train), "val": self._solve(self.seed + 1, self.n_val)}
+            sets = torch.load(self.cache, weights_only=True)
+            if sets.get("key") == key:   # a cache of other settings is recomputed
+                self._sets = sets
+                return
+        self._sets = {"train": self._solve(self.seed, self.n_train), "val": self._solve(self.seed + 1, self.n_val),
+                      "key": key}
         if self.cache:
             os.makedirs(os.path.dirname(os.path.abspath(self.cache)), exist_ok=True)
             torch.save(self._sets, self.cache)

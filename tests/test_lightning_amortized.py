@@ -1,0 +1,105 @@
+"""The amortized generator: constraints exact by construction, its fast projection, robot conditioning."""
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import torchmove as tm
+
+L = pytest.importorskip("lightning")
+from torchmove.lightning import AmortizedData, AmortizedGenerator, robot_features, sample_requests  # noqa: E402
+from torchmove.lightning.amortized import _project  # noqa: E402
+from torchmove.projection import project_box_hyperplane_slab  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def prim():
+    demos = tm.data.synthetic("hand_raise", n=30, seed=1)
+    return tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=5, n_components=4)
+
+
+def _randomise(model, scale, seed):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for prm in model.net.parameters():
+            prm.copy_(scale * torch.randn(prm.shape, generator=g, dtype=prm.dtype))
+
+
+@pytest.mark.parametrize("conditioned", [False, True])
+def test_boundary_values_and_weight_box_exact_for_any_network(prim, conditioned):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, condition_on_robot=conditioned,
+                               robots=["humanoid2", "kibo"])
+    _randomise(model, 1.0, seed=3)  # a wild, untrained network
+    low, high = prim.basis.bounds(0.3)
+    for name in ("humanoid2", "kibo"):
+        robot = tm.robots.load(name)
+        qs, qg = sample_requests(prim, 300, seed=5, spread=2.0, joint_limits=robot.joint_limits)
+        ev = model.evaluate(qs, qg, robot)
+        w = ev["weights"]
+        assert ev["boundary_error"].max() < 1e-12
+        assert ((w >= low - 1e-12) & (w <= high + 1e-12)).all()
+        q = prim.basis.trajectory(w)
+        torch.testing.assert_close(q[:, 0], qs, atol=1e-12, rtol=0)
+        torch.testing.assert_close(q[:, -1], qg, atol=1e-12, rtol=0)
+        assert torch.isfinite(ev["log_likelihood"]).all() and (ev["limit_violation"] >= 0).all()
+
+
+def test_robot_conditioning_changes_the_output(prim):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, condition_on_robot=True)
+    _randomise(model, 0.3, seed=1)
+    qs, qg = sample_requests(prim, 10, seed=0)
+    a = model.initial_weights(qs, qg, tm.robots.load("humanoid2"))
+    b = model.initial_weights(qs, qg, tm.robots.load("kibo"))
+    assert not torch.allclose(a, b)
+    f = robot_features(tm.robots.load("kibo"))
+    assert f.shape == (13,) and torch.isfinite(f).all()
+    torch.testing.assert_close(model.initial_weights(qs, qg, f), b)  # features given directly
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 3.0))
+def test_fast_projection_is_the_exact_projection(prim, seed, scale):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=8)
+    qs, qg = sample_requests(prim, 64, seed=seed, spread=1.5)
+    stt = model._statics(qs.dtype, qs.device)
+    g = torch.Generator().manual_seed(seed)
+    y = scale * torch.randn(64, model.J, model.p, generator=g, dtype=qs.dtype)
+    r = qg - qs - stt["dmean"]
+    s_lo, s_hi = qs - stt["mean0"] - stt["o_hi"], qs - stt["mean0"] - stt["o_lo"]
+    fast = _project(y, stt, r, s_lo, s_hi)
+    ref = project_box_hyperplane_slab(torch.where(stt["hi_u"] > stt["lo_u"], y, torch.zeros_like(y)), stt["a_u"], r,
+                                      stt["g_u"], s_lo, s_hi, stt["lo_u"], stt["hi_u"]).x
+    torch.testing.assert_close(fast, ref, atol=1e-12, rtol=0)
+
+
+def test_initial_weights_warm_start_generate(prim):
+    robot = tm.robots.load("humanoid2")
+    model = AmortizedGenerator(prim, robot, hidden=8)
+    qs, qg = sample_requests(prim, 6, seed=2, joint_limits=robot.joint_limits)
+    w = model.initial_weights(qs, qg)
+    assert w.shape == (6, 4, prim.basis.n_components + 1)
+    # an untrained network is the projected interpolation: generate from it = generate's own start
+    res = tm.generate(prim, robot, qs, qg, init=w, steps=5)
+    ref = tm.generate(prim, robot, qs, qg, steps=5)
+    torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, atol=1e-6, rtol=0)
+    with pytest.raises(tm.errors.ShapeError):
+        model.initial_weights(qs[:, :3], qg[:, :3])
+
+
+def test_amortized_data_targets_and_cache(prim, tmp_path):
+    path = tmp_path / "p.pt"
+    prim.save(path)
+    dm = AmortizedData(str(path), robots=["humanoid2", "kibo"], n_train=5, n_val=3, batch_size=4,
+                       cache=str(tmp_path / "c.pt"))
+    dm.setup("fit")
+    tr, va = dm._sets["train"], dm._sets["val"]
+    assert tr["q_start"].shape == (10, 4) and va["q_start"].shape == (6, 4)
+    assert set(tr["robot"].tolist()) == {0, 1}
+    assert not any(torch.equal(a, b) for a in tr["q_start"] for b in va["q_start"])  # unseen validation
+    batch = next(iter(dm.train_dataloader()))
+    assert set(batch) >= {"q_start", "q_goal", "robot", "u", "log_likelihood"}
+    dm2 = AmortizedData(str(path), robots=["humanoid2", "kibo"], n_train=5, n_val=3, cache=str(tmp_path / "c.pt"))
+    dm2.setup("fit")
+    assert torch.equal(dm2._sets["train"]["u"], tr["u"])
+    dm3 = AmortizedData(str(path), robots=["humanoid2"], n_train=4, n_val=2, cache=str(tmp_path / "c.pt"))
+    dm3.setup("fit")  # other settings: recomputed, not the stale cache
+    assert dm3._sets["train"]["q_start"].shape == (4, 4)
