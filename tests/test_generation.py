@@ -368,13 +368,13 @@ def test_quasi_newton_few_evaluations_and_batch_independence(hand_raise):
         assert int(one.request_steps[0]) == int(res.request_steps[b])
 
 
-def test_batch_last_objective_matches_generic_path(hand_raise, monkeypatch):
+def test_fused_objective_matches_generic_path(hand_raise):
     """The fused objective (layout (J, M, A), hand-written backward) equals Robot.task_features +
     GaussianHMM.log_prob through autograd, and generation gives the same movements with either."""
     import torchmove.generation as G
-    from torchmove._batch_last import batch_last_objective
+    from torchmove.generation.objective import fused_objective
     prim, robot, lim, q = hand_raise
-    fast = batch_last_objective(prim, robot)
+    fast = fused_objective(prim, robot)
     assert fast is not None
     g = torch.Generator().manual_seed(0)
     A = 7
@@ -388,12 +388,15 @@ def test_batch_last_objective_matches_generic_path(hand_raise, monkeypatch):
     torch.testing.assert_close(g2.permute(2, 1, 0), gr, atol=1e-10 * float(gr.abs().max()), rtol=0)
     qs, qg = hand_raise_requests(q, lim, 6, seed=9)
     res = generate(prim, robot, qs, qg, joint_limits=lim)
-    monkeypatch.setattr(G, "batch_last_objective", lambda p, r: None)
-    ref = generate(prim, robot, qs, qg, joint_limits=lim)
+    ref = generate(prim, robot, qs, qg, joint_limits=lim, fused=False)
     torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, atol=1e-6, rtol=0)
     torch.testing.assert_close(res.q, ref.q, atol=1e-6, rtol=0)
     # where it does not apply, generation uses the generic objective
-    assert batch_last_objective(FakePrimitive(), FakeRobot()) is None
+    assert fused_objective(FakePrimitive(), FakeRobot()) is None
+    with pytest.raises(IncompatibleError, match="fused"):
+        generate(FakePrimitive(), FakeRobot(), *_fake_requests(2), fused=True)
+    with pytest.raises(ParameterError, match="fused"):
+        generate(prim, robot, qs, qg, joint_limits=lim, fused="yes")
 
 
 @pytest.mark.slow

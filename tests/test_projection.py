@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings, strategies as st, HealthCheck
 
 from torchmove.errors import ParameterError, ShapeError, NonFiniteError
-from torchmove.projection import (hyperplane_range, project_box_hyperplane,
+from torchmove.generation.projection import (hyperplane_range, project_box_hyperplane,
                                   project_box_hyperplane_slab)
 
 

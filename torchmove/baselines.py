@@ -8,7 +8,7 @@ optimality criteria on the same basis and constraints.
 * :func:`minimum_hand_velocity` (MV), :func:`minimum_hand_acceleration` (MA),
   :func:`minimum_joint_velocity` (MAV), :func:`minimum_joint_acceleration` (MAA) — the same constrained
   problem as :func:`torchmove.generate` (boundary equalities, joint limits at every instant, weight box,
-  offset bound), solved by the same projected-Adam optimiser, with the HMM log-likelihood replaced by
+  offset bound), solved by the same optimiser (quasi-Newton by default), with the HMM log-likelihood replaced by
   the mean squared hand / joint velocity or acceleration over the M instants.
 
 Every function returns a :class:`torchmove.generation.GenerationResult`; its ``log_likelihood`` is always
@@ -23,7 +23,10 @@ from typing import Any, Callable, Dict
 import torch
 
 from .errors import ParameterError, ShapeError, require_finite
-from .generation import (GenerationResult, _boundary_tol, _feasibility_tol, _log_likelihood, _prepare, solve)
+from .generation import GenerationResult, solve
+from .generation.objective import log_likelihood as _ll_of
+from .generation.problem import boundary_tol as _boundary_tol, feasibility_tol as _feasibility_tol
+from .generation.requests import prepare as _prepare
 
 __all__ = ["replay", "interpolate", "minimum_hand_velocity", "minimum_hand_acceleration",
            "minimum_joint_velocity", "minimum_joint_acceleration", "CRITERIA", "criterion_objective",
@@ -106,7 +109,7 @@ CRITERIA: Dict[str, Callable[..., GenerationResult]] = {
 
 def _evaluate(primitive, robot, q, weights, q_start, q_goal, lim, objective=None) -> GenerationResult:
     with torch.no_grad():
-        ll = _log_likelihood(primitive, robot, q)
+        ll = _ll_of(primitive.hmm, robot, q, float(getattr(primitive, "duration", 1.0)))
         berr = torch.maximum((q[:, 0] - q_start).abs().amax(-1), (q[:, -1] - q_goal).abs().amax(-1))
         low, high = lim[..., 0], lim[..., 1]
         viol = torch.maximum((q - high[:, None]).clamp(min=0), (low[:, None] - q).clamp(min=0)).amax((-2, -1))
@@ -191,7 +194,7 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
     import numpy as np
     from scipy.optimize import minimize
 
-    from .generation import _feasibility_tol, log_likelihood_objective
+    from .generation import log_likelihood_objective
 
     qs, qg, lim, groups = _prepare(primitive, robot, q_start, q_goal, joint_limits, delta)
     basis = primitive.basis

@@ -1,0 +1,211 @@
+"""Batched natural-movement generation (Kwon & Park 2008, Sec. III-B).
+
+For every request b (start q_s, goal q_g, joint limits [low, high], a robot) find the basis weights whose
+hand trajectory is most likely under the primitive's HMM:
+
+    max_c  log P(O(q(.; c)) | HMM)   s.t.  q(0) = q_s, q(1) = q_g,  low <= q(t_k) <= high  (all k),
+           |c_i| <= p_i,max (1 + delta),  |c_{p+1}| <= pi/2.
+
+Formulation (per request, per joint j; ``mean``, ``b`` the basis at the M training instants t_k):
+
+* The offset is eliminated by the start equality: ``o = q_s − mean(0) − c·b(0)``, so
+  ``q(t) = q_s + mean(t) − mean(0) + c·(b(t) − b(0))`` and q(0) = q_s holds by construction.
+* The goal equality is one hyperplane per joint: ``a·c = r`` with ``a = b(1) − b(0)``,
+  ``r = q_g − q_s − mean(1) + mean(0)``.
+* The weight box stays a box; the offset bound ``o_lo <= o <= o_hi`` becomes the slab
+  ``q_s − mean(0) − o_hi <= b(0)·c <= q_s − mean(0) − o_lo``.
+* Both optimisers work in box-normalised weights ``u = c / h`` (h the half-width of the box, 1 for
+  masked slots, whose bounds are [0, 0]), and keep every iterate exactly on box ∩ hyperplane ∩ slab
+  (:mod:`torchmove.generation.projection`): equalities, box and offset bound hold at every iterate to rounding.
+* Joint limits (at the M instants; linear in u) enter through an augmented Lagrangian (PHR) term
+  ``w_b/(2M) Σ [max(0, ν/w_b + g)² − (ν/w_b)²]`` with g = q − high and low − q: when a request's inner
+  iteration has converged its multipliers ν are updated, and while its violation exceeds half the
+  feasibility tolerance (1e-4 rad in float64) and did not shrink 4x since the last update, ``w_b`` grows 10x
+  (:class:`torchmove.generation.optim.penalty.LimitPenalty`, shared by both optimisers).
+* The objective is ``−log P / M`` (the log-likelihood per instant: O(1) whatever M).
+
+Optimisers (``method``):
+
+* ``"quasi-newton"`` (default, :mod:`torchmove.generation.optim.quasi_newton`): a per-request projected quasi-Newton method.
+  ε-active set for the box bounds (projected-Newton binding rule) in the tangent space of the goal
+  hyperplanes; a dense BFGS model of the Hessian (n = J p, 16 for the bundled primitives) started from the
+  Gauss-Newton / Fisher-scoring matrix of the HMM objective at the primitive's mean movement (posteriors
+  fixed: a posterior-weighted Gaussian least squares in the task features, whose Jacobian is exact
+  because q is linear in u), plus the penalty's exact Hessian; a KKT step by batched Cholesky per
+  iteration, a per-request step radius; per-request Armijo backtracking on the projection arc (all trial
+  points evaluated in one objective call, accepted per request). About 28 objective + gradient
+  evaluations per request on the hand-raising requests (Adam: ~470), and tightly converged (on 200
+  hand-raising requests its paired median log-likelihood difference to SLSQP is +3e-10). The paper's
+  objective is evaluated by a fused batch-last kernel (:class:`torchmove.generation.objective.FusedObjective`).
+* ``"adam"`` (:mod:`torchmove.generation.optim.adam`): projected Adam in an orthonormal basis of each
+  joint's goal-hyperplane directions, ``lr`` (default 0.5 in normalised weights) halved per request on
+  stalls, then a polish with an isotropic step.
+
+Everything is per request: steps, line searches, Hessian models (or Adam's moments and step sizes), the
+penalty weight and multipliers, the convergence test and the best feasible iterate (feasible first, then the
+objective; otherwise the least violation). Finished requests are dropped from the computation, and all
+contractions are broadcast-and-sum or per-matrix products (their reduction order does not depend on the
+batch size), so a request's result does not depend on the other requests in the batch (measured with the
+quasi-Newton method on the hand-raising requests: <= 4e-14 rad alone vs in a batch of 1,000, the same number
+of evaluations; only the HMM's own kernels differ by rounding between batch sizes).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from ..errors import IncompatibleError, ParameterError, ShapeError
+from .objective import fused_objective, gauss_newton_curvature, log_likelihood, log_likelihood_objective
+from .optim.adam import DEFAULT_LR, DEFAULT_STEPS as DEFAULT_ADAM_STEPS, optimise
+from .optim.quasi_newton import DEFAULT_STEPS as DEFAULT_QN_STEPS, FIRST_STEP, optimise_qn
+from .problem import build_problem
+from .requests import check_options, prepare
+from .result import GenerationResult, assess, merge_histories
+
+__all__ = ["generate", "solve", "METHODS", "DEFAULT_METHOD"]
+
+METHODS = ("quasi-newton", "adam")
+DEFAULT_METHOD = "quasi-newton"
+
+
+def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
+             init="interpolate", tol=1e-6, generator=None, progress=False, method=None,
+             fused: Optional[bool] = None) -> GenerationResult:
+    """Natural movements for B requests: the most likely basis combination under the constraints.
+
+    Args:
+        primitive: a :class:`~torchmove.primitive.MovementPrimitive` (basis + HMM).
+        robot: a :class:`~torchmove.kinematics.Robot` with the primitive's joints (same names and order),
+            or a sequence of B robots (requests are grouped by robot and each group solved in one batch).
+        q_start, q_goal: (B, J) or (J,) joint values (rad) at the first and last instant. A (J,) input
+            gives B = 1 (results keep the batch dimension).
+        joint_limits: None (each robot's limits), (J, 2) or (B, J, 2) [low, high] in rad (inf allowed).
+        delta: weight box margin: |c_i| <= p_i,max (1 + delta); >= 0.
+        steps: maximum objective evaluations per request (default 150 for "quasi-newton", 1500 for "adam";
+            most requests stop much earlier). lr: "adam": initial step in box-normalised weights (default
+            0.5); "quasi-newton": first step length when no curvature model is available (default 0.5).
+            tol: relative improvement counted as progress (scales the stopping tests).
+        init: "interpolate" (paper eq. 4, projected onto the constraints), "mean" (zero component weights),
+            "random" (uniform in the box, from ``generator``) or a (B, J, p + 1) weight tensor.
+        generator: torch.Generator for init="random" (the result is deterministic for a given seed).
+        progress: show a tqdm progress bar.
+        method: "quasi-newton" (default: projected BFGS from the Gauss-Newton matrix, ~28 evaluations per
+            request) or "adam" (projected Adam, ~470 steps per request).
+        fused: None (default): the fused objective kernel where it applies; False: the generic autograd
+            path (same results to rounding); True: require the fused kernel.
+
+    Returns:
+        :class:`GenerationResult` with q (B, M, J), weights (B, J, p + 1), log_likelihood (B,),
+        boundary_error (B,), limit_violation (B,), feasible (B,), converged (B,), steps, history.
+
+    Infeasible requests (a boundary value outside the limits, a goal the weight box cannot reach, limits
+    no weights in the box can meet) come back with ``feasible=False`` and a best-effort trajectory; they
+    do not affect the other requests.
+    """
+    return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps, lr=lr,
+                 init=init, tol=tol, generator=generator, progress=progress, method=method, fused=fused)
+
+
+def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
+          init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
+          history="log_likelihood", method=None, fused: Optional[bool] = None) -> GenerationResult:
+    """:func:`generate` with a pluggable objective.
+
+    ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx (A,)) -> (A,)`` (minimised);
+    None = the paper's −log-likelihood / M. Used by :mod:`torchmove.baselines` for MV, MA, MAV, MAA.
+    ``history``: "log_likelihood" (the objective is −LL/M) or "objective" (log the mean objective).
+    ``method``: "quasi-newton" (default; its Hessian model starts from the Gauss-Newton matrix of the HMM
+    objective when ``objective_factory`` is None, else from a multiple of the identity) or "adam".
+    ``fused``: evaluate the paper's objective with the fused batch-last kernel
+    (:class:`~torchmove.generation.objective.FusedObjective`, quasi-Newton only) — None: where it applies,
+    True: required (:class:`~torchmove.errors.IncompatibleError` where it does not), False: the generic
+    autograd path (``Robot.task_features`` + ``GaussianHMM.log_prob``).
+    """
+    if method is None:
+        method = DEFAULT_METHOD
+    if steps is None:
+        steps = DEFAULT_ADAM_STEPS if method == "adam" else DEFAULT_QN_STEPS
+    if lr is None:
+        lr = DEFAULT_LR if method == "adam" else FIRST_STEP
+    check_options(method, steps, lr, tol, init, generator, METHODS)
+    if fused not in (None, True, False):
+        raise ParameterError(f"fused is {fused!r}; expected None (where it applies), True or False")
+    qs, qg, lim, groups = prepare(primitive, robot, q_start, q_goal, joint_limits, delta)
+    basis = primitive.basis
+    B, J = qs.shape
+    dtype, device = qs.dtype, qs.device
+    M = int(primitive.M)
+    p = int(basis.n_components)
+    duration = float(getattr(primitive, "duration", 1.0))
+    factory = objective_factory or log_likelihood_objective
+    out = dict(q=torch.zeros(B, M, J, dtype=dtype, device=device),
+               weights=torch.zeros(B, J, p + 1, dtype=dtype, device=device),
+               log_likelihood=torch.zeros(B, dtype=dtype, device=device),
+               boundary_error=torch.zeros(B, dtype=dtype, device=device),
+               limit_violation=torch.zeros(B, dtype=dtype, device=device),
+               feasible=torch.zeros(B, dtype=torch.bool, device=device),
+               converged=torch.zeros(B, dtype=torch.bool, device=device),
+               request_steps=torch.zeros(B, dtype=torch.long, device=device),
+               objective=torch.zeros(B, dtype=dtype, device=device))
+    histories, n_steps = [], 0
+    for rb, gi in groups:
+        prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta)
+        init_g = init[gi] if torch.is_tensor(init) else init
+        u0 = _initial(prob, basis, init_g, generator, gi.numel())
+        objective = factory(primitive, rb)
+        hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
+        if method == "adam":
+            res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
+                           history_fn=hist_fn)
+        else:
+            paper = objective_factory is None
+            fast = fused_objective(primitive, rb) if paper and fused is not False else None
+            if fused is True and fast is None:
+                raise IncompatibleError("fused=True but the fused objective does not apply to this primitive / "
+                                        "robot (a torchmove GaussianHMM with 6 features and a torchmove Robot of "
+                                        "the same dtype, M >= 3, and the paper's objective, are needed); pass "
+                                        "fused=None or False")
+            curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
+            res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
+                              history_fn=hist_fn, curvature=curv, fused=fast)
+        with torch.no_grad():
+            wts = prob.weights(res.u)
+            q = basis.trajectory(wts).to(dtype)
+            checks = assess(log_likelihood(primitive.hmm, rb, q, duration), q, prob.q_start, prob.q_goal,
+                            lim[gi, :, 0], lim[gi, :, 1], res.empty)
+        out["q"][gi] = q
+        out["weights"][gi] = wts
+        for k_, v_ in checks.items():
+            out[k_][gi] = v_
+        out["converged"][gi] = res.converged & checks["feasible"]
+        out["request_steps"][gi] = res.request_steps
+        out["objective"][gi] = res.objective.detach()
+        histories.append((gi.numel(), res.history))
+        n_steps = max(n_steps, res.steps)
+    return GenerationResult(steps=n_steps, history=merge_histories(histories, n_steps), **out)
+
+
+def _initial(problem, basis, init, generator, B):
+    J, p = problem.scale.shape
+    dtype, device = problem.scale.dtype, problem.scale.device
+    if init == "interpolate":
+        w = basis.interpolate(problem.q_start, problem.q_goal).to(dtype)
+        u0 = w[..., :p] / problem.scale
+    elif init == "mean":
+        u0 = torch.zeros(B, J, p, dtype=dtype, device=device)
+    elif init == "random":
+        if generator is not None and torch.device(generator.device).type != torch.device(device).type:
+            raw = torch.rand(B, J, p, generator=generator, dtype=dtype, device=generator.device).to(device)
+        else:
+            raw = torch.rand(B, J, p, generator=generator, dtype=dtype, device=device)
+        u0 = problem.lo_u + raw * (problem.hi_u - problem.lo_u)
+    elif torch.is_tensor(init):
+        if tuple(init.shape) != (B, J, p + 1):
+            raise ShapeError(f"init weights have shape {tuple(init.shape)}; expected ({B}, {J}, {p + 1})")
+        u0 = init.to(dtype=dtype, device=device)[..., :p] / problem.scale
+    else:
+        raise ParameterError(f"init is {init!r}; expected 'interpolate', 'mean', 'random' or a (B, J, p+1) "
+                             f"weight tensor")
+    u0 = torch.where(problem.hi_u > problem.lo_u, u0, torch.zeros_like(u0))
+    return torch.nan_to_num(u0, nan=0.0, posinf=0.0, neginf=0.0)

@@ -1,0 +1,1 @@
+"""The optimisers of generation and their shared pieces (penalty, best iterate, active set and KKT step)."""

@@ -1,0 +1,142 @@
+"""The linear algebra of one projected quasi-Newton step: binding set, reduced gradient, KKT step.
+
+Per request (rows independent; u (A, J, p) box-normalised weights, n = J p):
+
+* :func:`active_set` — the ε-active binding set (Bertsekas): masked slots, and weights within ε of a bound
+  whose Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier estimated on the free weights)
+  points out of the box; an offset slab at its bound binds when the reduced descent direction leaves it.
+* :func:`kkt_step` — the Newton step of the model ``gᵀd + ½ dᵀHd`` with the binding weights fixed and the
+  goal hyperplane (and binding slab) of every joint held: one Cholesky of H on the free weights and a
+  (2J × 2J) Schur complement for the equality multipliers.
+* :func:`newton_step` — projected-Newton rule: a weight at a bound that the step pushes out of the box,
+  or a slab at its bound that it leaves, binds too and the step is recomputed (twice at most).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["ActiveSet", "active_set", "kkt_step", "newton_step", "reduce"]
+
+
+class ActiveSet(NamedTuple):
+    free: torch.Tensor      # (A, J, p) bool: weights the step may change
+    bind_s: torch.Tensor    # (A, J) bool: offset slab held at its bound
+    pg: torch.Tensor        # (A, J, p) reduced gradient (projected on the feasible directions)
+    at_lo: torch.Tensor     # (A, J, p) bool
+    at_hi: torch.Tensor     # (A, J, p) bool
+    s_lo: torch.Tensor      # (A, J) slab bounds and value at u
+    s_hi: torch.Tensor
+    su: torch.Tensor
+    sc: torch.Tensor        # (A, J) slab activity tolerance
+
+
+def active_set(problem, u, g, idx, eps):
+    """Binding set at u (A, J, p) for the gradient g (A, J, p): masked slots and weights at a bound whose
+    Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier on the free weights) points out of
+    the box; an offset slab at its bound binds when the reduced descent direction leaves it."""
+    lo, hi = problem.lo_u, problem.hi_u
+    a = problem.a_u
+    tiny = torch.finfo(u.dtype).tiny
+    slot = hi > lo
+    e = eps[:, None, None]
+    at_lo = (u <= lo + e) & slot
+    at_hi = (u >= hi - e) & slot
+    free0 = slot & ~at_lo & ~at_hi
+    af = torch.where(free0, a, torch.zeros_like(u))
+    n2 = (af * af).sum(-1)
+    lam = torch.where(n2 > tiny, -(af * g).sum(-1) / torch.where(n2 > tiny, n2, torch.ones_like(n2)),
+                      torch.zeros_like(n2))
+    gl = g + lam[..., None] * a                       # Lagrangian gradient (hyperplane multiplier)
+    free = free0 | (at_lo & (gl < 0)) | (at_hi & (gl > 0))
+    gs = problem.g_u
+    s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
+    su = (gs * u).sum(-1)
+    sc = 64 * torch.finfo(u.dtype).eps * (gs.abs().sum(-1) + torch.nan_to_num(s_hi.abs(), posinf=0.0) + 1.0) + 1e-12
+    none = torch.zeros_like(su, dtype=torch.bool)
+    pg0, _, _ = reduce(g, free, a, gs, none)
+    ds = -(gs * pg0).sum(-1)                          # slab change along the reduced descent direction
+    bind_s = ((su >= s_hi - sc) & (ds > 0)) | ((su <= s_lo + sc) & (ds < 0))
+    pg = torch.where(bind_s[..., None], reduce(g, free, a, gs, bind_s)[0], pg0) if bool(bind_s.any()) else pg0
+    return ActiveSet(free, bind_s, pg, at_lo, at_hi, s_lo, s_hi, su, sc)
+
+
+def kkt_step(H, g, free, bind_s, a, gs):
+    """Newton step d (A, n) minimising gᵀd + ½ dᵀHd with d = 0 off ``free`` (A, J, p), a_j·d_j = 0 for every
+    joint and g_s,j·d_j = 0 where ``bind_s`` (A, J): one Cholesky of H restricted to the free weights and
+    a (2J × 2J) Schur complement for the equality multipliers. Falls back to the reduced gradient step
+    where H restricted is not positive definite."""
+    A, J, p = free.shape
+    n = J * p
+    dt = g.dtype
+    pg, v, w = reduce(g.reshape(A, J, p), free, a, gs, bind_s)
+    f = free.reshape(A, n)
+    eye = torch.eye(n, dtype=dt, device=g.device)
+    Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)   # identity rows / columns for fixed weights
+    L, info = torch.linalg.cholesky_ex(Hr)
+    bad = info != 0
+    if bool(bad.any()):
+        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
+    # slab) normal on its block as columns 1 + j (and 1 + J + j)
+    jj = torch.arange(J, device=g.device)
+    R = torch.zeros(A, J, p, 1 + 2 * J, dtype=dt, device=g.device)
+    R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
+    R[:, jj, :, 1 + jj] = v.transpose(0, 1)
+    R[:, jj, :, 1 + J + jj] = w.transpose(0, 1)
+    R = R.view(A, n, 1 + 2 * J)
+    C = R[..., 1:]
+    X = torch.cholesky_solve(R, L)
+    Xg, XC = X[..., :1], X[..., 1:]
+    S = C.transpose(1, 2) @ XC                         # (A, 2J, 2J)
+    unused = torch.cat([(v * v).sum(-1) == 0, (w * w).sum(-1) == 0], -1)
+    S.diagonal(dim1=-2, dim2=-1).add_(unused.to(dt))
+    LS, info_s = torch.linalg.cholesky_ex(S)
+    bad = bad | (info_s != 0)
+    mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
+    d = -(Xg + XC @ mu)[..., 0]
+    ok = ~bad & torch.isfinite(d).all(-1)
+    return torch.where(ok[:, None], d, -pg.reshape(A, n))
+
+
+def newton_step(problem, u, g, H, act, idx):
+    """Projected-Newton step (A, n) at u (A, J, p): the KKT step on the active set ``act``; a weight at a
+    bound that the (non-diagonal) step pushes out of the box, or a slab at its bound that it leaves, then
+    binds too and the step is recomputed (twice at most)."""
+    A, J, p = u.shape
+    a, gs = problem.a_u, problem.g_u
+    free, bind_s = act.free, act.bind_s
+    d = kkt_step(H, g, free, bind_s, a, gs)
+    for _ in range(2):
+        dj = d.reshape(A, J, p)
+        out = free & ((act.at_lo & (dj < 0)) | (act.at_hi & (dj > 0)))
+        ds = (gs * dj).sum(-1)
+        s_out = ~bind_s & (((act.su >= act.s_hi - act.sc) & (ds > 0)) | ((act.su <= act.s_lo + act.sc) & (ds < 0)))
+        rows = out.flatten(1).any(-1) | s_out.any(-1)
+        if not bool(rows.any()):
+            break
+        free = free & ~out
+        bind_s = bind_s | s_out
+        r = rows.nonzero().flatten()
+        d = d.clone()
+        d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a, gs)
+    return d
+
+
+def reduce(x, fr, a, gs, bind_s):
+    """Per joint: x (A, J, p) projected on {v : v_i = 0 off ``fr``, a·v = 0, and g_s·v = 0 where ``bind_s``}
+    (Gram-Schmidt on the two constraint normals restricted to the free weights)."""
+    tiny = torch.finfo(x.dtype).tiny
+    frd = fr.to(x.dtype)
+    v = a * frd
+    vv = (v * v).sum(-1, keepdim=True)
+    vinv = torch.where(vv > tiny, 1.0 / torch.where(vv > tiny, vv, torch.ones_like(vv)), torch.zeros_like(vv))
+    xf = x * frd
+    x1 = xf - (xf * v).sum(-1, keepdim=True) * vinv * v
+    w = gs * frd
+    w = w - (w * v).sum(-1, keepdim=True) * vinv * v
+    ww = (w * w).sum(-1, keepdim=True)
+    winv = torch.where((ww > tiny) & bind_s[..., None], 1.0 / torch.where(ww > tiny, ww, torch.ones_like(ww)),
+                       torch.zeros_like(ww))
+    return x1 - (x1 * w).sum(-1, keepdim=True) * winv * w, v, w * (winv > 0).to(x.dtype)

@@ -1,0 +1,488 @@
+"""Batched projected quasi-Newton optimiser for generation (the default ``method="quasi-newton"``).
+
+One small problem per request: the variables are the box-normalised weights u (J, p) (n = J p = 16 for
+the bundled primitives); box ∩ goal hyperplanes ∩ offset slabs is handled exactly (active set +
+Euclidean projection, :mod:`torchmove.generation.projection`), the joint limits (linear in u) by the same
+augmented-Lagrangian (PHR) term as the Adam path, whose Hessian is exact and added to the model.
+
+Iteration (per request, batched over the requests still running; ONE objective + gradient evaluation per
+iteration and request, trial points of all requests evaluated in one call):
+
+1. Binding set (ε-active, Bertsekas): masked slots, and weights within ε = min(1e-3, last reduced-gradient
+   norm) of a bound whose Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier estimated on
+   the free weights) points out of the box; an offset slab at its bound binds when the reduced descent
+   direction leaves it.
+2. Direction: the Newton step of the model ``gᵀd + ½ dᵀHd`` with the binding weights fixed and the goal
+   hyperplane (and binding slab) of every joint held, by one Cholesky of H on the free weights and a
+   (2J × 2J) Schur complement for the equality multipliers (:func:`~torchmove.generation.optim.kkt.kkt_step`); a weight at a bound that
+   this step pushes out of the box, or a slab that it leaves, then binds too and the step is recomputed
+   for those requests (projected-Newton rule, twice at most). ``H = B + H_pen``: B a dense n × n
+   (Powell-damped) BFGS approximation of the Hessian of −log P / M, started from the Gauss-Newton /
+   Fisher-scoring matrix of the HMM objective at the primitive's mean movement, shared by all requests
+   (:func:`~torchmove.generation.objective.gauss_newton_curvature`: with the HMM posteriors fixed the objective is a posterior-weighted
+   Gaussian least-squares in the task features, so ``H ≈ Σ_t J_tᵀ (Σ_k γ_tk Σ_k⁻¹) J_t / M``), or from a
+   multiple of the identity for other objectives; H_pen the exact Hessian of the penalty. The step is
+   capped by a per-request radius in the max norm (``MAX_STEP`` at first; set to the length of a step
+   accepted after backtracking, grown ``RADIUS_GROWTH``-fold up to ``RADIUS_MAX`` after a full step the
+   radius had cut).
+3. Trial ``u(α) = Proj(u + α d)``, α = 1 first (projected only where the point leaves the box or a slab
+   or drifts off a hyperplane by more than rounding); Armijo test on the projection arc
+   ``f(u(α)) <= f(u) + 1e-4 gᵀ(u(α) − u)``; a rejected trial is retried at the next evaluation with a
+   safeguarded quadratic-interpolation step (in [0.1, 0.5] α). If a projected step is not a descent
+   direction, the projected steepest-descent arc is used instead (always descent).
+4. Inner convergence: an accepted step below ``XTOL`` (max norm), a reduced gradient below ``GTOL``,
+   ``SLOW_STEPS`` consecutive accepted steps with relative decrease below ``SLOW_FACTOR·tol``, less than
+   ``WINDOW_FACTOR·tol`` relative decrease over ``WINDOW`` evaluations, or a line search at the rounding
+   floor. Then, if the joint limits are violated by more than half the feasibility tolerance (also after
+   ``INNER_MAX`` evaluations without inner convergence), the PHR multipliers are updated (and the penalty
+   weight grown 10x when the violation did not shrink 4x) and the iteration goes on, unless the violation
+   is within the tolerance and the last update no longer reduced it (``AL_STALL``); otherwise the request
+   is finished and dropped from the computation. The best iterate (feasible first, then the objective) is
+   returned.
+
+The paper's objective is evaluated by :class:`~torchmove.generation.objective.FusedObjective` (joint values in
+the layout (J, M, A) straight into the kinematics kernel, features in the HMM's layout, hand-written
+backward); other objectives through autograd, differentiated w.r.t. q and mapped to u (q is linear in u).
+
+Everything (step, line search, model, multipliers, convergence) is per request; contractions are
+per-row or per-matrix products, so a request's iterates do not depend on the other requests in
+the batch (no batch-global quantities: the only batch-level decisions skip work whose result is exactly
+zero, such as the penalty while no limit is violated).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Optional
+
+import torch
+
+from ..problem import feasibility_tol
+from .best import BestIterate, OptimiseOutput
+from .kkt import active_set, newton_step
+from .penalty import PENALTY_MAX, LimitPenalty
+
+__all__ = ["optimise_qn", "DEFAULT_STEPS", "FIRST_STEP"]
+
+DEFAULT_STEPS = 150  # objective + gradient evaluations per request (mean ~28; the rest keep their best)
+ARMIJO = 1e-4
+XTOL = 1e-9          # accepted step (max norm, normalised weights) below which a request has converged
+GTOL = 1e-10         # reduced-gradient max norm below which a request has converged
+ALPHA_MIN = 1e-6     # line-search step below which the iteration stops (rounding floor reached)
+FLOOR = 1e-14        # predicted decrease (relative) below which a rejected trial ends the iteration
+ACTIVE_EPS = 1e-10   # distance to a bound (normalised weights) always counted as "at the bound"
+ACTIVE_EPS_MAX = 1e-3  # ε-active set (Bertsekas): within min(this, last reduced-gradient norm) of a bound
+SLOW_FACTOR = 1e-5   # x tol: relative decrease of an accepted step counted as "slow"
+WINDOW = 10          # evaluations per window of the stall test
+WINDOW_FACTOR = 1.0  # x tol: relative decrease a window must achieve
+INNER_MAX = 25       # evaluations after which an infeasible request updates its multipliers anyway
+SLOW_STEPS = 1       # this many consecutive slow accepted steps end the inner iteration
+MAX_STEP = 0.5       # max-norm cap of a step (normalised weights): a trust region against long jumps
+RADIUS_MAX = 1.0     # largest step radius (max norm) after successful steps
+RADIUS_MIN = 1e-3    # smallest radius a shortened step sets
+RADIUS_GROWTH = 4.0  # radius growth after a full step that the radius cut
+FIRST_STEP = 0.5     # max-norm length of the first step without a curvature model (box is [-1, 1])
+AL_STALL = 0.9       # a multiplier update that leaves > this fraction of the violation has stalled
+
+
+class _State:
+    """Per-request state of the iteration (B rows; the loop works on the rows ``idx`` still running)."""
+
+    def __init__(self, u: torch.Tensor, radius: float):
+        B, J, p = u.shape
+        n = J * p
+        dt, dev = u.dtype, u.device
+        full = lambda v, dtype=dt: torch.full((B,), v, dtype=dtype, device=dev)  # noqa: E731
+        self.u = u                                   # (B, J, p) current point
+        self.u_try = u.clone()                       # (B, J, p) trial point evaluated next
+        self.f = full(math.inf)                      # penalised objective at u
+        self.fo = full(0.0)                          # objective at u
+        self.g = torch.zeros(B, n, dtype=dt, device=dev)    # gradient of the penalised objective
+        self.go = torch.zeros(B, n, dtype=dt, device=dev)   # gradient of the objective
+        self.H = torch.zeros(B, n, n, dtype=dt, device=dev)  # BFGS approximation (objective)
+        self.d = torch.zeros(B, n, dtype=dt, device=dev)    # current direction
+        self.alpha = full(1.0)                       # step of the current trial along d
+        self.radius = full(radius)                   # step radius (max norm)
+        self.pg_last = full(math.inf)                # reduced-gradient max norm (ε-active set)
+        self.dphi = full(0.0)                        # gᵀ(u_try − u) of the current trial
+        self.fresh = torch.ones(B, dtype=torch.bool, device=dev)   # next evaluation is accepted as is
+        self.n_acc = torch.zeros(B, dtype=torch.long, device=dev)  # accepted steps
+        self.slow = torch.zeros(B, dtype=torch.long, device=dev)   # consecutive accepted slow steps
+        self.since_al = torch.zeros(B, dtype=torch.long, device=dev)  # evaluations since the last AL update
+        self.viol = full(0.0)                        # joint-limit violation at u
+        self.f_mark = full(math.inf)                 # objective at the last window mark
+        self.modelled = torch.zeros(B, dtype=torch.bool, device=dev)  # started from the curvature model
+        self.cur_obj = full(0.0)
+
+
+def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], u0: torch.Tensor,
+                steps: int = DEFAULT_STEPS, lr: float = FIRST_STEP, tol: float = 1e-6,
+                feas_tol: Optional[float] = None, progress: bool = False, history_fn=None, curvature=None,
+                fused=None) -> OptimiseOutput:
+    """Projected BFGS with the augmented-Lagrangian joint-limit term, per request (see the module doc).
+
+    Same arguments and result as :func:`torchmove.generation.optim.adam.optimise`; ``steps`` caps the
+    objective evaluations per request, ``lr`` is the max-norm length of the first step when there is no
+    curvature model, ``tol`` scales the relative-decrease stopping tests. ``curvature(u (A, J, p), idx) ->
+    (A, n, n)``: the initial Hessian model (e.g.
+    :func:`~torchmove.generation.objective.gauss_newton_curvature`), None for a multiple of the identity.
+    ``fused``: a :class:`~torchmove.generation.objective.FusedObjective` computing the same objective in
+    the batch-last layout (then ``objective`` is not called).
+    """
+    B, J, p = u0.shape
+    n = J * p
+    dtype, device = u0.dtype, u0.device
+    feas_tol = feasibility_tol(dtype) if feas_tol is None else feas_tol
+    target = 0.5 * feas_tol
+    ftol = float(tol) * SLOW_FACTOR
+    proj = problem.project(u0)
+    empty = proj.empty.any(-1)
+    st = _State(proj.x.clone(), MAX_STEP)
+    pen = LimitPenalty(problem, B)
+    best = BestIterate(st.u, feas_tol)
+    converged = torch.zeros(B, dtype=torch.bool, device=device)
+    done = empty.clone()
+    req_steps = torch.zeros(B, dtype=torch.long, device=device)
+    idx = (~done).nonzero().flatten()
+    eye = torch.eye(n, dtype=dtype, device=device)
+    history = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=steps, desc="generate", unit="eval")
+    k = 0
+    for k in range(1, steps + 1):
+        if idx.numel() == 0:
+            k -= 1
+            break
+        A = idx.numel()
+        ut = st.u_try[idx]
+        wa = pen.w[idx]
+        obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa)
+        with torch.no_grad():
+            finite = torch.isfinite(total)
+            req_steps[idx] += 1
+            best.update(idx, ut, obj, viol)
+            # --- line search decision
+            fa = st.f[idx]
+            fr_ = st.fresh[idx]
+            al = st.alpha[idx]
+            dp = st.dphi[idx]
+            accept = fr_ | (finite & (total <= fa + ARMIJO * dp))
+            # --- BFGS update on accepted (non-fresh-start) steps
+            s = ut.reshape(A, n) - st.u[idx].reshape(A, n)
+            Hk = _bfgs_update(st.H[idx], s, gobj - st.go[idx], accept & ~fr_,
+                              accept & ~fr_ & (st.n_acc[idx] == 0) & ~st.modelled[idx], eye)
+            # --- accept
+            dec = fa - total
+            u_new = torch.where(accept[:, None, None], ut, st.u[idx])
+            f_new = torch.where(accept, total, fa)
+            fo_new = torch.where(accept, obj, st.fo[idx])
+            g_new = torch.where(accept[:, None], gt, st.g[idx])
+            go_new = torch.where(accept[:, None], gobj, st.go[idx])
+            # --- inner convergence
+            smax = s.abs().amax(-1)
+            slow_a = st.slow[idx]
+            slow_a = torch.where(accept & ~fr_, torch.where(dec <= ftol * (1 + total.abs()), slow_a + 1,
+                                                            torch.zeros_like(slow_a)), slow_a)
+            st.slow[idx] = slow_a
+            # window test: over every WINDOW evaluations the objective must decrease by WINDOW_FACTOR tol
+            mark = (req_steps[idx] % WINDOW) == 0
+            fcur = torch.where(accept, total, fa)
+            stalled = mark & (st.f_mark[idx] - fcur <= WINDOW_FACTOR * float(tol) * (1 + fcur.abs())) & ~fr_
+            st.f_mark[idx] = torch.where(mark, fcur, st.f_mark[idx])
+            small_step = accept & ~fr_ & ((smax <= XTOL) | (slow_a >= SLOW_STEPS))
+            # the line search cannot decrease the objective any further (rounding floor) or gives up
+            ls_fail = ~accept & ((al <= ALPHA_MIN) | (dp.abs() <= FLOOR * (1 + fa.abs())))
+            # --- active set at the (new) current point
+            eps = st.pg_last[idx].clamp(min=ACTIVE_EPS, max=ACTIVE_EPS_MAX)
+            act = active_set(problem, u_new, g_new.reshape(A, J, p), idx, eps)
+            Pg = act.pg.reshape(A, n)
+            st.pg_last[idx] = Pg.abs().amax(-1)
+            gsmall = Pg.abs().amax(-1) <= GTOL * (1 + f_new.abs())
+            # --- initial matrix on a fresh start of a request that has no curvature yet
+            init = accept & fr_ & (st.n_acc[idx] == 0)
+            gm = Pg.abs().amax(-1)
+            c0 = torch.where(gm > 0, gm / lr, torch.ones_like(gm))
+            Hk = torch.where(init[:, None, None], eye * c0[:, None, None], Hk)
+            if curvature is not None and bool(init.any()):
+                Hc = curvature(u_new[init], idx[init])
+                Hk[init] = torch.where(torch.isfinite(Hc).all(-1).all(-1)[:, None, None], Hc, Hk[init])
+                st.modelled[idx[init]] = True
+            viol_cur = torch.where(accept, viol, st.viol[idx])        # violation at the current point
+            st.viol[idx] = viol_cur
+            # --- KKT step with the penalty's exact Hessian on the rows that have a penalty term
+            hr = ((viol_cur > 0) | pen.nu_any[idx]).nonzero().flatten()
+            Ht = Hk
+            if hr.numel() > 0:
+                gcon_h = problem.constraint(problem.q(u_new[hr], idx[hr]), idx[hr])
+                nu_h = pen.nu[idx[hr]]
+                Ht = Hk.clone()
+                Ht[hr] = Hk[hr] + pen.hessian(gcon_h, wa[hr], nu_h)
+            dn = newton_step(problem, u_new, g_new, Ht, act, idx)
+            # --- step radius: shrinks to the length of a step accepted after backtracking, grows after a
+            # full step that the radius had cut (no repeated long rejected trials in a bad model)
+            rad = st.radius[idx]
+            was_cut = st.d[idx].abs().amax(-1) >= rad * (1 - 1e-9)
+            moved = accept & ~fr_
+            rad = torch.where(moved & (al < 1), smax.clamp(min=RADIUS_MIN).minimum(rad), rad)
+            rad = torch.where(moved & (al >= 1) & was_cut, (rad * RADIUS_GROWTH).clamp(max=RADIUS_MAX), rad)
+            st.radius[idx] = rad
+            dn = _cap(dn, rad)
+            # --- state of each request: inner converged -> AL update or finish
+            inner = (accept & (small_step | gsmall)) | ls_fail | stalled
+            since = st.since_al[idx] + 1
+            # within the feasibility tolerance and the last multiplier update no longer reduced the
+            # violation (by AL_STALL): more updates only grow the penalty, the request is done
+            stalled_al = (viol_cur <= feas_tol) & (viol_cur > AL_STALL * pen.last_viol[idx])
+            infeas = (viol_cur > target) & ~stalled_al
+            # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
+            al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
+            st.since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)
+            if bool(al_upd.any()):   # al_upd rows are infeasible, so they are among hr
+                sel = al_upd[hr]
+                ri = idx[hr[sel]]
+                nu_r = pen.updated_multipliers(gcon_h[sel], wa[hr[sel]], nu_h[sel])
+                pen.nu[ri] = nu_r
+                pen.nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
+            w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * pen.last_viol[idx]))
+            pen.last_viol[idx] = torch.where(al_upd, viol_cur, pen.last_viol[idx])
+            finish = inner & ~al_upd
+            converged[idx] = finish & ~infeas
+            # --- next trial: the new step after an accepted one, a backtracked one after a rejection
+            al_next = torch.where(accept, torch.ones_like(al), _backtrack(al, total, fa, dp, finite))
+            d_next = torch.where(accept[:, None], dn, st.d[idx])
+            base = u_new
+            d_next, trial, dphi_next = _project_and_fall_back(problem, base, g_new, d_next, al_next, rad, idx,
+                                                              accept)
+            # AL update: the penalised objective, its gradient and the step at the current point with the
+            # new multipliers / weight in closed form (the objective part is unchanged: no re-evaluation)
+            if bool(al_upd.any()):
+                ai = al_upd.nonzero().flatten()
+                ri = idx[ai]
+                ua_ = u_new[ai]
+                qa = problem.q(ua_, ri)
+                nu_a = pen.nu[ri]
+                w_a = w_new[ai]
+                pv, gpq = pen.value_and_grad(qa, ri, w_a, nu_a)
+                f_new = f_new.clone()
+                g_new = g_new.clone()
+                f_new[ai] = fo_new[ai] + pv
+                g_new[ai] = go_new[ai] + problem.grad_u(gpq).reshape(-1, n)
+                ga = g_new[ai]
+                act_a = active_set(problem, ua_, ga.reshape(-1, J, p), ri, eps[ai])
+                Ht_a = Hk[ai] + pen.hessian(problem.constraint(qa, ri), w_a, nu_a)
+                ra = rad[ai]
+                dn_a = _cap(newton_step(problem, ua_, ga, Ht_a, act_a, ri), ra)
+                one = torch.ones_like(ra)
+                dn_a, tr_a, dp_a = _project_and_fall_back(problem, ua_, ga, dn_a, one, ra, ri,
+                                                          torch.ones_like(ra, dtype=torch.bool))
+                d_next = d_next.clone()
+                trial = trial.clone()
+                dphi_next = dphi_next.clone()
+                al_next = al_next.clone()
+                d_next[ai] = dn_a
+                trial[ai] = tr_a
+                dphi_next[ai] = dp_a
+                al_next[ai] = 1.0
+                st.f_mark[ri] = math.inf        # the window test restarts with the new penalty
+                st.slow[ri] = 0
+            # a trial that does not move (direction ~ 0 after projection) ends the inner iteration
+            nomove = ~al_upd & ((trial - base).abs().amax((-2, -1)) == 0)
+            finish = finish | (nomove & ~infeas)
+            converged[idx] = converged[idx] | (nomove & ~infeas)
+            # --- write back
+            st.u[idx] = u_new
+            st.f[idx] = f_new
+            st.fo[idx] = fo_new
+            st.g[idx] = g_new
+            st.go[idx] = go_new
+            st.H[idx] = Hk
+            st.d[idx] = d_next
+            st.alpha[idx] = al_next
+            st.dphi[idx] = dphi_next
+            st.fresh[idx] = torch.zeros_like(al_upd)
+            st.n_acc[idx] = st.n_acc[idx] + (accept & ~fr_).long()
+            pen.w[idx] = w_new
+            st.u_try[idx] = trial
+            st.cur_obj[idx] = fo_new
+            gave_up = inner & infeas & (wa >= PENALTY_MAX)
+            done[idx] = finish | gave_up | (nomove & infeas & (wa >= PENALTY_MAX))
+            history.append(history_fn(st.cur_obj) if history_fn is not None else st.cur_obj.mean())
+            if bar is not None:
+                bar.update(1)
+            idx = idx[~done[idx]]
+    if bar is not None:
+        bar.close()
+    # a request that is still running at the step cap keeps its best iterate
+    hist = [float(h) for h in torch.stack(history).tolist()] if history else []
+    return OptimiseOutput(u=best.u, objective=best.objective, violation=best.violation, empty=empty,
+                          converged=converged, steps=k, request_steps=req_steps, history=hist)
+
+
+def _evaluate(problem, objective, fused, pen, ut, idx, wa):
+    """Objective, penalised objective and their gradients (A, n) at the trial points ut (A, J, p), and
+    the joint-limit violation (A,). The penalty is exactly 0 (value, gradient, Hessian) while no limit is
+    violated and ν = 0, so it is only computed on the other rows."""
+    A, J, p = ut.shape
+    n = J * p
+    if fused is not None:   # the fused batch-last objective (layout (J, M, A), no autograd graph)
+        with torch.no_grad():
+            qT = problem.q_T(ut, idx)
+            viol = problem.violation_T(qT, idx)
+            pen_rows = (viol > 0) | pen.nu_any[idx]
+            pen_on = bool(pen_rows.any())
+        obj, gqT = fused.value_and_grad(qT)
+    else:
+        with torch.no_grad():
+            qv = problem.q(ut, idx)
+            viol = problem.violation(qv, idx)
+            pen_rows = (viol > 0) | pen.nu_any[idx]
+            pen_on = bool(pen_rows.any())
+        # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
+        qg = qv.requires_grad_(True)
+        obj = objective(qg, idx)
+        (gq,) = torch.autograd.grad(obj.sum(), qg)
+    with torch.no_grad():
+        obj = obj.detach()
+        if fused is not None:
+            gobj = problem.grad_u_T(gqT).reshape(A, n)
+        else:
+            gq = torch.nan_to_num(gq, nan=0.0, posinf=0.0, neginf=0.0)
+            gobj = problem.grad_u(gq).reshape(A, n)
+        total, gt = obj, gobj
+        if pen_on:
+            pr = pen_rows.nonzero().flatten()
+            if fused is not None:
+                q_pr, gq_pr = qT[:, :, pr].permute(2, 1, 0), gqT[:, :, pr].permute(2, 1, 0)
+            else:
+                q_pr, gq_pr = qv[pr], gq[pr]
+            pv, gpq = pen.value_and_grad(q_pr, idx[pr], wa[pr], pen.nu[idx[pr]])
+            total = obj.clone()
+            total[pr] = obj[pr] + pv
+            gt = gobj.clone()
+            gt[pr] = problem.grad_u(gq_pr + gpq).reshape(-1, n)
+    return obj, gobj, total, gt, viol
+
+
+def _bfgs_update(Hk, s, y, upd0, rescale, eye):
+    """Powell-damped BFGS update of the models Hk (A, n, n) with steps s and gradient changes y (A, n) on
+    the rows ``upd0``; on ``rescale`` rows (the first step without a curvature model) the initial matrix
+    is first re-scaled to yᵀy / sᵀy (Nocedal & Wright 6.20)."""
+    sy = _dot(s, y)
+    yy = _dot(y, y)
+    ss = _dot(s, s)
+    okscale = rescale & (sy > 0) & (yy > 0)
+    scl = torch.where(okscale, yy / torch.where(okscale, sy, torch.ones_like(sy)), torch.ones_like(sy))
+    Hk = torch.where(okscale[:, None, None], eye * scl[:, None, None], Hk)
+    Hs = _mv(Hk, s)
+    sHs = _dot(s, Hs)
+    upd = upd0 & (ss > 0) & (sHs > 0)
+    # Powell damping keeps the matrix positive definite
+    theta = torch.where(sy >= 0.2 * sHs, torch.ones_like(sy),
+                        0.8 * sHs / torch.where(sHs - sy != 0, sHs - sy, torch.ones_like(sy)))
+    r = theta[:, None] * y + (1 - theta[:, None]) * Hs
+    sr = _dot(s, r)
+    upd = upd & (sr > 0)
+    sHs_s = torch.where(upd, sHs, torch.ones_like(sHs))
+    sr_s = torch.where(upd, sr, torch.ones_like(sr))
+    Hnew = Hk - Hs[:, :, None] * Hs[:, None, :] / sHs_s[:, None, None] + r[:, :, None] * r[:, None, :] / sr_s[:, None, None]
+    return torch.where(upd[:, None, None], Hnew, Hk)
+
+
+def _backtrack(al, total, fa, dp, finite):
+    """Step (A,) of the retry after a rejected trial: safeguarded quadratic interpolation (in [0.1, 0.5] α)."""
+    curv = total - fa - dp
+    a_q = torch.where(curv > 0, -dp * 0.5 / torch.where(curv > 0, curv, torch.ones_like(curv)),
+                      0.5 * torch.ones_like(curv))
+    a_q = torch.where(finite, a_q, 0.1 * torch.ones_like(a_q))
+    return al * a_q.clamp(0.1, 0.5)
+
+
+def _cap(d, rad):
+    """Steps d (A, n) shortened to the per-request radius rad (A,) in the max norm."""
+    dmax = d.abs().amax(-1)
+    return d * torch.where(dmax > rad, rad / torch.where(dmax > rad, dmax, torch.ones_like(dmax)),
+                           torch.ones_like(dmax))[:, None]
+
+
+def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
+    """Trial points ``Proj(base + al d)`` (A, J, p) and their predicted change ``gᵀ(trial − base)`` (A,);
+    on the ``check`` rows where the projected step is not a descent direction, :func:`_fallback_step`
+    instead. Returns (direction (A, n), trial, predicted change)."""
+    A, J, p = base.shape
+    n = J * p
+    trial = _project_trial(problem, base + al[:, None, None] * d.reshape(A, J, p), idx)
+    dphi = _dot(g, (trial - base).reshape(A, n))
+    sd = check & (dphi >= 0)
+    if bool(sd.any()):   # only those rows
+        si = sd.nonzero().flatten()
+        d_s, tr_s, dp_s = _fallback_step(problem, base[si], g[si], d[si], rad[si], idx[si])
+        d = d.clone()
+        d[si] = d_s
+        trial = trial.clone()
+        trial[si] = tr_s
+        dphi = dphi.clone()
+        dphi[si] = dp_s
+    return d, trial, dphi
+
+
+def _project_trial(problem, y, idx):
+    """:meth:`Problem.project` of trial points y (A, J, p), computed only for the rows that leave the box or
+    a slab or drift off a goal hyperplane by more than rounding (the others are feasible as they are:
+    steps keep the hyperplanes to rounding)."""
+    lo, hi = problem.lo_u, problem.hi_u
+    a, gs = problem.a_u, problem.g_u
+    tol = 8 * torch.finfo(y.dtype).eps
+    r = problem.r[idx]
+    ay = (a * y).sum(-1)
+    gy = (gs * y).sum(-1)
+    ok = (((y >= lo) & (y <= hi)).all(-1) & (gy >= problem.s_lo[idx]) & (gy <= problem.s_hi[idx])
+          & ((ay - r).abs() <= tol * ((a * y).abs().sum(-1) + r.abs() + 1.0)))
+    rows = (~ok.all(-1)).nonzero().flatten()
+    if rows.numel() == 0:
+        return y
+    out = y.clone()
+    out[rows] = problem.project(y[rows], idx[rows]).x
+    return out
+
+
+def _fallback_step(problem, u, g, d, rad, idx):
+    """Trial for rows whose projected step ``Proj(u + d)`` is not a descent direction (the projection bent
+    it across bounds that d runs into): the step d itself up to the first bound or slab it reaches (a
+    descent step wherever gᵀd < 0, and the bound it stops at binds at the next iteration); rows where d
+    is not a descent direction at all take projected steepest descent of max-norm length ``rad``.
+    u (R, J, p), g and d (R, n), rad (R,). Returns (direction (R, n), trial (R, J, p), gᵀ(trial − u) (R,))."""
+    R, J, p = u.shape
+    n = J * p
+    dj = d.reshape(R, J, p)
+    tiny = torch.finfo(u.dtype).tiny
+    inf = torch.full_like(u, math.inf)
+    # largest α in (0, 1] with lo <= u + α d <= hi and the slabs kept
+    up = torch.where(dj > tiny, (problem.hi_u - u) / torch.where(dj > tiny, dj, torch.ones_like(dj)), inf)
+    dn = torch.where(dj < -tiny, (problem.lo_u - u) / torch.where(dj < -tiny, dj, -torch.ones_like(dj)), inf)
+    a_box = torch.minimum(up, dn).clamp(min=0).amin((-2, -1))
+    gs = problem.g_u
+    sd_ = (gs * dj).sum(-1)
+    su = (gs * u).sum(-1)
+    s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
+    a_s = torch.where(sd_ > tiny, (s_hi - su) / torch.where(sd_ > tiny, sd_, torch.ones_like(sd_)),
+                      torch.where(sd_ < -tiny, (s_lo - su) / torch.where(sd_ < -tiny, sd_, -torch.ones_like(sd_)),
+                                  torch.full_like(sd_, math.inf)))
+    alpha = torch.minimum(a_box, a_s.clamp(min=0).amin(-1)).clamp(max=1.0)
+    gd = _dot(g, d)
+    ok = (gd < 0) & (alpha > 0)
+    d_b = d * alpha[:, None]
+    gmax = g.abs().amax(-1)
+    d_sd = -g * (rad / torch.where(gmax > 0, gmax, torch.ones_like(gmax)))[:, None]
+    d_out = torch.where(ok[:, None], d_b, d_sd)
+    trial = _project_trial(problem, u + d_out.reshape(R, J, p), idx)
+    return d_out, trial, _dot(g, (trial - u).reshape(R, n))
+
+
+def _mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(A, n, n) @ (A, n) -> (A, n) (per-matrix products: a row's result does not depend on the others)."""
+    return torch.matmul(A, x[..., None])[..., 0]
+
+
+def _dot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return (x * y).sum(-1)

@@ -1,0 +1,140 @@
+"""Validation of generation requests, and their grouping by robot (once per call, before optimising)."""
+from __future__ import annotations
+
+import json
+import math
+from numbers import Real
+from typing import Any, Optional
+
+import torch
+
+from ..errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError, require_finite
+
+__all__ = ["prepare", "check_options"]
+
+
+def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
+    """Validate inputs; returns (robots list or single, qs (B,J), qg (B,J), limits (B,J,2), robot groups)."""
+    if isinstance(delta, bool) or not isinstance(delta, Real) or not math.isfinite(float(delta)) or delta < 0:
+        raise ParameterError(f"delta is {delta!r}; expected a finite number >= 0 (the paper uses 0.3)")
+    dtype, device = primitive.dtype, primitive.device
+    J = len(primitive.joint_names)
+    qs = _as_tensor(q_start, "q_start", dtype, device)
+    qg = _as_tensor(q_goal, "q_goal", dtype, device)
+    for name, t in (("q_start", qs), ("q_goal", qg)):
+        if t.dim() not in (1, 2) or t.shape[-1] != J:
+            raise ShapeError(f"{name} has shape {tuple(t.shape)}; expected (B, {J}) or ({J},) joint values "
+                             f"(rad) for the joints {list(primitive.joint_names)}")
+        require_finite(t, name)
+    if qs.dim() == 2 and qg.dim() == 2 and qs.shape[0] != qg.shape[0]:
+        raise ShapeError(f"q_start has {qs.shape[0]} requests but q_goal has {qg.shape[0]}; expected the same B")
+    robots_seq = None
+    if isinstance(robot, (list, tuple)):
+        robots_seq = list(robot)
+        if len(robots_seq) == 0:
+            raise ShapeError("robot is an empty sequence; expected a Robot or one Robot per request")
+    B = max(qs.shape[0] if qs.dim() == 2 else 1, qg.shape[0] if qg.dim() == 2 else 1)
+    if robots_seq is not None:
+        if B == 1 and len(robots_seq) > 1:
+            B = len(robots_seq)
+        if len(robots_seq) != B:
+            raise ShapeError(f"robot is a sequence of {len(robots_seq)} robots for {B} requests; expected one "
+                             f"robot per request (or a single Robot)")
+        for i, rb in enumerate(robots_seq):
+            _check_compatible(primitive, rb, i)
+    else:
+        _check_compatible(primitive, robot)
+    qs = qs.expand(B, J) if qs.dim() == 1 or qs.shape[0] == 1 else qs
+    qg = qg.expand(B, J) if qg.dim() == 1 or qg.shape[0] == 1 else qg
+    # limits
+    if joint_limits is None:
+        if robots_seq is None:
+            lim = robot.joint_limits.to(dtype=dtype, device=device).expand(B, J, 2)
+        else:
+            lim = torch.stack([rb.joint_limits.to(dtype=dtype, device=device) for rb in robots_seq])
+    else:
+        lim = _as_tensor(joint_limits, "joint_limits", dtype, device)
+        if lim.dim() == 2 and tuple(lim.shape) == (J, 2):
+            lim = lim.expand(B, J, 2)
+        elif not (lim.dim() == 3 and tuple(lim.shape) == (B, J, 2)):
+            raise ShapeError(f"joint_limits has shape {tuple(lim.shape)}; expected ({J}, 2) or ({B}, {J}, 2) "
+                             f"[low, high] in rad")
+    if bool(torch.isnan(lim).any()):
+        raise NonFiniteError("joint_limits contains NaN; expected [low, high] numbers (inf allowed)")
+    if bool((lim[..., 0] > lim[..., 1]).any()):
+        bad = (lim[..., 0] > lim[..., 1]).nonzero()[0].tolist()
+        raise ParameterError(f"joint_limits have low > high (first at index {tuple(bad)}); expected low <= high")
+    # groups of requests sharing a robot
+    if robots_seq is None:
+        groups = [(robot, torch.arange(B, device=device))]
+    else:
+        keys, order = {}, []
+        for i, rb in enumerate(robots_seq):
+            key = ("id", id(rb))
+            if key not in keys:
+                k2 = _robot_key(rb)
+                for kk, vv in keys.items():
+                    if vv[2] == k2:
+                        key = kk
+                        break
+                else:
+                    keys[key] = (rb, [], k2)
+                    order.append(key)
+            keys[key][1].append(i)
+        groups = [(keys[k][0], torch.tensor(keys[k][1], dtype=torch.long, device=device)) for k in order]
+    return qs.contiguous(), qg.contiguous(), lim.contiguous(), groups
+
+
+def check_options(method, steps, lr, tol, init, generator, methods) -> None:
+    """Raise :class:`~torchmove.errors.ParameterError` for an optimiser option outside its range."""
+    if method not in methods:
+        raise ParameterError(f"method is {method!r}; expected one of {methods}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ParameterError(f"steps is {steps!r}; expected a positive integer")
+    if isinstance(lr, bool) or not isinstance(lr, Real) or not (float(lr) > 0) or not math.isfinite(float(lr)):
+        raise ParameterError(f"lr is {lr!r}; expected a finite number > 0")
+    if isinstance(tol, bool) or not isinstance(tol, Real) or not (float(tol) >= 0):
+        raise ParameterError(f"tol is {tol!r}; expected a number >= 0")
+    if isinstance(init, str) and init not in ("interpolate", "mean", "random"):
+        raise ParameterError(f"init is {init!r}; expected 'interpolate', 'mean', 'random' or a weight tensor")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise ParameterError(f"generator is {type(generator).__name__}; expected a torch.Generator or None")
+
+
+def _robot_key(robot) -> Any:
+    try:
+        d = robot.to_dict()
+        return ("dict", json.dumps(d, sort_keys=True, default=lambda o: o.tolist() if torch.is_tensor(o) else str(o)))
+    except Exception:  # noqa: BLE001 - no/odd to_dict: identity only
+        return ("id", id(robot))
+
+
+def _as_tensor(x: Any, name: str, dtype, device) -> torch.Tensor:
+    if torch.is_tensor(x):
+        if x.device != torch.device(device) and not (x.device.type == torch.device(device).type
+                                                     and torch.device(device).index is None):
+            raise IncompatibleError(f"{name} is on {x.device} but the primitive is on {device}; "
+                                    f"move it with {name}.to({str(device)!r})")
+        t = x.detach().to(dtype=dtype)
+    else:
+        try:
+            t = torch.as_tensor(x, dtype=dtype, device=device)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ShapeError(f"{name} could not be converted to a tensor ({exc}); expected (B, J) or (J,) "
+                             f"joint values in radians") from exc
+    return t.to(device)
+
+
+def _check_compatible(primitive, robot, i: Optional[int] = None) -> None:
+    what = "robot" if i is None else f"robot[{i}]"
+    names = list(getattr(robot, "joint_names", []))
+    if names != list(primitive.joint_names):
+        raise IncompatibleError(f"{what} {getattr(robot, 'name', '?')!r} has joints {names}; the primitive was "
+                                f"learned for {list(primitive.joint_names)} (same names in the same order "
+                                f"expected)")
+    pd, pdev = primitive.dtype, torch.device(primitive.device)
+    rd, rdev = robot.dtype, torch.device(robot.device)
+    if rd != pd or rdev != pdev:
+        raise IncompatibleError(f"{what} is {rd} on {rdev} but the primitive is {pd} on {pdev}; move one of "
+                                f"them, e.g. robot = robot.to(dtype={pd}, device='{pdev}') or "
+                                f"primitive = primitive.to(dtype={rd}, device='{rdev}')")
