@@ -4,7 +4,8 @@
 the results of ``generate`` on the benchmark requests (benchmarks/generate_bench.py's setup: hand-raising
 primitive, humanoid2, elbow <= 2pi/3): 200 requests with the default method, 20 with ``method="adam"``,
 a tight-elbow batch (the joint-limit penalty active) for both methods; ``... compare FILE`` recomputes
-them here and prints the largest differences (rad for q, nats for the log-likelihood).
+them here and prints the largest differences (rad for q, nats for the log-likelihood). Runs with
+``strict_box=True`` where generate has it (the behaviour before box widening).
 """
 from __future__ import annotations
 
@@ -35,7 +36,10 @@ def _requests(q, lim, B, seed, noise=0.03):
 
 
 def run():
+    import inspect
     from torchmove.generation import generate
+    # today's behaviour (no box widening) where the option exists
+    kw = {"strict_box": True} if "strict_box" in inspect.signature(generate).parameters else {}
     torch.manual_seed(0)
     prim, robot, lim, q = _setup()
     out = {}
@@ -47,7 +51,7 @@ def run():
     cases["adam_tight"] = (12, 3, "adam", tight)
     for name, (B, seed, method, lm) in cases.items():
         qs, qg = _requests(q, lm, B, seed)
-        r = generate(prim, robot, qs, qg, joint_limits=lm, method=method)
+        r = generate(prim, robot, qs, qg, joint_limits=lm, method=method, **kw)
         out[name] = dict(q=r.q, weights=r.weights, ll=r.log_likelihood, feasible=r.feasible,
                          steps=r.request_steps)
         print(name, "feasible", float(r.feasible.double().mean()), "mean steps",

@@ -28,15 +28,21 @@ class FakeBasis:
         t = torch.linspace(0, 1, M, dtype=F64)
         self.t = t
         g = torch.Generator().manual_seed(1)
-        m = torch.randn(2, J, generator=g, dtype=F64) * 0.3
-        self._mean = (m[0] + t[:, None] * m[1]).to(dtype)
-        comps = torch.stack([torch.sin((i + 1) * math.pi * t) + 0.3 * t ** (i + 1) for i in range(p)], -1)
-        self._comp = (comps[:, None, :] * (1 + 0.1 * torch.arange(J, dtype=F64))[None, :, None]).to(dtype)
+        self._m = torch.randn(2, J, generator=g, dtype=F64) * 0.3
+        self._mean, self._comp = self._at(t)
         self.pmax = torch.ones(J, p, dtype=dtype)
 
+    def _at(self, t):
+        t = torch.as_tensor(t, dtype=F64)
+        m = self._m
+        comps = torch.stack([torch.sin((i + 1) * math.pi * t) + 0.3 * t ** (i + 1) for i in range(self.n_components)],
+                            -1)
+        comp = comps[:, None, :] * (1 + 0.1 * torch.arange(self.n_joints, dtype=F64))[None, :, None]
+        return (m[0] + t[:, None] * m[1]).to(self.dtype), comp.to(self.dtype)
+
     def evaluate(self, t=None, derivative=0):
-        assert t is None and derivative == 0
-        return self._mean, self._comp
+        assert derivative == 0
+        return (self._mean, self._comp) if t is None else self._at(t)
 
     def bounds(self, delta=0.3, offset_bound=math.pi / 2):
         if delta < 0:
@@ -46,7 +52,8 @@ class FakeBasis:
 
     def trajectory(self, w, t=None, derivative=0):
         p = self.n_components
-        return torch.einsum("tjp,...jp->...tj", self._comp, w[..., :p]) + self._mean + w[..., None, :, p]
+        mean, comp = self.evaluate(t)
+        return torch.einsum("tjp,...jp->...tj", comp.to(w.dtype), w[..., :p]) + mean.to(w.dtype) + w[..., None, :, p]
 
     def interpolate(self, qs, qg, dq_start=0.0, dq_goal=0.0):
         return torch.zeros(qs.shape[0], self.n_joints, self.n_components + 1, dtype=self.dtype)
@@ -155,7 +162,7 @@ def test_infeasible_requests_do_not_disturb_others():
     lim_bad[3, 2, 1] = 60.0
     lim_bad[4, 1] = torch.stack([qs_bad[4, 1].minimum(qg_bad[4, 1]) - 1e-3,
                                  qs_bad[4, 1].maximum(qg_bad[4, 1]) + 1e-3])  # limits no weights can meet
-    res = generate(prim, robot, qs_bad, qg_bad, joint_limits=lim_bad)
+    res = generate(prim, robot, qs_bad, qg_bad, joint_limits=lim_bad, strict_box=True)
     assert res.feasible.tolist() == [True, False, True, False, False, True]
     for name in ("q", "weights", "log_likelihood", "boundary_error", "limit_violation"):
         assert torch.isfinite(getattr(res, name)).all(), name

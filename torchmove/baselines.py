@@ -79,10 +79,10 @@ def criterion_objective(name: str) -> Callable:
 
 def _criterion(name):
     def run(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
-            init="interpolate", tol=1e-6, generator=None, progress=False) -> GenerationResult:
+            init="interpolate", tol=1e-6, generator=None, progress=False, via=None) -> GenerationResult:
         return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps,
                      lr=lr, init=init, tol=tol, generator=generator, progress=progress,
-                     objective_factory=criterion_objective(name), history="objective")
+                     objective_factory=criterion_objective(name), history="objective", via=via)
 
     return run
 
@@ -181,13 +181,14 @@ def compare(primitive, robot, q_start, q_goal, joint_limits=None, **kwargs: Any)
 
 
 def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init="interpolate", maxiter=500,
-          ftol=1e-10, objective_factory=None) -> GenerationResult:
+          ftol=1e-10, objective_factory=None, via=None) -> GenerationResult:
     """Reference solver: scipy SLSQP per request (the stand-in for the paper's fmincon).
 
     Variables: the full weights (J, p + 1) of each request; objective −log P / M (or
     ``objective_factory``) with its exact gradient from torch; equalities q(0) = q_start, q(1) = q_goal;
     inequalities low <= q(t_k) <= high at every instant (linear, exact Jacobians); bounds
-    ``basis.bounds(delta)``. Start: the paper eq. (4) weights (``init="interpolate"``),
+    ``basis.bounds(delta)``; joint-space via-points ``via`` (as :func:`torchmove.generate`) as more
+    equalities. Start: the paper eq. (4) weights (``init="interpolate"``),
     clipped to the bounds, or zeros (``"mean"``). Slow (a Python loop over requests): for tests and
     benchmarks. ``request_steps`` holds SLSQP's iteration counts, ``converged`` its success flags.
     """
@@ -195,6 +196,7 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
     from scipy.optimize import minimize
 
     from .generation import log_likelihood_objective
+    from .generation.requests import parse_via
 
     qs, qg, lim, groups = _prepare(primitive, robot, q_start, q_goal, joint_limits, delta)
     basis = primitive.basis
@@ -209,6 +211,18 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
     A = A.reshape(M * J, J * (p + 1))
     mean = mean_t.numpy().reshape(-1)
     A_eq = np.vstack([A[:J], A[-J:]])
+    via_t, via_q = parse_via(via, qs.shape[0], J, qs.dtype, qs.device)
+    A_via = np.zeros((0, J * (p + 1)))
+    if via_t is not None:
+        mean_v, comp_v = (x.to(torch.float64).cpu().numpy() for x in basis.evaluate(via_t))
+        V = len(via_t)
+        A_via = np.zeros((V, J, J, p + 1))
+        for j in range(J):
+            A_via[:, j, j, :p] = comp_v[:, j, :]
+            A_via[:, j, j, p] = 1.0
+        A_via = A_via.reshape(V * J, J * (p + 1))
+        via_np = via_q.double().cpu().numpy().reshape(qs.shape[0], V * J)
+        mean_vf = mean_v.reshape(-1)
     bnds = list(zip(lo_w.numpy().reshape(-1), hi_w.numpy().reshape(-1)))
     if init == "interpolate":
         W0 = basis.interpolate(qs, qg).to(torch.float64).cpu()
@@ -236,8 +250,12 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
                 (g,) = torch.autograd.grad(val, W)
                 return float(val.detach()), g.detach().double().cpu().reshape(-1).numpy()
 
-            cons = [dict(type="eq", fun=lambda x: A_eq @ x + np.concatenate([mean[:J] - s_b, mean[-J:] - g_b]),
-                         jac=lambda x: A_eq),
+            Ae, be = A_eq, np.concatenate([mean[:J] - s_b, mean[-J:] - g_b])
+            if via_t is not None:
+                on = np.isfinite(via_np[b])
+                Ae = np.vstack([A_eq, A_via[on]])
+                be = np.concatenate([be, mean_vf[on] - via_np[b][on]])
+            cons = [dict(type="eq", fun=lambda x, Ae=Ae, be=be: Ae @ x + be, jac=lambda x, Ae=Ae: Ae),
                     dict(type="ineq", fun=lambda x: np.concatenate([hi_b - (A @ x + mean), (A @ x + mean) - lo_b]),
                          jac=lambda x: np.vstack([-A, A]))]
             res = minimize(f, W0[b].reshape(-1).numpy(), jac=True, method="SLSQP", bounds=bnds, constraints=cons,
@@ -258,6 +276,10 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
         for gi, r in out:
             for k in ("log_likelihood", "boundary_error", "limit_violation", "feasible", "objective"):
                 getattr(res, k)[gi] = getattr(r, k)
+    if via_t is not None:
+        q_v = basis.trajectory(weights, t=via_t).to(dtype)
+        res.via_error = torch.nan_to_num((q_v - via_q).abs(), nan=0.0).flatten(1).amax(-1)
+        res.feasible = res.feasible & (res.via_error <= _boundary_tol(dtype))
     res.converged = success.to(device)
     res.request_steps = nit.to(device)
     res.steps = int(nit.max()) if B else 0

@@ -333,9 +333,10 @@ class MovementPrimitive(nn.Module):
         q (..., M, J) joint trajectories (radians) at the M training instants; ``robot`` any Robot with
         the primitive's joint names (default: the demonstrator). Differentiable w.r.t. q.
         """
-        f = self.features(q, robot)
-        hdt = self.hmm_dtype
-        return self.hmm.log_prob(f.to(hdt) if f.dtype != hdt else f)
+        from .generation.objective import log_likelihood   # the one naturalness objective
+
+        q, robot = self._check(q, robot)
+        return log_likelihood(self.hmm, robot, q, self.duration)
 
     @property
     def hmm_dtype(self) -> torch.dtype:

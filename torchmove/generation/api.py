@@ -51,17 +51,19 @@ of evaluations; only the HMM's own kernels differ by rounding between batch size
 """
 from __future__ import annotations
 
+import math
+import warnings
 from typing import Optional
 
 import torch
 
-from ..errors import IncompatibleError, ParameterError, ShapeError
+from ..errors import GenerationWarning, IncompatibleError, ParameterError, ShapeError
 from .objective import fused_objective, gauss_newton_curvature, log_likelihood, log_likelihood_objective
 from .optim.adam import DEFAULT_LR, DEFAULT_STEPS as DEFAULT_ADAM_STEPS, optimise
 from .optim.quasi_newton import DEFAULT_STEPS as DEFAULT_QN_STEPS, FIRST_STEP, optimise_qn
-from .problem import build_problem
-from .requests import check_options, prepare
-from .result import GenerationResult, assess, merge_histories
+from .problem import build_problem, minimal_box_scale
+from .requests import check_options, parse_via, prepare
+from .result import GenerationResult, assess, explain, merge_histories
 
 __all__ = ["generate", "solve", "METHODS", "DEFAULT_METHOD"]
 
@@ -71,7 +73,7 @@ DEFAULT_METHOD = "quasi-newton"
 
 def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
              init="interpolate", tol=1e-6, generator=None, progress=False, method=None,
-             fused: Optional[bool] = None) -> GenerationResult:
+             fused: Optional[bool] = None, via=None, strict_box: bool = False) -> GenerationResult:
     """Natural movements for B requests: the most likely basis combination under the constraints.
 
     Args:
@@ -94,22 +96,35 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             request) or "adam" (projected Adam, ~470 steps per request).
         fused: None (default): the fused objective kernel where it applies; False: the generic autograd
             path (same results to rounding); True: require the fused kernel.
+        via: joint-space via-points ``[(t, q_t), ...]``: t a normalised time in (0, 1), q_t (J,) or (B, J)
+            joint values (rad) the movement passes through at t, NaN where that joint is free. Met exactly
+            like the boundary values (<= 1e-9 rad in float64); a request whose via-points the weight box
+            cannot meet comes back with ``feasible=False`` (``via_error`` says by how much).
+        strict_box: False (default): where the weight box cannot meet a request's boundary values (or
+            via-points), that request's box is widened by the smallest factor that can (``box_scale``,
+            status "box_widened"); True: the box is never widened and such a request comes back infeasible
+            ("goal_unreachable").
 
     Returns:
         :class:`GenerationResult` with q (B, M, J), weights (B, J, p + 1), log_likelihood (B,),
-        boundary_error (B,), limit_violation (B,), feasible (B,), converged (B,), steps, history.
+        boundary_error (B,), limit_violation (B,), feasible (B,), converged (B,), steps, history,
+        via_error (B,), status and reason (lists of B strings; :data:`~torchmove.generation.result.STATUSES`),
+        box_scale (B,). A :class:`~torchmove.errors.GenerationWarning` is issued once per call when some
+        request's status is not "ok".
 
     Infeasible requests (a boundary value outside the limits, a goal the weight box cannot reach, limits
     no weights in the box can meet) come back with ``feasible=False`` and a best-effort trajectory; they
     do not affect the other requests.
     """
     return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps, lr=lr,
-                 init=init, tol=tol, generator=generator, progress=progress, method=method, fused=fused)
+                 init=init, tol=tol, generator=generator, progress=progress, method=method, fused=fused, via=via,
+                 strict_box=strict_box)
 
 
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
-          history="log_likelihood", method=None, fused: Optional[bool] = None) -> GenerationResult:
+          history="log_likelihood", method=None, fused: Optional[bool] = None, via=None,
+          strict_box: bool = False) -> GenerationResult:
     """:func:`generate` with a pluggable objective.
 
     ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx (A,)) -> (A,)`` (minimised);
@@ -129,12 +144,15 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     if lr is None:
         lr = DEFAULT_LR if method == "adam" else FIRST_STEP
     check_options(method, steps, lr, tol, init, generator, METHODS)
+    if not isinstance(strict_box, bool):
+        raise ParameterError(f"strict_box is {strict_box!r}; expected True or False")
     if fused not in (None, True, False):
         raise ParameterError(f"fused is {fused!r}; expected None (where it applies), True or False")
     qs, qg, lim, groups = prepare(primitive, robot, q_start, q_goal, joint_limits, delta)
     basis = primitive.basis
     B, J = qs.shape
     dtype, device = qs.dtype, qs.device
+    via_t, via_q = parse_via(via, B, J, dtype, device)
     M = int(primitive.M)
     p = int(basis.n_components)
     duration = float(getattr(primitive, "duration", 1.0))
@@ -147,10 +165,26 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                feasible=torch.zeros(B, dtype=torch.bool, device=device),
                converged=torch.zeros(B, dtype=torch.bool, device=device),
                request_steps=torch.zeros(B, dtype=torch.long, device=device),
-               objective=torch.zeros(B, dtype=dtype, device=device))
+               objective=torch.zeros(B, dtype=dtype, device=device),
+               via_error=torch.zeros(B, dtype=dtype, device=device),
+               box_scale=torch.ones(B, dtype=dtype, device=device))
+    status, reason = [""] * B, [""] * B
     histories, n_steps = [], 0
     for rb, gi in groups:
-        prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta)
+        prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta, via_t,
+                             None if via_q is None else via_q[gi])
+        if not strict_box:   # the smallest widening of each request's box that meets its equalities
+            sj = minimal_box_scale(prob)
+            sb = torch.where(torch.isfinite(sj), sj, torch.ones_like(sj)).amax(-1)
+            if bool((sb > 1).any()):
+                prob.box_scale = sb
+        if prob.n_via:   # via-points the box cannot meet: that joint is left free there (reported below)
+            drop = prob.unreachable_vias()
+            if bool(drop.any()):
+                vq = torch.where(drop[:, None, :], torch.full_like(prob.via_q, math.nan), prob.via_q)
+                scale_ = prob.box_scale
+                prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta, via_t, vq)
+                prob.box_scale = scale_
         init_g = init[gi] if torch.is_tensor(init) else init
         u0 = _initial(prob, basis, init_g, generator, gi.numel())
         objective = factory(primitive, rb)
@@ -172,8 +206,16 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
         with torch.no_grad():
             wts = prob.weights(res.u)
             q = basis.trajectory(wts).to(dtype)
+            q_via = None if via_t is None else basis.trajectory(wts, t=via_t).to(dtype)
             checks = assess(log_likelihood(primitive.hmm, rb, q, duration), q, prob.q_start, prob.q_goal,
-                            lim[gi, :, 0], lim[gi, :, 1], res.empty)
+                            lim[gi, :, 0], lim[gi, :, 1], res.empty, q_via,
+                            None if via_q is None else via_q[gi])
+            bs = torch.ones_like(checks["boundary_error"]) if prob.box_scale is None else prob.box_scale
+            st_g, re_g = explain(list(primitive.joint_names), q, prob.q_start, prob.q_goal, lim[gi, :, 0],
+                                 lim[gi, :, 1], checks, bs, via_t, None if via_q is None else via_q[gi], q_via)
+        for i_, b_ in enumerate(gi.tolist()):
+            status[b_], reason[b_] = st_g[i_], re_g[i_]
+        out["box_scale"][gi] = bs
         out["q"][gi] = q
         out["weights"][gi] = wts
         for k_, v_ in checks.items():
@@ -183,7 +225,14 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
         out["objective"][gi] = res.objective.detach()
         histories.append((gi.numel(), res.history))
         n_steps = max(n_steps, res.steps)
-    return GenerationResult(steps=n_steps, history=merge_histories(histories, n_steps), **out)
+    bad = [i for i, st_ in enumerate(status) if st_ != "ok"]
+    if bad:
+        kinds = sorted({status[i] for i in bad})
+        warnings.warn(f"{len(bad)} of {B} requests did not come back 'ok' ({', '.join(kinds)}); first: request "
+                      f"{bad[0]}: {reason[bad[0]]} (see GenerationResult.status / .reason)", GenerationWarning,
+                      stacklevel=3)
+    return GenerationResult(steps=n_steps, history=merge_histories(histories, n_steps), status=status,
+                            reason=reason, **out)
 
 
 def _initial(problem, basis, init, generator, B):
@@ -199,7 +248,8 @@ def _initial(problem, basis, init, generator, B):
             raw = torch.rand(B, J, p, generator=generator, dtype=dtype, device=generator.device).to(device)
         else:
             raw = torch.rand(B, J, p, generator=generator, dtype=dtype, device=device)
-        u0 = problem.lo_u + raw * (problem.hi_u - problem.lo_u)
+        lo, hi = problem.box()
+        u0 = lo + raw * (hi - lo)
     elif torch.is_tensor(init):
         if tuple(init.shape) != (B, J, p + 1):
             raise ShapeError(f"init weights have shape {tuple(init.shape)}; expected ({B}, {J}, {p + 1})")

@@ -12,19 +12,23 @@ basis at the M training instants t_k (Kwon & Park 2008, Sec. III-B):
 * The variables are the box-normalised weights ``u = c / h`` (h the half-width of the box, 1 for masked
   slots, whose bounds are [0, 0]); both optimisers keep every iterate exactly on box ∩ hyperplanes ∩ slab
   (:mod:`torchmove.generation.projection`).
+* A joint-space via-point ``q_j(t_v) = q_v`` is one more equality row per joint:
+  ``(b(t_v) − b(0))·c = q_v − q_s − mean(t_v) + mean(0)`` (a joint left free at t_v, NaN in the request,
+  has an all-zero row). Without via-points the goal row alone has the closed-form projection.
 * The joint limits at the M instants (linear in u) are inequalities handled by the optimisers' penalty
   (:mod:`torchmove.generation.optim.penalty`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
 import torch
 
-from .projection import project_box_hyperplane_slab
+from .projection import hyperplane_range, project_box_hyperplane_slab, project_box_rows_slab
 
-__all__ = ["Problem", "build_problem", "feasibility_tol", "boundary_tol"]
+__all__ = ["Problem", "build_problem", "minimal_box_scale", "feasibility_tol", "boundary_tol"]
 
 
 def feasibility_tol(dtype: torch.dtype) -> float:
@@ -60,7 +64,38 @@ class Problem:
     s_hi: torch.Tensor         # (B, J)
     mean0: torch.Tensor        # (J,)
     comp0: torch.Tensor        # (J, p)
-    N: torch.Tensor            # (J, p, p) orthonormal basis of the goal hyperplane's directions (zero-padded)
+    N: torch.Tensor            # (J, p, p) orthonormal basis of the goal hyperplane's directions (zero-padded);
+                               # (B, J, p, p) projectors onto the directions that keep every row with via-points
+    via_t: Optional[torch.Tensor] = None   # (V,) normalised times of the via-points
+    via_q: Optional[torch.Tensor] = None   # (B, V, J) their joint values (NaN: joint free at that time)
+    via_E: Optional[torch.Tensor] = None   # (B, J, V, p) their equality rows in u (zero where free)
+    via_e: Optional[torch.Tensor] = None   # (B, J, V) right-hand sides
+    box_scale: Optional[torch.Tensor] = None   # (B,) factor widening each request's weight box (None: 1)
+
+    def box(self, idx: Optional[torch.Tensor] = None):
+        """The weight box (lo, hi) in u of the requests idx: (J, p) each, or (A, J, p) once widened."""
+        if self.box_scale is None:
+            return self.lo_u, self.hi_u
+        s = (self.box_scale if idx is None else self.box_scale[idx])[:, None, None]
+        return self.lo_u * s, self.hi_u * s
+
+    @property
+    def n_via(self) -> int:
+        return 0 if self.via_E is None else int(self.via_E.shape[-2])
+
+    def rows(self, idx: Optional[torch.Tensor] = None):
+        """Every equality row of the requests idx: E (A, J, k, p) and e (A, J, k), the goal row first."""
+        r = self.r if idx is None else self.r[idx]
+        E = self.a_u[None, :, None, :].expand(r.shape[0], -1, 1, -1)
+        if self.n_via == 0:
+            return E, r[..., None]
+        vE = self.via_E if idx is None else self.via_E[idx]
+        ve = self.via_e if idx is None else self.via_e[idx]
+        return torch.cat([E, vE], -2), torch.cat([r[..., None], ve], -1)
+
+    def tangent(self, idx: torch.Tensor) -> torch.Tensor:
+        """:attr:`N` for the requests idx (shared without via-points)."""
+        return self.N if self.N.dim() == 3 else self.N[idx]
 
     def q(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Trajectories (A, M, J) of normalised weights u (A, J, p) for requests idx (A,) (None = all)."""
@@ -95,9 +130,40 @@ class Problem:
         return torch.maximum((qT.amax(1) - hi).clamp(min=0), (lo - qT.amin(1)).clamp(min=0)).amax(0)
 
     def project(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None):
+        """Euclidean projection of u (A, J, p) onto box ∩ equality rows ∩ offset slab, per (request, joint).
+        Where a joint's via rows cannot be met (``empty``), its point is the projection with the goal row
+        alone (best effort: the boundary values still hold)."""
         sel = (lambda t: t) if idx is None else (lambda t: t[idx])  # noqa: E731
-        return project_box_hyperplane_slab(u, self.a_u, sel(self.r), self.g_u, sel(self.s_lo), sel(self.s_hi),
-                                           self.lo_u, self.hi_u)
+        lo, hi = self.box(idx)
+        if self.n_via == 0:
+            return project_box_hyperplane_slab(u, self.a_u, sel(self.r), self.g_u, sel(self.s_lo),
+                                               sel(self.s_hi), lo, hi)
+        E, e = self.rows(idx)
+        out = project_box_rows_slab(u, E, e, self.g_u, sel(self.s_lo), sel(self.s_hi), lo, hi)
+        if bool(out.empty.any()):
+            goal = project_box_hyperplane_slab(u, self.a_u, sel(self.r), self.g_u, sel(self.s_lo),
+                                               sel(self.s_hi), lo, hi)
+            out = out._replace(x=torch.where(out.empty[..., None], goal.x, out.x))
+        return out
+
+    def unreachable_vias(self) -> torch.Tensor:
+        """(B, J) bool: joints whose via-point rows the weight box cannot meet together with the goal and
+        the offset bound, where the goal alone can be met (the set is empty, not the goal's)."""
+        if self.n_via == 0:
+            return torch.zeros_like(self.r, dtype=torch.bool)
+        u = torch.zeros_like(self.D[0]).expand(self.r.shape[0], -1, -1)
+        E, e = self.rows()
+        lo, hi = self.box()
+        both = project_box_rows_slab(u, E, e, self.g_u, self.s_lo, self.s_hi, lo, hi).empty
+        goal = project_box_hyperplane_slab(u, self.a_u, self.r, self.g_u, self.s_lo, self.s_hi, lo, hi).empty
+        return both & ~goal
+
+    def via_error(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Max |row residual| (A,) of the via rows at u (A, J, p) (rad; 0 without via-points)."""
+        if self.n_via == 0:
+            return torch.zeros(u.shape[0], dtype=u.dtype, device=u.device)
+        E, e = self.rows(idx)
+        return ((E[..., 1:, :] * u[..., None, :]).sum(-1) - e[..., 1:]).abs().flatten(1).amax(-1)
 
     def violation(self, q: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
         lo = self.low if idx is None else self.low[idx]
@@ -117,7 +183,11 @@ class Problem:
         return torch.cat([c, off[..., None]], -1)
 
 
-def build_problem(basis, q_start, q_goal, low, high, delta) -> Problem:
+def build_problem(basis, q_start, q_goal, low, high, delta, via_t: Optional[torch.Tensor] = None,
+                  via_q: Optional[torch.Tensor] = None) -> Problem:
+    """The :class:`Problem` of requests q_start, q_goal, low, high (B, J) (rad) with the weight box margin
+    ``delta``, and optionally via-points at normalised times via_t (V,) with values via_q (B, V, J) (NaN:
+    that joint is free at that time)."""
     mean_t, comp_t = basis.evaluate(None)                     # (M, J), (M, J, p) at the training instants
     lo_w, hi_w = basis.bounds(delta)
     p = comp_t.shape[-1]
@@ -142,9 +212,85 @@ def build_problem(basis, q_start, q_goal, low, high, delta) -> Problem:
     low_p = torch.minimum(low, torch.minimum(q_start, q_goal))
     high_p = torch.maximum(high, torch.maximum(q_start, q_goal))
     a_u = a * scale
+    N = _tangent_basis(a_u, ~masked)
+    vE = ve = None
+    if via_t is not None and via_t.numel() > 0:
+        mean_v, comp_v = basis.evaluate(via_t)                # (V, J), (V, J, p)
+        mean_v, comp_v = mean_v.to(dtype), comp_v.to(dtype)
+        on = torch.isfinite(via_q).transpose(1, 2)            # (B, J, V)
+        rows = ((comp_v - comp0) * scale).transpose(0, 1)     # (J, V, p)
+        vE = torch.where(on[..., None], rows, torch.zeros_like(rows))
+        rhs = via_q - q_start[:, None, :] - (mean_v - mean0)  # (B, V, J)
+        ve = torch.where(on, rhs.transpose(1, 2), torch.zeros_like(on, dtype=dtype))
+        N = _row_projector(torch.cat([a_u[None, :, None, :].expand(vE.shape[0], -1, 1, -1), vE], -2), ~masked)
     return Problem(q_start=q_start, q_goal=q_goal, low=low_p, high=high_p, base=base, D=D, scale=scale,
                    lo_u=lo_u, hi_u=hi_u, a_u=a_u, g_u=comp0 * scale, r=r, s_lo=s_lo, s_hi=s_hi,
-                   mean0=mean0, comp0=comp0, N=_tangent_basis(a_u, ~masked))
+                   mean0=mean0, comp0=comp0, N=N, via_t=via_t, via_q=via_q, via_E=vE, via_e=ve)
+
+
+def minimal_box_scale(problem: Problem) -> torch.Tensor:
+    """(B, J): per request and joint the smallest factor s >= 1 such that the weight box scaled by s (about
+    0) meets the joint's equality rows (goal, via-points) and offset bound; 1 where the box already does,
+    inf where no box does. One goal row has the closed form ``s = r / max_box(a·u)`` (or ``r / min_box``
+    for r < 0); where the offset bound or via rows make that factor too small, the small linear program
+    ``min s  s.t.  E u = e, s_lo <= g·u <= s_hi, s lo <= u <= s hi`` is solved (scipy HiGHS; a few rows
+    per call, during validation)."""
+    lo, hi = problem.lo_u, problem.hi_u
+    B, J = problem.r.shape
+    dtype = problem.r.dtype
+    u0 = torch.zeros(B, J, lo.shape[-1], dtype=dtype, device=lo.device)
+    E, e = problem.rows()
+
+    def empty_at(scale):
+        sc = scale[..., None]
+        if problem.n_via == 0:
+            return project_box_hyperplane_slab(u0, problem.a_u, problem.r, problem.g_u, problem.s_lo,
+                                               problem.s_hi, lo * sc, hi * sc).empty
+        return project_box_rows_slab(u0, E, e, problem.g_u, problem.s_lo, problem.s_hi, lo * sc, hi * sc).empty
+
+    ones = torch.ones(B, J, dtype=dtype, device=lo.device)
+    empty = empty_at(ones)
+    if not bool(empty.any()):
+        return ones
+    smin, smax = hyperplane_range(problem.a_u, lo, hi)                   # (J,) a·u over the unit box
+    r = problem.r
+    tiny = torch.finfo(dtype).tiny
+    s1 = torch.where(r > 0, r / torch.where(smax > tiny, smax, torch.full_like(smax, tiny)),
+                     torch.where(r < 0, r / torch.where(smin < -tiny, smin, torch.full_like(smin, -tiny)),
+                                 torch.ones_like(r)))
+    s1 = torch.where(empty, s1.clamp(min=1.0) * (1 + 1e-9), ones)
+    still = empty_at(torch.where(torch.isfinite(s1), s1, ones)) & empty
+    if bool(still.any()):
+        s1 = s1.clone()
+        for b, j in still.nonzero().tolist():
+            s1[b, j] = _box_scale_lp(E[b, j], e[b, j], problem.g_u[j], problem.s_lo[b, j], problem.s_hi[b, j],
+                                     lo[j], hi[j]) * (1 + 1e-9)
+    return torch.where(empty, s1, ones)
+
+
+def _box_scale_lp(E, e, g, s_lo, s_hi, lo, hi) -> float:
+    """The linear program of :func:`minimal_box_scale` for one request and joint (inf when infeasible)."""
+    import numpy as np
+    from scipy.optimize import linprog
+
+    E, e, g, lo, hi = (x.detach().double().cpu().numpy() for x in (E, e, g, lo, hi))
+    p = lo.shape[0]
+    keep = np.abs(E).sum(-1) > 0
+    A_eq = np.hstack([E[keep], np.zeros((int(keep.sum()), 1))])
+    rows, rhs = [np.append(np.eye(p)[i], -hi[i]) for i in range(p)], [0.0] * p
+    rows += [np.append(-np.eye(p)[i], lo[i]) for i in range(p)]
+    rhs += [0.0] * p
+    if np.isfinite(float(s_hi)):
+        rows.append(np.append(g, 0.0))
+        rhs.append(float(s_hi))
+    if np.isfinite(float(s_lo)):
+        rows.append(np.append(-g, 0.0))
+        rhs.append(-float(s_lo))
+    c = np.zeros(p + 1)
+    c[-1] = 1.0
+    res = linprog(c, A_ub=np.array(rows), b_ub=np.array(rhs), A_eq=A_eq, b_eq=e[keep],
+                  bounds=[(None, None)] * p + [(1.0, None)], method="highs")
+    return float(res.x[-1]) if res.status == 0 else math.inf
 
 
 def _tangent_basis(a: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
@@ -174,58 +320,11 @@ def _tangent_basis(a: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def build_problem(basis, q_start, q_goal, low, high, delta) -> Problem:
-    mean_t, comp_t = basis.evaluate(None)                     # (M, J), (M, J, p) at the training instants
-    lo_w, hi_w = basis.bounds(delta)
-    p = comp_t.shape[-1]
-    dtype = q_start.dtype
-    mean_t, comp_t, lo_w, hi_w = (x.to(dtype) for x in (mean_t, comp_t, lo_w, hi_w))
-    lo_c, hi_c = lo_w[:, :p], hi_w[:, :p]
-    o_lo, o_hi = lo_w[:, p], hi_w[:, p]
-    h = torch.maximum(lo_c.abs(), hi_c.abs())
-    masked = h <= 0
-    scale = torch.where(masked, torch.ones_like(h), h)
-    lo_u = torch.where(masked, torch.zeros_like(h), lo_c / scale)
-    hi_u = torch.where(masked, torch.zeros_like(h), hi_c / scale)
-    mean0, comp0 = mean_t[0], comp_t[0]
-    a = comp_t[-1] - comp0
-    base = mean_t - mean0
-    D = (comp_t - comp0) * scale
-    r = q_goal - q_start - (mean_t[-1] - mean0)
-    s_lo = q_start - mean0 - o_hi
-    s_hi = q_start - mean0 - o_lo
-    # the penalty's limits contain the boundary values (an infeasible boundary value is reported, and the
-    # rest of the movement still respects the limits as well as it can)
-    low_p = torch.minimum(low, torch.minimum(q_start, q_goal))
-    high_p = torch.maximum(high, torch.maximum(q_start, q_goal))
-    a_u = a * scale
-    return Problem(q_start=q_start, q_goal=q_goal, low=low_p, high=high_p, base=base, D=D, scale=scale,
-                   lo_u=lo_u, hi_u=hi_u, a_u=a_u, g_u=comp0 * scale, r=r, s_lo=s_lo, s_hi=s_hi,
-                   mean0=mean0, comp0=comp0, N=_tangent_basis(a_u, ~masked))
-
-
-def _tangent_basis(a: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
-    """(J, p, p): per joint an orthonormal basis (columns, zero-padded) of {v : a·v = 0, v_masked = 0}.
-
-    Adam runs in these coordinates: a per-coordinate (sign-like) Adam step taken directly in the weights
-    would mostly point across the goal hyperplane and be undone by the projection."""
-    J, p = a.shape
-    out = torch.zeros(J, p, p, dtype=a.dtype, device=a.device)
-    eps = torch.finfo(a.dtype).eps
-    for j in range(J):  # J is small (joints); done once per call
-        f = free[j].nonzero().flatten()
-        k = f.numel()
-        if k == 0:
-            continue
-        af = a[j, f]
-        nrm = af.norm()
-        eye = torch.eye(k, dtype=a.dtype, device=a.device)
-        if nrm <= eps * 10:
-            basis = eye
-        else:
-            n = af / nrm
-            P = eye - n[:, None] * n[None, :]
-            U, S, _ = torch.linalg.svd(P)
-            basis = U[:, : k - 1]
-        out[j, f, : basis.shape[1]] = basis
-    return out
+def _row_projector(E: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """(B, J, p, p): per request and joint the orthogonal projector onto {v : E v = 0, v_masked = 0} for
+    rows E (B, J, k, p) (Adam's coordinates with via-points)."""
+    f = free.to(E.dtype)
+    Ef = E * f[..., None, :]
+    P = torch.diag_embed(f).expand(E.shape[0], -1, -1, -1)
+    G = torch.linalg.pinv(Ef @ Ef.transpose(-1, -2), hermitian=True)
+    return P - Ef.transpose(-1, -2) @ G @ Ef

@@ -1,4 +1,4 @@
-"""Exact Euclidean projections used by generation: box ∩ hyperplane (∩ slab), batched.
+"""Exact Euclidean projections used by generation: box ∩ equality rows (∩ slab), batched.
 
 Every function here is pure and vectorised over arbitrary leading batch dimensions (in generation:
 one problem per (request, joint)). The last dimension is the vector being projected (the p component
@@ -20,6 +20,18 @@ Box ∩ hyperplane ∩ slab
     scalar multiplier μ; ``g·x(μ)`` is non-increasing in μ, so μ is bracketed by doubling and found by
     safeguarded false position (Illinois), then both equalities are polished on the free coordinates.
     The result is checked at the end (``residual``).
+
+Box ∩ k equality rows ∩ slab (:func:`project_box_rows_slab`; the goal and via-points of one joint)
+    ``min ½‖x − y‖²  s.t.  E x = e (k rows),  s_lo ≤ g·x ≤ s_hi,  lo ≤ x ≤ hi``. With the slab left
+    out, ``x(λ) = clip(y − Eᵀλ, lo, hi)`` and λ ∈ R^k maximises the concave, piecewise-quadratic dual
+    ``θ(λ) = ½‖x(λ) − y‖² + λᵀ(E x(λ) − e)`` whose gradient is ``E x(λ) − e``: a semismooth Newton
+    iteration (generalised Hessian ``−E_F E_Fᵀ`` on the free coordinates F, Armijo steps on θ) finds it
+    in a few iterations, then the equalities are polished on the free coordinates. If that point
+    violates the slab, the slab is active at the violated side (strict convexity) and is added as a
+    (k + 1)-th equality row. An empty set shows as a dual that does not converge (θ is unbounded):
+    ``empty`` is True and ``x`` is the last primal iterate (in the box). One row and the slab is the
+    closed form above (:func:`project_box_hyperplane_slab`), which generation uses when there are no
+    via-points.
 """
 from __future__ import annotations
 
@@ -35,6 +47,8 @@ __all__ = [
     "project_box_hyperplane",
     "project_box_hyperplane_slab",
     "hyperplane_range",
+    "BoxRowsSlabProjection",
+    "project_box_rows_slab",
 ]
 
 
@@ -283,3 +297,113 @@ def _slab_solve(y, a, r, g, s, sgn, lo, hi, max_iter):
         be = torch.where(okd, (A11 * e2 - A12 * e1) / dsafe, torch.zeros_like(e2))
         x = _clip(x + al.unsqueeze(-1) * af + be.unsqueeze(-1) * gf, lo, hi)
     return x, lam, mu, empty
+
+
+class BoxRowsSlabProjection(NamedTuple):
+    x: torch.Tensor         # (..., p)
+    lam: torch.Tensor       # (..., k) equality-row multipliers
+    mu: torch.Tensor        # (...,) slab multiplier (0 where the slab is inactive)
+    empty: torch.Tensor     # (...,) bool: the set is empty (to tolerance)
+    residual: torch.Tensor  # (...,) max constraint violation of x (rows, slab, box), relative units
+
+
+def project_box_rows_slab(y: torch.Tensor, E: torch.Tensor, e: torch.Tensor, g: torch.Tensor,
+                          s_lo: torch.Tensor, s_hi: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                          max_iter: int = 50) -> BoxRowsSlabProjection:
+    """Euclidean projection of ``y`` onto ``{x : E x = e, s_lo ≤ g·x ≤ s_hi, lo ≤ x ≤ hi}``, batched.
+
+    Args:
+        y, g, lo, hi: (..., p) (broadcastable). E: (..., k, p) equality rows (an all-zero row with
+            e = 0 is unused). e: (..., k). s_lo, s_hi: (...,), ``s_lo <= s_hi`` (±inf allowed).
+        max_iter: cap on the semismooth Newton iterations (a handful suffice where the set is not empty).
+    Returns:
+        ``BoxRowsSlabProjection(x, lam, mu, empty, residual)``.
+    """
+    _check(y, g, lo, hi)
+    if not torch.is_tensor(E) or E.dim() < 2 or E.shape[-1] != y.shape[-1]:
+        raise ShapeError(f"E must be a tensor (..., k, {y.shape[-1]}) of equality rows")
+    p, k = y.shape[-1], E.shape[-2]
+    shp = torch.broadcast_shapes(y.shape[:-1], E.shape[:-2], g.shape[:-1], lo.shape[:-1], hi.shape[:-1],
+                                 torch.as_tensor(e).shape[:-1] if torch.as_tensor(e).dim() else ())
+    as_v = lambda v: torch.as_tensor(v, dtype=y.dtype, device=y.device).expand(*shp, p).reshape(-1, p)  # noqa: E731
+    as_s = lambda v: torch.as_tensor(v, dtype=y.dtype, device=y.device).expand(shp).reshape(-1)  # noqa: E731
+    y, g, lo, hi = as_v(y), as_v(g), as_v(lo), as_v(hi)
+    E = E.to(y.dtype).expand(*shp, k, p).reshape(-1, k, p)
+    e = torch.as_tensor(e, dtype=y.dtype, device=y.device).expand(*shp, k).reshape(-1, k)
+    s_lo, s_hi = as_s(s_lo), as_s(s_hi)
+    if bool((s_lo > s_hi).any()):
+        raise ParameterError("slab bounds have s_lo > s_hi somewhere; expected s_lo <= s_hi")
+    x, lam, empty = _project_box_rows(y, E, e, lo, hi, max_iter)
+    mu = torch.zeros_like(s_lo)
+    gx = (g * x).sum(-1)
+    scale_g = ((g.abs() * torch.maximum(lo.abs(), hi.abs())).sum(-1)
+               + torch.nan_to_num(torch.maximum(s_lo.abs(), s_hi.abs()), posinf=0.0) + 1.0)
+    tol_g = _tolerance(y.dtype) * scale_g
+    above = (gx > s_hi + tol_g) & ~empty
+    below = (gx < s_lo - tol_g) & ~empty
+    need = (above | below).nonzero().flatten()
+    if need.numel() > 0:
+        target = torch.where(above[need], s_hi[need], s_lo[need])
+        E2 = torch.cat([E[need], g[need, None, :]], -2)
+        e2 = torch.cat([e[need], target[:, None]], -1)
+        x2, lam2, empty2 = _project_box_rows(y[need], E2, e2, lo[need], hi[need], max_iter)
+        x, lam, mu, empty = x.clone(), lam.clone(), mu.clone(), empty.clone()
+        x[need], lam[need], mu[need], empty[need] = x2, lam2[:, :k], lam2[:, k], empty2
+    gx = (g * x).sum(-1)
+    scale_e = (E.abs() * torch.maximum(lo.abs(), hi.abs())[:, None, :]).sum(-1) + e.abs() + 1.0
+    res = torch.stack([
+        (((E * x[:, None, :]).sum(-1) - e).abs() / scale_e).amax(-1) if k else torch.zeros_like(gx),
+        (gx - s_hi).clamp(min=0) / scale_g,
+        (s_lo - gx).clamp(min=0) / scale_g,
+        (x - hi).clamp(min=0).amax(-1),
+        (lo - x).clamp(min=0).amax(-1),
+    ], -1).amax(-1)
+    empty = empty | (res > 1e3 * _tolerance(y.dtype))
+    return BoxRowsSlabProjection(x.reshape(*shp, p), lam.reshape(*shp, k), mu.reshape(shp), empty.reshape(shp),
+                                 res.reshape(shp))
+
+
+def _project_box_rows(y, E, e, lo, hi, max_iter):
+    """Projection onto box ∩ {E x = e} for rows y (R, p), E (R, k, p), e (R, k) by semismooth Newton on the
+    dual, rows independent. Each Newton direction s is followed by an exact line search: along λ + t s the
+    dual's slope ``(Eᵀs)·clip(v − t Eᵀs, lo, hi) − s·e`` is the (non-increasing, piecewise-linear) function
+    whose root the box ∩ hyperplane projection finds; where it has none the dual is unbounded along s,
+    which certifies that the set is empty. Returns (x (R, p), λ (R, k), empty (R,))."""
+    R, k, p = E.shape
+    dtype = y.dtype
+    tol = _tolerance(dtype) * ((E.abs() * torch.maximum(lo.abs(), hi.abs())[:, None, :]).sum(-1) + e.abs() + 1.0)
+    used = (E != 0).any(-1)
+    nrm = (E * E).sum(-1).amax(-1).clamp(min=torch.finfo(dtype).tiny)   # (R,) scale of the dual Hessian
+    unused = torch.diag_embed((~used).to(dtype))
+    EEt = E @ E.transpose(1, 2)
+    ridge = torch.diag_embed(torch.full_like(e, 1e-13)) * nrm[:, None, None]
+    # start: the multipliers of the projection onto the equalities alone (box left out)
+    lam = torch.linalg.solve(EEt + ridge + unused, ((E * y[:, None, :]).sum(-1) - e)[..., None])[..., 0]
+    empty = torch.zeros(R, dtype=torch.bool, device=y.device)
+    for _ in range(max_iter):
+        v = y - (E * lam[..., None]).sum(-2)
+        x = _clip(v, lo, hi)
+        F = (E * x[:, None, :]).sum(-1) - e
+        conv = (F.abs() <= tol).all(-1) | empty
+        if bool(conv.all()):
+            break
+        free = ((v > lo) & (v < hi)).to(dtype)
+        Ef = E * free[:, None, :]
+        step = torch.linalg.solve(Ef @ Ef.transpose(1, 2) + ridge + unused, F[..., None])[..., 0]
+        w = (E * step[..., None]).sum(-2)                           # Eᵀs
+        _, t_root, unbounded = _project_box_hyperplane(v, w, (step * e).sum(-1), lo, hi)
+        stop = conv | (w.abs().amax(-1) == 0)
+        empty = empty | (unbounded & ~stop)
+        t = torch.where(stop | unbounded, torch.zeros_like(t_root), t_root.clamp(min=0))
+        lam = lam + t[:, None] * step
+    x = _clip(y - (E * lam[..., None]).sum(-2), lo, hi)
+    # polish the equalities on the free coordinates (exact to rounding)
+    for _ in range(2):
+        free = (x > lo) & (x < hi)
+        Ef = E * free[:, None, :].to(dtype)
+        F = e - (E * x[:, None, :]).sum(-1)
+        corr = (torch.linalg.pinv(Ef @ Ef.transpose(1, 2)) @ F[..., None])[..., 0]
+        x = _clip(x + (Ef * corr[..., None]).sum(-2), lo, hi)
+    F = (E * x[:, None, :]).sum(-1) - e
+    empty = empty | ~(F.abs() <= 1e3 * tol).all(-1)
+    return x, lam, empty

@@ -10,13 +10,19 @@ import torch
 
 from ..errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError, require_finite
 
-__all__ = ["prepare", "check_options"]
+__all__ = ["prepare", "check_options", "parse_via", "MAX_DELTA"]
+
+MAX_DELTA = 1e3   # largest weight-box margin accepted
 
 
 def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
     """Validate inputs; returns (robots list or single, qs (B,J), qg (B,J), limits (B,J,2), robot groups)."""
     if isinstance(delta, bool) or not isinstance(delta, Real) or not math.isfinite(float(delta)) or delta < 0:
         raise ParameterError(f"delta is {delta!r}; expected a finite number >= 0 (the paper uses 0.3)")
+    if float(delta) > MAX_DELTA:
+        raise ParameterError(f"delta is {delta!r}; expected at most {MAX_DELTA:g} (the paper uses 0.3): a box that "
+                             f"wide no longer keeps the search near the demonstrations and costs precision "
+                             f"(requests the box cannot meet are widened for that request only anyway)")
     dtype, device = primitive.dtype, primitive.device
     J = len(primitive.joint_names)
     qs = _as_tensor(q_start, "q_start", dtype, device)
@@ -85,6 +91,41 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
     return qs.contiguous(), qg.contiguous(), lim.contiguous(), groups
 
 
+def parse_via(via, B: int, J: int, dtype, device):
+    """Joint-space via-points ``[(t, q_t), ...]`` -> times (V,) and values (B, V, J) (NaN: joint free), or
+    (None, None) for None / an empty list. t: a number in (0, 1) (normalised time); q_t: (J,) or (B, J)
+    joint values (rad), NaN where the joint is free at t."""
+    if via is None:
+        return None, None
+    if isinstance(via, (str, bytes)) or not hasattr(via, "__iter__"):
+        raise ParameterError(f"via is {type(via).__name__}; expected a list of (t, q_t) pairs with t in (0, 1) "
+                             f"and q_t of shape ({J},) or ({B}, {J}) (rad, NaN = joint free)")
+    via = list(via)
+    if not via:
+        return None, None
+    times, values = [], []
+    for i, item in enumerate(via):
+        if not isinstance(item, (tuple, list)) or len(item) != 2:
+            raise ParameterError(f"via[{i}] is {item!r}; expected a pair (t, q_t)")
+        t, qv = item
+        if torch.is_tensor(t) and t.numel() == 1:
+            t = float(t)
+        if isinstance(t, bool) or not isinstance(t, Real) or not math.isfinite(float(t)) or not 0 < float(t) < 1:
+            raise ParameterError(f"via[{i}] has time {t!r}; expected a normalised time strictly between 0 and 1 "
+                                 f"(the start and goal are q_start and q_goal)")
+        qt = _as_tensor(qv, f"via[{i}] values", dtype, device)
+        if qt.dim() == 1:
+            qt = qt[None]
+        if qt.dim() != 2 or qt.shape[-1] != J or qt.shape[0] not in (1, B):
+            raise ShapeError(f"via[{i}] values have shape {tuple(qv.shape) if hasattr(qv, 'shape') else '?'}; "
+                             f"expected ({J},) or ({B}, {J}) joint values (rad, NaN = joint free)")
+        if bool(torch.isinf(qt).any()):
+            raise NonFiniteError(f"via[{i}] values contain inf; expected joint values in rad (NaN = joint free)")
+        times.append(float(t))
+        values.append(qt.expand(B, J))
+    return (torch.tensor(times, dtype=dtype, device=device), torch.stack(values, 1).contiguous())
+
+
 def check_options(method, steps, lr, tol, init, generator, methods) -> None:
     """Raise :class:`~torchmove.errors.ParameterError` for an optimiser option outside its range."""
     if method not in methods:
@@ -132,6 +173,10 @@ def _check_compatible(primitive, robot, i: Optional[int] = None) -> None:
         raise IncompatibleError(f"{what} {getattr(robot, 'name', '?')!r} has joints {names}; the primitive was "
                                 f"learned for {list(primitive.joint_names)} (same names in the same order "
                                 f"expected)")
+    reach = getattr(robot, "reach", None)
+    if reach is not None and not (math.isfinite(float(reach)) and float(reach) > 0):
+        raise NonFiniteError(f"{what} {getattr(robot, 'name', '?')!r} has reach {float(reach)!r}; expected a finite "
+                             f"length > 0 (m) — check the URDF's joint origins")
     pd, pdev = primitive.dtype, torch.device(primitive.device)
     rd, rdev = robot.dtype, torch.device(robot.device)
     if rd != pd or rdev != pdev:

@@ -96,7 +96,8 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             gcon = problem.constraint(q.detach(), idx)
             viol = gcon.clamp(min=0).amax((-3, -2, -1))
             grad_u = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
-            grad = (problem.N * grad_u[..., None]).sum(-2)                # tangent coordinates
+            N = problem.tangent(idx)
+            grad = (N * grad_u[..., None]).sum(-2)                        # tangent coordinates
             best.update(idx, ua.detach(), obj, viol)
             cur_obj[idx] = obj
             req_steps[idx] += 1
@@ -107,7 +108,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             vhat = va / (1 - b2 ** k)
             lra = lr_b[idx]
             step = lra[:, None, None] * mhat / (vhat.sqrt() + ADAM_EPS)
-            step_u = (problem.N * step[..., None, :]).sum(-1)
+            step_u = (N * step[..., None, :]).sum(-1)
             # --- polish phase: Adam's per-coordinate preconditioner followed by a Euclidean projection does
             # not stop exactly at the constrained optimum when weight bounds are active (its fixed points
             # are not the KKT points). Each request therefore ends with the same momentum step normalised
@@ -118,7 +119,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             if bool(pol.any()):
                 rms = vhat.mean((-2, -1), keepdim=True).sqrt()
                 step_iso = lra[:, None, None] * mhat / (rms + ADAM_EPS)
-                step_u = torch.where(pol[:, None, None], (problem.N * step_iso[..., None, :]).sum(-1), step_u)
+                step_u = torch.where(pol[:, None, None], (N * step_iso[..., None, :]).sum(-1), step_u)
                 pol_steps[idx] += pol.long()
             pa = problem.project(ua.detach() - step_u, idx)
             u[idx] = pa.x

@@ -36,7 +36,7 @@ def active_set(problem, u, g, idx, eps):
     """Binding set at u (A, J, p) for the gradient g (A, J, p): masked slots and weights at a bound whose
     Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier on the free weights) points out of
     the box; an offset slab at its bound binds when the reduced descent direction leaves it."""
-    lo, hi = problem.lo_u, problem.hi_u
+    lo, hi = problem.box(idx)
     a = problem.a_u
     tiny = torch.finfo(u.dtype).tiny
     slot = hi > lo
@@ -44,11 +44,18 @@ def active_set(problem, u, g, idx, eps):
     at_lo = (u <= lo + e) & slot
     at_hi = (u >= hi - e) & slot
     free0 = slot & ~at_lo & ~at_hi
-    af = torch.where(free0, a, torch.zeros_like(u))
-    n2 = (af * af).sum(-1)
-    lam = torch.where(n2 > tiny, -(af * g).sum(-1) / torch.where(n2 > tiny, n2, torch.ones_like(n2)),
-                      torch.zeros_like(n2))
-    gl = g + lam[..., None] * a                       # Lagrangian gradient (hyperplane multiplier)
+    if problem.n_via == 0:
+        af = torch.where(free0, a, torch.zeros_like(u))
+        n2 = (af * af).sum(-1)
+        lam = torch.where(n2 > tiny, -(af * g).sum(-1) / torch.where(n2 > tiny, n2, torch.ones_like(n2)),
+                          torch.zeros_like(n2))
+        gl = g + lam[..., None] * a                   # Lagrangian gradient (hyperplane multiplier)
+    else:   # every equality row of the joint: least-squares multipliers on the free weights
+        a = problem.rows(idx)[0]                      # (A, J, k, p)
+        Ef = a * free0[..., None, :].to(u.dtype)
+        lam = (torch.linalg.pinv(Ef @ Ef.transpose(-1, -2), hermitian=True)
+               @ -(Ef * g[..., None, :]).sum(-1)[..., None])[..., 0]
+        gl = g + (a * lam[..., None]).sum(-2)
     free = free0 | (at_lo & (gl < 0)) | (at_hi & (gl > 0))
     gs = problem.g_u
     s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
@@ -66,7 +73,10 @@ def kkt_step(H, g, free, bind_s, a, gs):
     """Newton step d (A, n) minimising gᵀd + ½ dᵀHd with d = 0 off ``free`` (A, J, p), a_j·d_j = 0 for every
     joint and g_s,j·d_j = 0 where ``bind_s`` (A, J): one Cholesky of H restricted to the free weights and
     a (2J × 2J) Schur complement for the equality multipliers. Falls back to the reduced gradient step
-    where H restricted is not positive definite."""
+    where H restricted is not positive definite. ``a``: the goal row (J, p), or every equality row of
+    each request (A, J, k, p) (then the Schur complement is ((k + 1) J)²)."""
+    if a.dim() == 4:
+        return _kkt_step_rows(H, g, free, bind_s, a, gs)
     A, J, p = free.shape
     n = J * p
     dt = g.dtype
@@ -105,7 +115,7 @@ def newton_step(problem, u, g, H, act, idx):
     bound that the (non-diagonal) step pushes out of the box, or a slab at its bound that it leaves, then
     binds too and the step is recomputed (twice at most)."""
     A, J, p = u.shape
-    a, gs = problem.a_u, problem.g_u
+    a, gs = (problem.a_u if problem.n_via == 0 else problem.rows(idx)[0]), problem.g_u
     free, bind_s = act.free, act.bind_s
     d = kkt_step(H, g, free, bind_s, a, gs)
     for _ in range(2):
@@ -120,13 +130,17 @@ def newton_step(problem, u, g, H, act, idx):
         bind_s = bind_s | s_out
         r = rows.nonzero().flatten()
         d = d.clone()
-        d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a, gs)
+        d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a if a.dim() == 2 else a[r], gs)
     return d
 
 
 def reduce(x, fr, a, gs, bind_s):
     """Per joint: x (A, J, p) projected on {v : v_i = 0 off ``fr``, a·v = 0, and g_s·v = 0 where ``bind_s``}
-    (Gram-Schmidt on the two constraint normals restricted to the free weights)."""
+    (Gram-Schmidt on the two constraint normals restricted to the free weights). Returns the projection
+    and the two (orthogonalised) normals; with rows a (A, J, k, p), the projection and the orthonormal
+    normals (A, J, k + 1, p) of :func:`_reduce_rows`."""
+    if a.dim() == 4:
+        return _reduce_rows(x, fr, a, gs, bind_s)
     tiny = torch.finfo(x.dtype).tiny
     frd = fr.to(x.dtype)
     v = a * frd
@@ -140,3 +154,59 @@ def reduce(x, fr, a, gs, bind_s):
     winv = torch.where((ww > tiny) & bind_s[..., None], 1.0 / torch.where(ww > tiny, ww, torch.ones_like(ww)),
                        torch.zeros_like(ww))
     return x1 - (x1 * w).sum(-1, keepdim=True) * winv * w, v, w * (winv > 0).to(x.dtype)
+
+
+def _reduce_rows(x, fr, E, gs, bind_s):
+    """:func:`reduce` for k equality rows E (A, J, k, p) per joint, and the slab normal where ``bind_s``:
+    modified Gram-Schmidt on the rows restricted to the free weights (a row dependent on the earlier ones,
+    to 1e-10 relative, is dropped). Returns (projection (A, J, p), orthonormal normals (A, J, k + 1, p), None)."""
+    frd = fr.to(x.dtype)
+    rows = torch.cat([E * frd[..., None, :], (gs * frd * bind_s[..., None].to(x.dtype))[..., None, :]], -2)
+    Q = []
+    for i in range(rows.shape[-2]):
+        w = rows[..., i, :]
+        n0 = (w * w).sum(-1, keepdim=True)
+        for qj in Q:
+            w = w - (w * qj).sum(-1, keepdim=True) * qj
+        n2 = (w * w).sum(-1, keepdim=True)
+        ok = (n2 > 1e-20 * n0) & (n2 > torch.finfo(x.dtype).tiny)
+        Q.append(torch.where(ok, w / torch.where(ok, n2, torch.ones_like(n2)).sqrt(), torch.zeros_like(w)))
+    xf = x * frd
+    for q in Q:
+        xf = xf - (xf * q).sum(-1, keepdim=True) * q
+    return xf, torch.stack(Q, -2), None
+
+
+def _kkt_step_rows(H, g, free, bind_s, E, gs):
+    """:func:`kkt_step` with k equality rows E (A, J, k, p) per joint (goal and via-points)."""
+    A, J, p = free.shape
+    n = J * p
+    k1 = E.shape[-2] + 1
+    dt = g.dtype
+    pg, Q, _ = _reduce_rows(g.reshape(A, J, p), free, E, gs, bind_s)
+    f = free.reshape(A, n)
+    eye = torch.eye(n, dtype=dt, device=g.device)
+    Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)
+    L, info = torch.linalg.cholesky_ex(Hr)
+    bad = info != 0
+    if bool(bad.any()):
+        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    # columns: the gradient, then normal i of joint j on joint j's block as column 1 + i J + j
+    jj = torch.arange(J, device=g.device)
+    R = torch.zeros(A, J, p, 1 + k1 * J, dtype=dt, device=g.device)
+    R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
+    for i in range(k1):
+        R[:, jj, :, 1 + i * J + jj] = Q[:, :, i, :].transpose(0, 1)
+    R = R.view(A, n, 1 + k1 * J)
+    C = R[..., 1:]
+    X = torch.cholesky_solve(R, L)
+    Xg, XC = X[..., :1], X[..., 1:]
+    S = C.transpose(1, 2) @ XC
+    unused = ((Q * Q).sum(-1) == 0).transpose(1, 2).reshape(A, k1 * J)
+    S.diagonal(dim1=-2, dim2=-1).add_(unused.to(dt))
+    LS, info_s = torch.linalg.cholesky_ex(S)
+    bad = bad | (info_s != 0)
+    mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
+    d = -(Xg + XC @ mu)[..., 0]
+    ok = ~bad & torch.isfinite(d).all(-1)
+    return torch.where(ok[:, None], d, -pg.reshape(A, n))

@@ -428,9 +428,9 @@ def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
 
 def _project_trial(problem, y, idx):
     """:meth:`Problem.project` of trial points y (A, J, p), computed only for the rows that leave the box or
-    a slab or drift off a goal hyperplane by more than rounding (the others are feasible as they are:
+    a slab or drift off an equality row by more than rounding (the others are feasible as they are:
     steps keep the hyperplanes to rounding)."""
-    lo, hi = problem.lo_u, problem.hi_u
+    lo, hi = problem.box(idx)
     a, gs = problem.a_u, problem.g_u
     tol = 8 * torch.finfo(y.dtype).eps
     r = problem.r[idx]
@@ -438,6 +438,10 @@ def _project_trial(problem, y, idx):
     gy = (gs * y).sum(-1)
     ok = (((y >= lo) & (y <= hi)).all(-1) & (gy >= problem.s_lo[idx]) & (gy <= problem.s_hi[idx])
           & ((ay - r).abs() <= tol * ((a * y).abs().sum(-1) + r.abs() + 1.0)))
+    if problem.n_via > 0:   # and the via-point rows
+        E, e = problem.via_E[idx], problem.via_e[idx]
+        Ey = E * y[..., None, :]
+        ok = ok & ((Ey.sum(-1) - e).abs() <= tol * (Ey.abs().sum(-1) + e.abs() + 1.0)).all(-1)
     rows = (~ok.all(-1)).nonzero().flatten()
     if rows.numel() == 0:
         return y
@@ -458,8 +462,9 @@ def _fallback_step(problem, u, g, d, rad, idx):
     tiny = torch.finfo(u.dtype).tiny
     inf = torch.full_like(u, math.inf)
     # largest α in (0, 1] with lo <= u + α d <= hi and the slabs kept
-    up = torch.where(dj > tiny, (problem.hi_u - u) / torch.where(dj > tiny, dj, torch.ones_like(dj)), inf)
-    dn = torch.where(dj < -tiny, (problem.lo_u - u) / torch.where(dj < -tiny, dj, -torch.ones_like(dj)), inf)
+    lo, hi = problem.box(idx)
+    up = torch.where(dj > tiny, (hi - u) / torch.where(dj > tiny, dj, torch.ones_like(dj)), inf)
+    dn = torch.where(dj < -tiny, (lo - u) / torch.where(dj < -tiny, dj, -torch.ones_like(dj)), inf)
     a_box = torch.minimum(up, dn).clamp(min=0).amin((-2, -1))
     gs = problem.g_u
     sd_ = (gs * dj).sum(-1)

@@ -1,0 +1,58 @@
+"""Property test: a request's result does not depend on the other requests in its batch (issue 12), for
+both optimisers, feasible or not, on the stand-in primitive (whose objective is exactly row-independent,
+so any dependence would come from the optimisers themselves)."""
+from __future__ import annotations
+
+import pathlib
+import sys
+import warnings
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from torchmove.generation import generate
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from test_generation import FakePrimitive, FakeRobot  # noqa: E402
+
+F64 = torch.float64
+
+
+def _batch(seed, B):
+    """Random requests: most ordinary, some with a start outside the limits, a goal outside the weight box,
+    or limits no movement meets."""
+    g = torch.Generator().manual_seed(seed)
+    qs = torch.rand(B, 3, generator=g, dtype=F64) * 0.4 - 0.2
+    qg = qs + 0.3 + 0.2 * torch.randn(B, 3, generator=g, dtype=F64)
+    lim = torch.tensor([[-3.0, 3.0]] * 3, dtype=F64).repeat(B, 1, 1)
+    kind = torch.randint(0, 6, (B,), generator=g)
+    for b in range(B):
+        if kind[b] == 1:
+            lim[b, 0, 0] = float(qs[b, 0]) + 0.1                      # start below the lower limit
+        elif kind[b] == 2:
+            qg[b, 2] = qs[b, 2] + 20.0                                # goal outside the weight box
+            lim[b, 2] = torch.tensor([-100.0, 100.0])
+        elif kind[b] == 3:
+            lo, hi = sorted((float(qs[b, 1]), float(qg[b, 1])))
+            lim[b, 1] = torch.tensor([lo - 1e-3, hi + 1e-3])          # limits no movement meets
+    return qs, qg, lim
+
+
+@pytest.mark.parametrize("method", ["quasi-newton", pytest.param("adam", marks=pytest.mark.xfail(
+    run=False, reason="Adam's iterates still depend on the batch at the rounding level (2.3e-10 rad measured "
+                      "on the stand-in, seed=2786, B=4, pick=0): issue 12 Deliver 4 open for Adam"))])
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10**6), B=st.integers(2, 12), pick=st.integers(0, 11))
+def test_request_alone_equals_in_batch(method, seed, B, pick):
+    prim, robot = FakePrimitive(), FakeRobot()
+    qs, qg, lim = _batch(seed, B)
+    b = pick % B
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # the infeasible requests warn; not the subject here
+        big = generate(prim, robot, qs, qg, joint_limits=lim, method=method)
+        one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim[b:b + 1], method=method)
+    torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10, rtol=0)
+    assert one.status[0] == big.status[b]
+    assert bool(one.feasible[0]) == bool(big.feasible[b])
