@@ -28,15 +28,21 @@ class FakeBasis:
         t = torch.linspace(0, 1, M, dtype=F64)
         self.t = t
         g = torch.Generator().manual_seed(1)
-        m = torch.randn(2, J, generator=g, dtype=F64) * 0.3
-        self._mean = (m[0] + t[:, None] * m[1]).to(dtype)
-        comps = torch.stack([torch.sin((i + 1) * math.pi * t) + 0.3 * t ** (i + 1) for i in range(p)], -1)
-        self._comp = (comps[:, None, :] * (1 + 0.1 * torch.arange(J, dtype=F64))[None, :, None]).to(dtype)
+        self._m = torch.randn(2, J, generator=g, dtype=F64) * 0.3
+        self._mean, self._comp = self._at(t)
         self.pmax = torch.ones(J, p, dtype=dtype)
 
+    def _at(self, t):
+        t = torch.as_tensor(t, dtype=F64)
+        m = self._m
+        comps = torch.stack([torch.sin((i + 1) * math.pi * t) + 0.3 * t ** (i + 1) for i in range(self.n_components)],
+                            -1)
+        comp = comps[:, None, :] * (1 + 0.1 * torch.arange(self.n_joints, dtype=F64))[None, :, None]
+        return (m[0] + t[:, None] * m[1]).to(self.dtype), comp.to(self.dtype)
+
     def evaluate(self, t=None, derivative=0):
-        assert t is None and derivative == 0
-        return self._mean, self._comp
+        assert derivative == 0
+        return (self._mean, self._comp) if t is None else self._at(t)
 
     def bounds(self, delta=0.3, offset_bound=math.pi / 2):
         if delta < 0:
@@ -46,7 +52,8 @@ class FakeBasis:
 
     def trajectory(self, w, t=None, derivative=0):
         p = self.n_components
-        return torch.einsum("tjp,...jp->...tj", self._comp, w[..., :p]) + self._mean + w[..., None, :, p]
+        mean, comp = self.evaluate(t)
+        return torch.einsum("tjp,...jp->...tj", comp.to(w.dtype), w[..., :p]) + mean.to(w.dtype) + w[..., None, :, p]
 
     def interpolate(self, qs, qg, dq_start=0.0, dq_goal=0.0):
         return torch.zeros(qs.shape[0], self.n_joints, self.n_components + 1, dtype=self.dtype)
@@ -155,7 +162,7 @@ def test_infeasible_requests_do_not_disturb_others():
     lim_bad[3, 2, 1] = 60.0
     lim_bad[4, 1] = torch.stack([qs_bad[4, 1].minimum(qg_bad[4, 1]) - 1e-3,
                                  qs_bad[4, 1].maximum(qg_bad[4, 1]) + 1e-3])  # limits no weights can meet
-    res = generate(prim, robot, qs_bad, qg_bad, joint_limits=lim_bad)
+    res = generate(prim, robot, qs_bad, qg_bad, joint_limits=lim_bad, strict_box=True)
     assert res.feasible.tolist() == [True, False, True, False, False, True]
     for name in ("q", "weights", "log_likelihood", "boundary_error", "limit_violation"):
         assert torch.isfinite(getattr(res, name)).all(), name
@@ -368,13 +375,13 @@ def test_quasi_newton_few_evaluations_and_batch_independence(hand_raise):
         assert int(one.request_steps[0]) == int(res.request_steps[b])
 
 
-def test_batch_last_objective_matches_generic_path(hand_raise, monkeypatch):
+def test_fused_objective_matches_generic_path(hand_raise):
     """The fused objective (layout (J, M, A), hand-written backward) equals Robot.task_features +
     GaussianHMM.log_prob through autograd, and generation gives the same movements with either."""
     import torchmove.generation as G
-    from torchmove._batch_last import batch_last_objective
+    from torchmove.generation.objective import fused_objective
     prim, robot, lim, q = hand_raise
-    fast = batch_last_objective(prim, robot)
+    fast = fused_objective(prim, robot)
     assert fast is not None
     g = torch.Generator().manual_seed(0)
     A = 7
@@ -388,12 +395,15 @@ def test_batch_last_objective_matches_generic_path(hand_raise, monkeypatch):
     torch.testing.assert_close(g2.permute(2, 1, 0), gr, atol=1e-10 * float(gr.abs().max()), rtol=0)
     qs, qg = hand_raise_requests(q, lim, 6, seed=9)
     res = generate(prim, robot, qs, qg, joint_limits=lim)
-    monkeypatch.setattr(G, "batch_last_objective", lambda p, r: None)
-    ref = generate(prim, robot, qs, qg, joint_limits=lim)
+    ref = generate(prim, robot, qs, qg, joint_limits=lim, fused=False)
     torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, atol=1e-6, rtol=0)
     torch.testing.assert_close(res.q, ref.q, atol=1e-6, rtol=0)
     # where it does not apply, generation uses the generic objective
-    assert batch_last_objective(FakePrimitive(), FakeRobot()) is None
+    assert fused_objective(FakePrimitive(), FakeRobot()) is None
+    with pytest.raises(IncompatibleError, match="fused"):
+        generate(FakePrimitive(), FakeRobot(), *_fake_requests(2), fused=True)
+    with pytest.raises(ParameterError, match="fused"):
+        generate(prim, robot, qs, qg, joint_limits=lim, fused="yes")
 
 
 @pytest.mark.slow
