@@ -8,7 +8,7 @@ import torchmove as tm
 L = pytest.importorskip("lightning")
 from torchmove.lightning import AmortizedData, AmortizedGenerator, robot_features, sample_requests  # noqa: E402
 from torchmove.lightning.amortized import _project  # noqa: E402
-from torchmove.projection import project_box_hyperplane_slab  # noqa: E402
+from torchmove.generation.projection import project_box_hyperplane_slab  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -30,10 +30,8 @@ from ._specs import as_dtype, load_primitive, load_robot
 from .loss import NaturalnessLoss
 from .requests import sample_requests
 
-try:  # the projection may move into torchmove.generation
-    from ..projection import project_box_hyperplane_slab
-except ImportError:  # pragma: no cover
-    from ..generation import project_box_hyperplane_slab  # type: ignore
+from ..generation.problem import build_problem
+from ..generation.projection import project_box_hyperplane_slab
 
 __all__ = ["AmortizedGenerator", "AmortizedData", "robot_features"]
 
@@ -50,20 +48,12 @@ def robot_features(robot, dtype=None) -> torch.Tensor:
     return f if dtype is None else f.to(dtype)
 
 
-def _build_problem():
-    try:
-        from ..generation import build_problem
-    except ImportError:  # pragma: no cover - the generation package may name it differently
-        from ..generation.problem import build_problem  # type: ignore
-    return build_problem
-
-
 def _project(u, st, r, s_lo, s_hi):
     """Exact projection of u (B, J, p) onto box ∩ hyperplane ∩ slab, per (request, joint).
 
     When the Euclidean projection onto the hyperplane alone lies in the box and the slab it is the
     projection onto their intersection (a subset of the hyperplane); only the other (request, joint) pairs
-    go through :func:`torchmove.projection.project_box_hyperplane_slab`."""
+    go through :func:`torchmove.generation.projection.project_box_hyperplane_slab`."""
     a, g, lo, hi = st["a_u"], st["g_u"], st["lo_u"], st["hi_u"]
     free = hi > lo
     y = torch.where(free, u, torch.zeros_like(u))
@@ -138,7 +128,7 @@ class AmortizedGenerator(LightningModule):
             basis = self.primitive.basis
             z = torch.zeros(1, self.J, dtype=dtype, device=device)
             inf = torch.full_like(z, math.inf)
-            P = _build_problem()(basis, z, z, -inf, inf, self.delta)
+            P = build_problem(basis, z, z, -inf, inf, self.delta)
             mean_t, _ = basis.evaluate(None)
             lo_w, hi_w = basis.bounds(self.delta)
             st = dict(a_u=P.a_u, g_u=P.g_u, lo_u=P.lo_u, hi_u=P.hi_u, scale=P.scale, mean0=P.mean0, comp0=P.comp0,
@@ -199,7 +189,7 @@ class AmortizedGenerator(LightningModule):
         rb = robot if robot is not None and not torch.is_tensor(robot) else self.robot
         lim = rb.joint_limits.to(q_start)
         B = q_start.shape[0]
-        problem = _build_problem()(self.primitive.basis, q_start, q_goal, lim[:, 0].expand(B, -1),
+        problem = build_problem(self.primitive.basis, q_start, q_goal, lim[:, 0].expand(B, -1),
                                    lim[:, 1].expand(B, -1), self.delta)
         u = self.normalised_weights(q_start, q_goal, robot)
         return problem.q(u), problem.weights(u), problem
@@ -294,7 +284,7 @@ class AmortizedData(LightningDataModule):
             rb = load_robot(name, self.dtype)
             qs, qg = sample_requests(prim, n, seed=seed + 1000 * k, spread=self.spread, joint_limits=rb.joint_limits)
             res = tm.generate(prim, rb, qs, qg, delta=self.delta)
-            P = _build_problem()(prim.basis, qs, qg, rb.joint_limits[:, 0].expand(n, -1),
+            P = build_problem(prim.basis, qs, qg, rb.joint_limits[:, 0].expand(n, -1),
                                  rb.joint_limits[:, 1].expand(n, -1), self.delta)
             u = res.weights[..., :-1] / P.scale
             parts.append({"q_start": qs, "q_goal": qg, "robot": torch.full((n,), k, dtype=torch.long), "u": u,
