@@ -97,7 +97,7 @@ def test_cli_bad_input_is_a_clear_error_not_a_traceback(tmp_path, capsys):
     # three joint values for a four-joint primitive
     assert cli_main(["generate", str(prim_path), "--start", "0,0,0", "--goal", "3,0,0,0", "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "q_start" in err and "(B, 4)" in err
+    assert "--start" in err and "4 joint values" in err
     assert cli_main(["generate", str(prim_path), "--no-progress"]) == 2
     assert "--start" in capsys.readouterr().err
 
@@ -109,12 +109,15 @@ def test_cli_learn_defaults_meet_new_boundary_values_and_report_infeasible(tmp_p
     assert "4 components explain" in capsys.readouterr().out
     # the README's example request
     assert cli_main(["generate", str(prim_path), "--robot", "humanoid2", "--start", "0.1,0,0,0",
-                     "--goal", "3.0,0,0,0", "--elbow-limit", "120", "--out", str(tmp_path / "m.npz"),
+                     "--goal", "3.0,0,0,0", "--elbow-limit", "2.0944", "--out", str(tmp_path / "m.npz"),
                      "--no-progress"]) == 0
     # a goal outside the joint limits: reported, best effort saved, exit code 3
     assert cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "3.5,0,0,0",
                      "--out", str(tmp_path / "m2.npz"), "--no-progress"]) == 3
-    assert "infeasible" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    # the reason names the joint, its value and the limit; no advice about components
+    assert "could not be met" in err and "shoulder_abduction" in err and "3.5" in err and "limit" in err
+    assert "--components" not in err
     assert (tmp_path / "m2.npz").is_file()
 
 

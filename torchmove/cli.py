@@ -5,23 +5,208 @@
     torchmove learn  --out prim.pt ...  learn a primitive from demonstrations (synthetic, NPZ or CSV)
     torchmove info   prim.pt            what a saved primitive holds
     torchmove generate prim.pt ...      natural movements for a robot, saved as NPZ (+ a figure)
+    torchmove generate-many CONFIG      a large generation job on Lightning (when the build has it)
+
+Units: joint values and limits in radians everywhere; normalised time in [0, 1].
+Exit codes: 0 done; 2 bad input (one line on stderr naming the option, what was wrong and what is
+expected); 3 some requests infeasible (their reasons on stderr, the best effort saved).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import inspect
 import math
 import os
+import re
 import sys
 from pathlib import Path
 
+from . import defaults
 from .errors import TorchmoveError
 
+TWO_PI = 2.0 * math.pi
+NPZ_SUFFIXES = (".npz",)
+PRIMITIVE_SUFFIXES = (".pt", ".pth")
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+MAX_REASONS = 10  # reasons printed per run on exit 3 (the rest are counted)
 
-def _floats(text: str) -> list[float]:
+
+class UsageError(TorchmoveError, ValueError):
+    """A command-line argument or path is wrong (the message starts with the option's name)."""
+
+
+class _ParseError(Exception):
+    """argparse's own complaint (unknown option, missing value, bad type), kept to one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse prints usage + message and exits; we want one line
+        raise _ParseError(f"{self.prog}: error: {message}")
+
+
+def _bad(option: str, what: str, expected: str) -> UsageError:
+    return UsageError(f"{option}: {what}; expected {expected}")
+
+
+# ------------------------------------------------------------------------------------------- value types
+_NUMBER_START = re.compile(r"^-(\d|\.\d|nan\b|inf)", re.IGNORECASE)
+# options whose value may start with "-" (a negative number or a list starting with one)
+_NUMERIC_OPTIONS = {"--start", "--goal", "--via", "--elbow-limit", "--delta"}
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--start -0.1,0,0,0`` -> ``--start=-0.1,0,0,0`` (argparse takes "-0.1,0,0,0" for an option)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in _NUMERIC_OPTIONS and i + 1 < len(argv) and _NUMBER_START.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
+def _number(text: str, what: str, allow_nan: bool = False) -> float:
+    t = text.strip()
+    if allow_nan and t.lower() in ("", "nan"):
+        return math.nan
     try:
-        return [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+        v = float(t)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers (radians), got {text!r}")
+        raise argparse.ArgumentTypeError(f"{t!r} is not a number; expected {what}") from None
+    if not math.isfinite(v) and not (allow_nan and math.isnan(v)):
+        raise argparse.ArgumentTypeError(f"{t!r} is not finite; expected {what}")
+    return v
+
+
+def joint_values(text: str) -> list[float]:
+    """``"0.1,-0.2,0,0"`` -> [0.1, -0.2, 0.0, 0.0] (finite radians, one per joint)."""
+    parts = text.replace(" ", "").split(",")
+    if not text.strip() or any(p == "" for p in parts):
+        raise argparse.ArgumentTypeError(f"{text!r} has an empty entry; expected comma-separated joint values "
+                                         f"in radians, e.g. 0.1,-0.2,0,0")
+    return [_number(p, "finite joint values in radians, e.g. 0.1,-0.2,0,0") for p in parts]
+
+
+def via_point(text: str) -> tuple[float, list[float]]:
+    """``"0.5:1.2,nan,,0.3"`` -> (0.5, [1.2, nan, nan, 0.3]): normalised time, joint values (rad; NaN = free)."""
+    expected = "T:Q1,Q2,... with 0 < T < 1 (normalised time) and one value per joint in radians (nan or empty = free)"
+    if text.count(":") != 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not of the form T:Q1,Q2,...; expected {expected}")
+    t_text, q_text = text.split(":")
+    t = _number(t_text, "a normalised time 0 < T < 1")
+    if not 0.0 < t < 1.0:
+        raise argparse.ArgumentTypeError(f"time {t} is outside (0, 1); expected {expected} (the start and goal "
+                                         f"are --start and --goal)")
+    q = [_number(p, expected, allow_nan=True) for p in q_text.split(",")]
+    if all(math.isnan(v) for v in q):
+        raise argparse.ArgumentTypeError(f"{text!r} fixes no joint; expected {expected}, at least one value given")
+    return t, q
+
+
+def radians_limit(text: str) -> float:
+    v = _number(text, "an angle in radians")
+    if abs(v) > TWO_PI:
+        raise argparse.ArgumentTypeError(f"{v} looks like degrees; this option is in radians (e.g. "
+                                         f"{math.radians(v) if abs(v) <= 360 else 2.0944:.4f} rad = "
+                                         f"{min(abs(v), 360):g} deg), at most 2 pi")
+    return v
+
+
+def _int_in(lo: int, hi: int | None = None, what: str = "") -> callable:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; expected {what}") from None
+        if v < lo or (hi is not None and v > hi):
+            rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+            raise argparse.ArgumentTypeError(f"{v} is out of range; expected {what} {rng}".replace("  ", " "))
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _float_in(lo: float, hi: float, what: str, lo_open: bool = False) -> callable:
+    def parse(text: str) -> float:
+        v = _number(text, what)
+        if v < lo or v > hi or (lo_open and v == lo):
+            raise argparse.ArgumentTypeError(f"{v} is out of range; expected {what} in "
+                                             f"{'(' if lo_open else '['}{lo:g}, {hi:g}]")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+def _name_list(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",")]
+    if not text.strip() or any(not n for n in names):
+        raise argparse.ArgumentTypeError(f"{text!r} has an empty name; expected comma-separated joint names")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"{text!r} repeats a name; expected distinct joint names")
+    return names
+
+
+# ------------------------------------------------------------------------------------------------ paths
+def _input_file(option: str, path: str, what: str) -> Path:
+    p = Path(path)
+    if not str(path).strip():
+        raise _bad(option, "the path is empty", what)
+    if p.is_dir():
+        raise _bad(option, f"{path!r} is a folder", what)
+    if not p.is_file():
+        raise _bad(option, f"{path!r} does not exist", what)
+    if not os.access(p, os.R_OK):
+        raise _bad(option, f"{path!r} is not readable", what)
+    return p
+
+
+def _output_file(option: str, path: str, suffixes: tuple[str, ...], what: str) -> Path:
+    """Check that ``path`` can be written (before any long computation), without leaving a file behind."""
+    p = Path(path)
+    expected = f"a {what} path ending in {' or '.join(suffixes)} in an existing folder"
+    if not str(path).strip():
+        raise _bad(option, "the path is empty", expected)
+    if p.is_dir():
+        raise _bad(option, f"{path!r} is a folder", expected)
+    if p.suffix.lower() not in suffixes:
+        raise _bad(option, f"{path!r} ends in {p.suffix or 'no suffix'!r}", expected)
+    parent = p.resolve().parent
+    if not parent.is_dir():
+        raise _bad(option, f"the folder {str(p.parent)!r} does not exist" if not parent.exists()
+                   else f"{str(p.parent)!r} is not a folder", expected)
+    existed = p.exists()
+    try:
+        with open(p, "ab"):
+            pass
+    except OSError as exc:
+        raise _bad(option, f"cannot write {path!r} ({exc.strerror or exc})", expected) from None
+    if not existed:
+        with contextlib.suppress(OSError):
+            p.unlink()
+    return p
+
+
+@contextlib.contextmanager
+def _about(option: str):
+    """Errors from the library inside this block are reported as being about ``option``."""
+    try:
+        yield
+    except UsageError:
+        raise
+    except (TorchmoveError, OSError) as exc:
+        raise UsageError(f"{option}: {_one_line(exc)}") from exc
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) if not isinstance(exc, OSError) or not exc.strerror else f"{exc.strerror}: {exc.filename}"
+    return " ".join(text.split())
 
 
 def _set_threads(n: int | None) -> None:
@@ -31,10 +216,19 @@ def _set_threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
+# ------------------------------------------------------------------------------------------- commands
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
-    report = run_demo(kind=args.kind, out_dir=args.out, n_demos=args.demos, n_requests=args.requests,
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise _bad("--out", f"{args.out!r} is a file", "a folder (created if missing) for the figure and primitive")
+    with _about("--out"):
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".torchmove-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    report = run_demo(kind=args.kind, out_dir=out, n_demos=args.demos, n_requests=args.requests,
                       seed=args.seed, progress=not args.no_progress, plot=not args.no_plot)
     print(report.render())
     return 0
@@ -53,7 +247,7 @@ def cmd_robots(args) -> int:
     return 0
 
 
-def _robot(spec: str, end_link: str):
+def _robot(option: str, spec: str, end_link: str):
     """A bundled robot by name, or a URDF file."""
     from . import robots
     from .kinematics import Robot
@@ -61,40 +255,93 @@ def _robot(spec: str, end_link: str):
     if spec in robots.names():
         return robots.load(spec)
     if not Path(spec).is_file():
-        raise TorchmoveError(f"robot {spec!r} is neither a bundled robot ({', '.join(robots.names())}) nor a URDF file")
-    return Robot.from_urdf(spec, end_link=end_link)
+        raise _bad(option, f"{spec!r} is neither a bundled robot nor a URDF file",
+                   f"one of {', '.join(robots.names())} or the path of a .urdf file")
+    with _about(option):
+        return Robot.from_urdf(spec, end_link=end_link)
 
 
-def _writable(path: str) -> None:
-    parent = Path(path).resolve().parent
-    if not parent.is_dir():
-        raise TorchmoveError(f"cannot write {path!r}: the folder {str(parent)!r} does not exist")
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _plain_demos(path: Path, joint_names: list[str]):
+    """Fallback for builds whose ``data.load`` has no ``joint_names``: an NPZ with ``q`` (N, M, J) or (M, J)
+    radians, or a CSV of numbers with J columns (one execution; an optional header row of names)."""
+    import numpy as np
+
+    from .data import Demonstrations
+
+    expected = f"an NPZ with an array q of shape (N, M, {len(joint_names)}) or a CSV of {len(joint_names)} numeric columns"
+    try:
+        if path.suffix.lower() == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                if "q" not in z.files:
+                    raise _bad("--data", f"{str(path)!r} has no array q (it has {', '.join(z.files) or 'nothing'})",
+                               expected)
+                q = np.asarray(z["q"])
+        else:
+            rows = path.read_text(encoding="utf-8").splitlines()
+            rows = [r for r in rows if r.strip() and not r.lstrip().startswith("#")]
+            if rows and not _is_number(rows[0].split(",")[0]):
+                rows = rows[1:]  # a header row
+            q = np.array([[float(c) for c in r.split(",")] for r in rows], dtype=np.float64)
+    except UsageError:
+        raise
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise _bad("--data", f"{str(path)!r} could not be read ({_one_line(exc)})", expected) from None
+    if q.dtype.kind not in "fiu":
+        raise _bad("--data", f"{str(path)!r} holds {q.dtype} values", expected)
+    if q.ndim == 2:
+        q = q[None]
+    if q.ndim != 3 or q.shape[-1] != len(joint_names):
+        raise _bad("--data", f"{str(path)!r} holds an array of shape {q.shape} for {len(joint_names)} joint names",
+                   expected)
+    return Demonstrations(q.astype(np.float64), joint_names)
 
 
 def _load_demos(args):
     from . import data
 
     if args.synthetic:
-        return data.synthetic(args.synthetic, n=args.demos, seed=args.seed)
-    if args.data:
-        return data.load(args.data)
-    raise TorchmoveError("give the demonstrations: --synthetic hand_raise|figure3, or --data FILE (.npz/.csv)")
+        if args.joint_names:
+            raise _bad("--joint-names", "given with --synthetic", "it only with --data (a plain NPZ or CSV file)")
+        with _about("--demos"):
+            return data.synthetic(args.synthetic, n=args.demos, seed=args.seed)
+    path = _input_file("--data", args.data, "a demonstrations file (.npz or .csv)")
+    if path.suffix.lower() not in (".npz", ".csv"):
+        raise _bad("--data", f"{args.data!r} ends in {path.suffix or 'no suffix'!r}", "a .npz or .csv file")
+    if args.joint_names:
+        if "joint_names" in inspect.signature(data.load).parameters:
+            with _about("--data"):
+                return data.load(path, joint_names=args.joint_names)
+        return _plain_demos(path, args.joint_names)
+    try:
+        return data.load(path)
+    except TorchmoveError as exc:
+        raise UsageError(f"--data: {_one_line(exc)} (a plain file of joint trajectories needs --joint-names "
+                         f"a,b,c,...)") from exc
 
 
 def cmd_learn(args) -> int:
-    from .demo import N_STATES
     from .primitive import MovementPrimitive
 
-    _writable(args.out)
+    out = _output_file("--out", args.out, PRIMITIVE_SUFFIXES, "primitive file")
+    demonstrator = _robot("--demonstrator", args.demonstrator, args.end_link)
     demos = _load_demos(args)
-    demonstrator = _robot(args.demonstrator, args.end_link)
-    n_states = args.states or N_STATES.get(args.synthetic or "", 5)
+    n_states = args.states or defaults.N_STATES_BY_MOVEMENT.get(args.synthetic or "", defaults.N_STATES)
     components = None if args.components == 0 else args.components
-    prim = MovementPrimitive.learn(demos, demonstrator, n_states=n_states, variance=args.variance,
-                                   n_components=components, M=args.M, progress=not args.no_progress)
-    prim.save(args.out)
+    with _about("--data" if args.data else "--synthetic"):
+        prim = MovementPrimitive.learn(demos, demonstrator, n_states=n_states, variance=args.variance,
+                                       n_components=components, M=args.M, progress=not args.no_progress)
+    with _about("--out"):
+        prim.save(out)
     print(f"learned from {len(demos)} demonstrations: {prim.hmm.n_states} states, "
-          f"up to {prim.basis.n_components} components per joint; saved {args.out}")
+          f"up to {prim.basis.n_components} components per joint; saved {out}")
     _print_summary(prim)
     return 0
 
@@ -111,13 +358,148 @@ def _print_summary(prim) -> None:
               f"of the variance")
 
 
-def cmd_info(args) -> int:
+def _load_primitive(path: str):
     from .primitive import MovementPrimitive
 
-    prim = MovementPrimitive.load(args.primitive)
+    p = _input_file("primitive", path, "a primitive file written by torchmove learn (.pt)")
+    with _about(f"primitive {path!r}"):
+        return MovementPrimitive.load(p)
+
+
+def cmd_info(args) -> int:
+    prim = _load_primitive(args.primitive)
     print(f"{args.primitive}: {prim.hmm.n_states}-state HMM, {prim.basis.n_components} components per joint")
     _print_summary(prim)
     return 0
+
+
+def _read_requests(path: str, n_joints: int):
+    """``q_start``, ``q_goal`` (B, J) float64 arrays from an NPZ file, every defect named."""
+    import zipfile
+
+    import numpy as np
+
+    option = "--requests"
+    expected = f"an NPZ with numeric arrays q_start and q_goal of shape (B, {n_joints}), B >= 1, in radians"
+    p = _input_file(option, path, expected)
+    if p.suffix.lower() != ".npz":
+        raise _bad(option, f"{path!r} ends in {p.suffix or 'no suffix'!r}", expected)
+    if not zipfile.is_zipfile(p):
+        raise _bad(option, f"{path!r} is not an NPZ (zip) file", expected)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            missing = [k for k in ("q_start", "q_goal") if k not in z.files]
+            if missing:
+                raise _bad(option, f"{path!r} lacks {', '.join(missing)} (it has: {', '.join(z.files) or 'nothing'})",
+                           expected)
+            arrays = {k: z[k] for k in ("q_start", "q_goal")}
+    except UsageError:
+        raise
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise _bad(option, f"{path!r} could not be read ({_one_line(exc)})", expected) from None
+    for k, a in arrays.items():
+        if a.dtype.kind not in "fiu":
+            raise _bad(option, f"{k} in {path!r} holds {a.dtype} values", expected)
+        if a.ndim == 1:
+            a = a[None]
+        if a.ndim != 2 or a.shape[0] == 0 or a.shape[1] != n_joints:
+            raise _bad(option, f"{k} in {path!r} has shape {np.shape(arrays[k])}", expected)
+        bad = ~np.isfinite(a)
+        if bad.any():
+            i, j = (int(v) for v in np.argwhere(bad)[0])
+            raise _bad(option, f"{k}[{i}, {j}] in {path!r} is {a[i, j]}", expected + " (finite)")
+        arrays[k] = a.astype(np.float64)
+    if arrays["q_start"].shape != arrays["q_goal"].shape:
+        raise _bad(option, f"q_start {arrays['q_start'].shape} and q_goal {arrays['q_goal'].shape} in {path!r} differ",
+                   expected)
+    return arrays["q_start"], arrays["q_goal"]
+
+
+def _match_boundary():
+    """The public hand-position matching of boundary values, if this build has it."""
+    import torchmove
+
+    for name in ("match_boundary", "match_boundary_values"):
+        try:
+            fn = getattr(torchmove, name)
+        except AttributeError:
+            continue
+        if callable(fn):
+            return fn
+    return None
+
+
+def _limits_reasons(q_start, q_goal, limits, names) -> list[str | None]:
+    """Per request: the first start/goal value outside the limits, as text (None when inside)."""
+    out: list[str | None] = []
+    for b in range(q_start.shape[0]):
+        msg = None
+        for which, q in (("start", q_start), ("goal", q_goal)):
+            for j, n in enumerate(names):
+                v, lo, hi = float(q[b, j]), float(limits[j, 0]), float(limits[j, 1])
+                if v < lo - 1e-12 or v > hi + 1e-12:
+                    side, lim = ("below its lower", lo) if v < lo else ("above its upper", hi)
+                    msg = f"{which}_outside_limits: {which} {n} = {v:.4f} rad is {side} limit {lim:.4f} rad"
+                    break
+            if msg:
+                break
+        out.append(msg)
+    return out
+
+
+def _reasons(res, q_start, q_goal, limits, names, delta) -> list[tuple[int, str]]:
+    """(request, reason) for every request that is not usable (not "ok" / "box_widened")."""
+    status = getattr(res, "status", None)
+    reason = getattr(res, "reason", None)
+    B = int(res.feasible.shape[0])
+    if status is not None:
+        bad = [b for b in range(B) if status[b] not in ("ok", "box_widened")]
+    else:
+        bad = [b for b in range(B) if not bool(res.feasible[b])]
+    fallback = _limits_reasons(q_start, q_goal, limits, names)
+    out = []
+    for b in bad:
+        if reason is not None and reason[b]:
+            text = f"{status[b]}: {reason[b]}" if status is not None and not str(reason[b]).startswith(status[b]) \
+                else str(reason[b])
+        elif fallback[b]:
+            text = fallback[b]
+        else:
+            text = (f"not met inside the weight box |c| <= p_max (1 + delta), delta = {delta:g}: boundary error "
+                    f"{float(res.boundary_error[b]):.1e} rad, limit violation {float(res.limit_violation[b]):.1e} rad"
+                    f" (a larger --delta widens the box)")
+        out.append((b, text))
+    return out
+
+
+@contextlib.contextmanager
+def _finishing_bars():
+    """Progress bars that stop early (the optimiser converged) end as complete: "converged at N".
+
+    generate's bar counts up to its step limit; a run that converges at step 36 of 150 would otherwise be
+    left at "24% 36/150", which reads as a crash.
+    """
+    try:
+        import tqdm.auto as tqdm_auto
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        yield
+        return
+    original = tqdm_auto.tqdm
+
+    class Finishing(original):
+        def close(self):
+            if not self.disable and self.total and self.n < self.total and not getattr(self, "_tm_done", False):
+                self._tm_done = True
+                self.set_description_str(f"{self.desc.rstrip(': ')}: converged at {self.n}", refresh=False)
+                self.total = self.n
+                self.refresh()
+            super().close()
+
+    tqdm_auto.tqdm = Finishing
+    try:
+        yield
+    finally:
+        tqdm_auto.tqdm = original
 
 
 def cmd_generate(args) -> int:
@@ -126,115 +508,274 @@ def cmd_generate(args) -> int:
 
     from . import robots
     from .generation import generate
-    from .primitive import MovementPrimitive
 
-    _writable(args.out)
-    prim = MovementPrimitive.load(args.primitive)
-    robot = _robot(args.robot, args.end_link)
-    if args.elbow_limit is not None:
-        lo = float(robot.joint_limits[-1, 0])
-        robot = robot.with_limits({robot.joint_names[-1]: (lo, math.radians(args.elbow_limit))})
+    out_path = _output_file("--out", args.out, NPZ_SUFFIXES, "results NPZ")
+    plot_path = _output_file("--plot", args.plot, FIGURE_SUFFIXES, "figure") if args.plot else None
+    if args.requests and (args.start is not None or args.goal is not None):
+        raise _bad("--requests", "given together with --start/--goal", "either --requests FILE or --start and --goal")
+    if not args.requests and (args.start is None or args.goal is None):
+        missing = "--start" if args.start is None else "--goal"
+        raise _bad(missing, "missing", "--start and --goal (comma-separated joint values in radians, one per joint),"
+                   " or --requests FILE.npz with arrays q_start and q_goal of shape (B, J)")
+    prim = _load_primitive(args.primitive)
+    robot = _robot("--robot", args.robot, args.end_link)
+    J = len(prim.joint_names)
+    source = None
+    if args.match_from:
+        source = _robot("--match-from", args.match_from, args.end_link)
+        if _match_boundary() is None:
+            raise _bad("--match-from", "not supported by this build of torchmove (no torchmove.match_boundary)",
+                       "a build with hand-position matching of boundary values")
+    J_in = source.dof if source is not None else J
+    joints_in = list(source.joint_names) if source is not None else list(prim.joint_names)
     if args.requests:
-        req = np.load(args.requests)
-        missing = [k for k in ("q_start", "q_goal") if k not in req.files]
-        if missing:
-            raise TorchmoveError(f"{args.requests!r} lacks {', '.join(missing)}; expected an NPZ with arrays "
-                                 f"q_start and q_goal of shape (B, J) in radians (it has: {', '.join(req.files)})")
-        q_start, q_goal = torch.as_tensor(req["q_start"]), torch.as_tensor(req["q_goal"])
+        q_start, q_goal = _read_requests(args.requests, J_in)
     else:
-        if args.start is None or args.goal is None:
-            raise TorchmoveError("give --start and --goal (comma-separated radians, one per joint), "
-                                 "or --requests FILE.npz with arrays q_start and q_goal of shape (B, J)")
-        q_start, q_goal = torch.tensor(args.start), torch.tensor(args.goal)
-    q_start, q_goal = q_start.to(prim.dtype), q_goal.to(prim.dtype)
-    res = generate(prim, robot, q_start, q_goal, progress=not args.no_progress)
-    out = res.to_numpy()
-    np.savez(args.out, **out)
-    ll = res.log_likelihood
-    print(f"{ll.numel()} movement(s) for {args.robot}: log-likelihood median {float(ll.median()):.1f}, "
-          f"feasible {int(res.feasible.sum())}/{ll.numel()}, boundary error max {float(res.boundary_error.max()):.1e} rad, "
-          f"limit violation max {float(res.limit_violation.max()):.1e} rad; saved {args.out}")
-    if args.plot:
-        from .plotting import plot_joint_trajectories
+        for opt, vals in (("--start", args.start), ("--goal", args.goal)):
+            if len(vals) != J_in:
+                raise _bad(opt, f"{len(vals)} value(s) given", f"{J_in} joint values in radians, one per joint "
+                           f"({', '.join(joints_in)})")
+        q_start, q_goal = np.asarray([args.start], dtype=np.float64), np.asarray([args.goal], dtype=np.float64)
+    q_start = torch.as_tensor(q_start, dtype=prim.dtype)
+    q_goal = torch.as_tensor(q_goal, dtype=prim.dtype)
+    if source is not None:
+        with _about("--match-from"):
+            matched = _match_boundary()(torch.cat([q_start, q_goal]), source, robot)
+        matched = torch.as_tensor(matched, dtype=prim.dtype)
+        q_start, q_goal = matched[: q_start.shape[0]], matched[q_start.shape[0]:]
+    if args.elbow_limit is not None:
+        elbow = robot.joint_names[-1]
+        lo = float(robot.joint_limits[-1, 0])
+        if args.elbow_limit <= lo:
+            raise _bad("--elbow-limit", f"{args.elbow_limit} rad is not above the lower limit {lo:.4f} rad of {elbow}",
+                       "an upper elbow limit in radians above the lower one")
+        with _about("--elbow-limit"):
+            robot = robot.with_limits({elbow: (lo, args.elbow_limit)})
+    if len(robot.joint_names) != J:
+        raise _bad("--robot", f"{args.robot!r} has {robot.dof} joints {list(robot.joint_names)}",
+                   f"a robot with the primitive's {J} joints {list(prim.joint_names)}")
 
-        fig = plot_joint_trajectories({f"request {i}": res.q[i] for i in range(min(5, res.q.shape[0]))},
-                                      prim.joint_names, limits=robot.joint_limits)
-        fig.savefig(args.plot, dpi=120)
-        print(f"figure: {args.plot}")
-    n_bad = int((~res.feasible).sum())
-    if n_bad:
-        print(f"torchmove: warning: {n_bad} of {ll.numel()} request(s) are infeasible (boundary values outside "
-              f"the limits, or not reachable inside the weight box: learn with more components, e.g. "
-              f"--components 4); their best effort is saved", file=sys.stderr)
+    params = inspect.signature(generate).parameters
+    kwargs = {"delta": args.delta, "progress": not args.no_progress}
+    if args.via:
+        if "via" not in params:
+            raise _bad("--via", "not supported by this build of torchmove (generate has no via= argument)",
+                       "a build with joint-space via-points")
+        for t, vals in args.via:
+            if len(vals) != J:
+                raise _bad("--via", f"{len(vals)} value(s) at t = {t:g}", f"{J} values, one per joint "
+                           f"({', '.join(prim.joint_names)}), nan or empty for a free joint")
+        kwargs["via"] = [(t, torch.tensor(vals, dtype=prim.dtype)) for t, vals in args.via]
+    if args.strict_box:
+        if "strict_box" not in params:
+            raise _bad("--strict-box", "not supported by this build of torchmove (generate has no strict_box=)",
+                       "a build that widens the weight box")
+        kwargs["strict_box"] = True
+    if args.seed is not None:
+        kwargs["generator"] = torch.Generator().manual_seed(args.seed)
+
+    import warnings
+
+    from .errors import TorchmoveWarning
+
+    with _finishing_bars(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", TorchmoveWarning)  # the CLI prints every reason itself
+        with _about("generate"):
+            res = generate(prim, robot, q_start, q_goal, **kwargs)
+    out = {k: v for k, v in res.to_numpy().items() if v is not None}
+    with _about("--out"), open(out_path, "wb") as fh:
+        np.savez(fh, **out)
+    ll = res.log_likelihood
+    B = ll.numel()
+    tr = prim.training_log_likelihood
+    n_conv = int(res.converged.sum()) if getattr(res, "converged", None) is not None else B
+    print(f"{B} movement(s) for {args.robot}: log-likelihood median {float(ll.median()):.1f} (training "
+          f"{float(tr.min()):.1f} .. {float(tr.max()):.1f}), feasible {int(res.feasible.sum())}/{B}, boundary error "
+          f"max {float(res.boundary_error.max()):.1e} rad, limit violation max {float(res.limit_violation.max()):.1e}"
+          f" rad; optimiser stopped after {res.steps} iterations ({n_conv}/{B} converged); saved {out_path}")
+    status = getattr(res, "status", None)
+    if status is not None:
+        widened = [b for b, s in enumerate(status) if s == "box_widened"]
+        if widened:
+            scale = getattr(res, "box_scale", None)
+            top = f" (box scale up to {float(scale.max()):.2f})" if scale is not None else ""
+            print(f"{len(widened)} request(s) needed a wider weight box than delta = {args.delta:g}{top}; "
+                  f"--strict-box keeps the box")
+    if plot_path is not None:
+        from .plotting import plot_generation
+
+        fig = plot_generation(prim, robot, res, title=f"torchmove generate: {Path(args.primitive).name} on "
+                                                      f"{args.robot} ({B} request{'s' if B != 1 else ''})")
+        with _about("--plot"):
+            fig.savefig(plot_path, dpi=120)
+        print(f"figure: {plot_path}")
+    bad = _reasons(res, q_start, q_goal, robot.joint_limits, robot.joint_names, args.delta)
+    if bad:
+        print(f"torchmove: warning: {len(bad)} of {B} request(s) could not be met; their best effort is saved in "
+              f"{out_path}:", file=sys.stderr)
+        for b, text in bad[:MAX_REASONS]:
+            print(f"  request {b}: {text}", file=sys.stderr)
+        if len(bad) > MAX_REASONS:
+            print(f"  ... and {len(bad) - MAX_REASONS} more (see status/reason in {out_path})", file=sys.stderr)
         return 3
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="torchmove", description="Natural robot movements from human demonstrations.")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
-    sub = p.add_subparsers(dest="command", required=True)
+def _generate_many_entry():
+    try:
+        from . import lightning as tl
+    except ImportError:
+        return None
+    for name in ("generate_many_main", "generate_many_cli"):
+        fn = getattr(tl, name, None)
+        if callable(fn):
+            return fn
+    return None
 
-    d = sub.add_parser("demo", help="learn hand raising from the synthetic demonstrator and generate for the bundled robots")
-    d.add_argument("--kind", default="hand_raise", choices=["hand_raise", "figure3"])
-    d.add_argument("--out", default="torchmove-demo", help="folder for the figure and the saved primitive")
-    d.add_argument("--demos", type=int, default=50, help="number of synthetic demonstrations")
-    d.add_argument("--requests", type=int, default=100, help="random requests per robot in the batched run")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--no-progress", action="store_true")
-    d.add_argument("--no-plot", action="store_true")
+
+def cmd_generate_many(args) -> int:
+    _input_file("CONFIG", args.config, "a YAML configuration file for the generation job")
+    entry = _generate_many_entry()
+    if entry is None:
+        raise _bad("generate-many", "not supported by this build of torchmove (no torchmove.lightning."
+                   "generate_many_main)", "a build with distributed generation on Lightning")
+    rc = entry([args.config, *args.rest])
+    return int(rc or 0)
+
+
+# --------------------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    robots_help = "humanoid1, humanoid2, humanoid3, kibo, human_arm"
+    p = _Parser(prog="torchmove", description="Natural robot movements from human demonstrations "
+                "(Kwon & Park 2008). Joint values and limits are in radians.",
+                epilog="exit codes: 0 done; 2 bad input (one line naming the option); 3 some requests could not "
+                       "be met (reasons printed, best effort saved)")
+    p.add_argument("--version", action="version", version=f"torchmove {__version__}",
+                   help="print the version and exit")
+    p.add_argument("--threads", type=_int_in(1, 4096, "a number of torch threads"), default=None,
+                   help="torch threads, >= 1 (default: torch's own choice)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="learn from the synthetic demonstrator and generate for the bundled robots",
+                       description="The whole pipeline on the embedded synthetic demonstrator: a table and a figure.")
+    d.add_argument("--kind", default="hand_raise", choices=["hand_raise", "figure3"],
+                   help="the movement (default hand_raise)")
+    d.add_argument("--out", default="torchmove-demo", help="folder for the figure and the saved primitive "
+                   "(created if missing; default torchmove-demo)")
+    d.add_argument("--demos", type=_int_in(5, 10_000, "a number of demonstrations"), default=50,
+                   help="number of synthetic demonstrations, 5..10000 (default 50)")
+    d.add_argument("--requests", type=_int_in(0, 100_000, "a number of requests per robot"), default=100,
+                   help="random requests per robot in the batched run, 0..100000 (default 100)")
+    d.add_argument("--seed", type=_int_in(0, 2**63 - 1, "a seed"), default=0, help="random seed (default 0)")
+    d.add_argument("--no-progress", action="store_true", help="no progress bars")
+    d.add_argument("--no-plot", action="store_true", help="no figure")
     d.set_defaults(func=cmd_demo)
 
-    r = sub.add_parser("robots", help="list the bundled robots")
+    r = sub.add_parser("robots", help="list the bundled robots", description="The bundled robots and their numbers.")
     r.set_defaults(func=cmd_robots)
 
-    le = sub.add_parser("learn", help="learn a movement primitive")
-    src = le.add_mutually_exclusive_group()
-    src.add_argument("--synthetic", choices=["hand_raise", "figure3"])
-    src.add_argument("--data", help="demonstrations file (.npz or .csv, see torchmove.data.save)")
-    le.add_argument("--demonstrator", default="human_arm", help="bundled robot name or URDF path")
-    le.add_argument("--end-link", default="hand", help="end link when --demonstrator is a URDF path")
-    le.add_argument("--states", type=int, default=None,
-                    help="HMM states (default: 5 for hand_raise, 7 for figure3, else 5)")
-    le.add_argument("--variance", type=float, default=0.8, help="PCA threshold, used with --components 0")
-    le.add_argument("--components", type=int, default=4,
-                    help="components per joint (default 4, as in the paper; 0 = choose by --variance)")
-    le.add_argument("--M", type=int, default=100)
-    le.add_argument("--demos", type=int, default=50)
-    le.add_argument("--seed", type=int, default=0)
-    le.add_argument("--out", required=True)
-    le.add_argument("--no-progress", action="store_true")
+    le = sub.add_parser("learn", help="learn a movement primitive", description="Learn a movement primitive "
+                        "(PCA basis per joint + left-right HMM of the normalised hand path).")
+    src = le.add_mutually_exclusive_group(required=True)
+    src.add_argument("--synthetic", choices=["hand_raise", "figure3"],
+                     help="demonstrations from the embedded synthetic demonstrator")
+    src.add_argument("--data", help="demonstrations file: .npz or .csv written by torchmove.data.save, or a plain "
+                     "file of joint trajectories in radians with --joint-names")
+    le.add_argument("--joint-names", type=_name_list, default=None,
+                    help="joint names of a plain --data file, comma-separated in column order (e.g. "
+                         "shoulder_abduction,shoulder_flexion,shoulder_rotation,elbow_flexion)")
+    le.add_argument("--demonstrator", default="human_arm",
+                    help=f"the arm that performed the demonstrations: a bundled robot ({robots_help}) or a URDF "
+                         f"path (default human_arm)")
+    le.add_argument("--end-link", default="hand", help="hand link when --demonstrator is a URDF path (default hand)")
+    le.add_argument("--states", type=_int_in(1, 1000, "a number of HMM states"), default=None,
+                    help=f"HMM states, >= 1 (default: {defaults.N_STATES_BY_MOVEMENT} for --synthetic, else "
+                         f"{defaults.N_STATES})")
+    le.add_argument("--components", type=_int_in(0, 1000, "a number of components per joint"),
+                    default=defaults.N_COMPONENTS,
+                    help=f"PCA components per joint, at least (default {defaults.N_COMPONENTS}, as in the paper; "
+                         f"0 = as many as --variance asks for)")
+    le.add_argument("--variance", type=_float_in(0.0, 1.0, "a fraction of the variance", lo_open=True),
+                    default=defaults.VARIANCE,
+                    help=f"PCA threshold of eq. (2), in (0, 1] (default {defaults.VARIANCE})")
+    le.add_argument("--M", type=_int_in(3, 100_000, "a number of time samples"), default=defaults.M,
+                    help=f"time samples per demonstration after resampling, >= 3 (default {defaults.M})")
+    le.add_argument("--demos", type=_int_in(2, 100_000, "a number of demonstrations"), default=50,
+                    help="number of synthetic demonstrations with --synthetic (default 50)")
+    le.add_argument("--seed", type=_int_in(0, 2**63 - 1, "a seed"), default=0,
+                    help="seed of the synthetic demonstrations (default 0)")
+    le.add_argument("--out", required=True, help="where to save the primitive (.pt; its folder must exist)")
+    le.add_argument("--no-progress", action="store_true", help="no progress bar")
     le.set_defaults(func=cmd_learn)
 
-    i = sub.add_parser("info", help="describe a saved primitive")
-    i.add_argument("primitive")
+    i = sub.add_parser("info", help="describe a saved primitive", description="What a saved primitive holds.")
+    i.add_argument("primitive", help="a primitive file written by torchmove learn")
     i.set_defaults(func=cmd_info)
 
-    g = sub.add_parser("generate", help="generate natural movements for a robot")
-    g.add_argument("primitive")
-    g.add_argument("--robot", default="humanoid1", help="bundled robot name or URDF path")
-    g.add_argument("--end-link", default="hand")
-    g.add_argument("--start", type=_floats)
-    g.add_argument("--goal", type=_floats)
-    g.add_argument("--requests", help="NPZ with q_start, q_goal (B, J)")
-    g.add_argument("--elbow-limit", type=float, default=None, help="upper elbow limit in degrees (e.g. 120)")
-    g.add_argument("--out", default="movements.npz")
-    g.add_argument("--plot", default=None, help="save a figure of the first movements here")
-    g.add_argument("--no-progress", action="store_true")
+    g = sub.add_parser("generate", help="generate natural movements for a robot",
+                       description="The most humanlike movements for a robot between given joint values "
+                                   "(radians), saved as NPZ; exit 3 when some request cannot be met.")
+    g.add_argument("primitive", help="a primitive file written by torchmove learn")
+    g.add_argument("--robot", default="humanoid1",
+                   help=f"the target robot: a bundled robot ({robots_help}) or a URDF path (default humanoid1)")
+    g.add_argument("--end-link", default="hand", help="hand link when --robot or --match-from is a URDF path")
+    g.add_argument("--start", type=joint_values, default=None,
+                   help="start joint values in radians, comma-separated, one per joint (e.g. -0.1,0,0,0)")
+    g.add_argument("--goal", type=joint_values, default=None,
+                   help="goal joint values in radians, comma-separated, one per joint")
+    g.add_argument("--requests", default=None,
+                   help="NPZ with arrays q_start, q_goal of shape (B, J) in radians (instead of --start/--goal)")
+    g.add_argument("--via", type=via_point, action="append", default=None, metavar="T:Q1,Q2,...",
+                   help="a joint-space via-point at normalised time 0 < T < 1, values in radians (nan or empty: "
+                        "free joint); repeatable")
+    g.add_argument("--match-from", default=None, metavar="ROBOT",
+                   help="--start/--goal (or --requests) are joint values of this robot (bundled name or URDF); "
+                        "carry them to --robot by matching the normalised hand position")
+    g.add_argument("--elbow-limit", type=radians_limit, default=None,
+                   help="upper limit of the robot's last (elbow) joint in radians, e.g. 2.0944 (= 2 pi / 3)")
+    g.add_argument("--delta", type=_float_in(0.0, 1e3, "a weight box margin"), default=defaults.DELTA,
+                   help=f"weight box margin: |c_i| <= p_i,max (1 + delta) (default {defaults.DELTA}, the paper's)")
+    g.add_argument("--strict-box", action="store_true",
+                   help="never widen the weight box for a request whose boundary values it cannot reach")
+    g.add_argument("--seed", type=_int_in(0, 2**63 - 1, "a seed"), default=None,
+                   help="seed for random initialisations (default: none needed)")
+    g.add_argument("--out", default="movements.npz", help="results file, .npz, written exactly here "
+                   "(default movements.npz)")
+    g.add_argument("--plot", default=None, help="also save a figure (.png/.pdf/.svg): hand paths over the "
+                   "demonstrations, joint trajectories with limits, log-likelihoods against the training range")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(func=cmd_generate)
+
+    gm = sub.add_parser("generate-many", help="a large generation job on Lightning (sharded, resumable)",
+                        description="Run a generation job described by a YAML configuration on Lightning.")
+    gm.add_argument("config", metavar="CONFIG", help="YAML configuration of the job")
+    gm.add_argument("rest", nargs=argparse.REMAINDER, help="further arguments for the job's LightningCLI")
+    gm.set_defaults(func=cmd_generate_many)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(_join_negative_values(argv))
+    except _ParseError as exc:
+        print(_one_line(exc), file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help, --version
+        return int(exc.code or 0)
     _set_threads(args.threads)
     try:
         return args.func(args)
     except (TorchmoveError, OSError) as exc:
-        print(f"torchmove: error: {exc}", file=sys.stderr)
+        print(f"torchmove: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("torchmove: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

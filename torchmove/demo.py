@@ -4,7 +4,10 @@
 2. learn a MovementPrimitive (per-joint PCA basis + left-right HMM of the normalized hand path);
 3. for the bundled robots (humanoid models 1-3, KIBO, model 1 with the elbow limited to 2pi/3), compare
    the demonstrations replayed on the robot, linear interpolation (paper eq. 4) and the optimised
-   movement (paper Sec. III-B) for the mean demonstration's start/goal;
+   movement (paper Sec. III-B) for the mean demonstration's start/goal -- carried to each robot by
+   matching the normalised hand position (the paper's request for models 2 and 3) when this build has
+   ``torchmove.match_boundary``, else the same joint values -- and, when ``generate`` takes ``via=``, one
+   request with a joint-space via-point;
 4. compare the optimised movement with the minimum hand/joint velocity/acceleration criteria (Sec. IV-D);
 5. solve a batch of random requests for all robots in one call and time it;
 6. save the primitive and a figure.
@@ -18,12 +21,15 @@ from pathlib import Path
 
 import torch
 
+from . import defaults
+
 ROBOTS = ("humanoid1", "humanoid2", "humanoid3", "kibo")
-N_STATES = {"hand_raise": 5, "figure3": 7}
-# The paper's case studies use four components per joint. With the 80 % variance threshold the synthetic
-# demonstrations need only 1-2, and a box of 1-2 weights per joint rarely meets new start/goal values.
-N_COMPONENTS = 4
+DEMONSTRATOR = "human_arm"
+N_STATES = defaults.N_STATES_BY_MOVEMENT
+N_COMPONENTS = defaults.N_COMPONENTS
 TIGHT_ELBOW = 0.35  # rad: an elbow limit that binds for the synthetic raises (their elbow peaks near 0.75 rad)
+VIA_TIME = 0.5      # normalised time of the demo's via-point request
+VIA_OFFSET = 0.15   # rad added to the mean demonstration's shoulder flexion at VIA_TIME
 
 
 @dataclass
@@ -35,29 +41,32 @@ class DemoReport:
     n_states: int
     n_components: int
     training: dict
-    robots: list = field(default_factory=list)      # rows: robot, replay, interpolate, optimised, boundary, violation
+    robots: list = field(default_factory=list)      # rows: robot, request, replay, interpolate, optimised, ...
     criteria: dict = field(default_factory=dict)    # method -> log-likelihood on humanoid1
     batch: dict = field(default_factory=dict)       # requests, seconds, median LL, feasible
     learn_seconds: float = 0.0
     figure: str | None = None
     primitive_path: str | None = None
+    notes: list = field(default_factory=list)       # what this build could not show (no via=, no matching)
 
     def render(self) -> str:
         t = self.training
         lines = [
-            f"torchmove demo: {self.kind}, {self.n_demos} synthetic demonstrations on human_arm",
+            f"torchmove demo: {self.kind}, {self.n_demos} synthetic demonstrations on {DEMONSTRATOR}",
             f"learned in {self.learn_seconds:.1f} s: {self.n_states}-state left-right HMM, "
             f"{self.n_components} PCA components per joint",
             f"log-likelihood of the mean joint trajectory {t['mean']:.1f}; training demonstrations from "
             f"{t['min']:.1f} (least likely) to {t['max']:.1f} (most likely)",
             "",
-            f"{'robot':<22} {'replay':>9} {'interp.':>9} {'optimised':>10} {'bound. err':>10} {'limit viol.':>11}"
-            f" {'feasible':>8}",
+            f"{'robot':<24} {'request':<13} {'replay':>8} {'interp.':>8} {'optimised':>9} {'bound. err':>10} "
+            f"{'limit viol.':>11} {'status':<12}",
         ]
         for r in self.robots:
-            lines.append(f"{r['robot']:<22} {r['replay']:>9.1f} {r['interpolate']:>9.1f} {r['optimised']:>10.1f} "
-                         f"{r['boundary_error']:>10.1e} {r['limit_violation']:>11.1e} "
-                         f"{'yes' if r['feasible'] else 'NO':>8}")
+            lines.append(f"{r['robot']:<24} {r['request']:<13} {r['replay']:>8.1f} {r['interpolate']:>8.1f} "
+                         f"{r['optimised']:>9.1f} {r['boundary_error']:>10.1e} {r['limit_violation']:>11.1e} "
+                         f"{r['status']:<12}")
+        lines += ["request: joint = the mean demonstration's start/goal joint values; hand-matched = carried to the "
+                  "robot by matching the normalised hand position; via = with a joint-space via-point"]
         if self.criteria:
             lines += ["", "other criteria on humanoid1 (log-likelihood of the resulting hand path):",
                       "  " + "  ".join(f"{k} {v:.1f}" for k, v in self.criteria.items())]
@@ -66,6 +75,7 @@ class DemoReport:
             lines += ["", f"batched: {b['requests']} random requests for {len(ROBOTS)} robots in one call: "
                           f"{b['seconds']:.2f} s ({1e3 * b['seconds'] / b['requests']:.2f} ms per request), "
                           f"median log-likelihood {b['median_ll']:.1f}, feasible {b['feasible']}/{b['requests']}"]
+        lines += [f"note: {n}" for n in self.notes]
         if self.primitive_path:
             lines.append(f"primitive saved: {self.primitive_path}")
         if self.figure:
@@ -85,6 +95,30 @@ def _random_requests(demos_q: torch.Tensor, n: int, generator: torch.Generator, 
     return q_start, q_goal
 
 
+def _matcher():
+    """``torchmove.match_boundary(q, from_robot, to_robot)`` when this build has it, else None."""
+    import torchmove
+
+    try:
+        fn = torchmove.match_boundary
+    except AttributeError:
+        return None
+    return fn if callable(fn) else None
+
+
+def _supports(fn, name: str) -> bool:
+    import inspect
+
+    return name in inspect.signature(fn).parameters
+
+
+def _status(res, b: int = 0) -> str:
+    status = getattr(res, "status", None)
+    if status is not None:
+        return str(status[b])
+    return "ok" if bool(res.feasible[b]) else "infeasible"
+
+
 def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n_demos: int = 50,
              n_requests: int = 200, seed: int = 0, progress: bool = True, plot: bool = True) -> DemoReport:
     """Run the demo pipeline and return its :class:`DemoReport` (see the module docstring)."""
@@ -95,10 +129,11 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     demos = data.synthetic(kind, n=n_demos, seed=seed)
-    human = robots.load("human_arm")
+    human = robots.load(DEMONSTRATOR)
     n_states = N_STATES[kind]
     t0 = time.perf_counter()
-    prim = MovementPrimitive.learn(demos, human, n_states=n_states, n_components=N_COMPONENTS, progress=progress)
+    prim = MovementPrimitive.learn(demos, human, n_states=n_states, n_components=N_COMPONENTS,
+                                   variance=defaults.VARIANCE, progress=progress)
     learn_s = time.perf_counter() - t0
     prim_path = prim.save(out / f"{kind}.pt")
 
@@ -110,27 +145,53 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
 
     q = demos.resample(prim.M).to_tensor(dtype=prim.dtype)
     q_start, q_goal = q[:, 0].mean(0), q[:, -1].mean(0)
+    match = _matcher()
+    if match is None:
+        report.notes.append("this build has no torchmove.match_boundary: every robot gets the demonstrator's "
+                            "joint values as start/goal")
+
+    def boundary(robot):
+        """The request for ``robot``: the mean demonstration's start/goal, hand-matched when possible."""
+        if match is None or robot.name == DEMONSTRATOR:
+            return q_start, q_goal, "joint"
+        with torch.no_grad():
+            m = torch.as_tensor(match(torch.stack([q_start, q_goal]), human, robot), dtype=q.dtype)
+        return m[0], m[1], "hand-matched"
+
     targets = [(name, robots.load(name)) for name in ROBOTS]
     model1 = robots.load("humanoid1")
     elbow = model1.joint_names[-1]
     elbow_low = float(model1.joint_limits[-1, 0])
     targets.append(("humanoid1 elbow<=2pi/3", model1.with_limits({elbow: (elbow_low, 2 * math.pi / 3)})))
-    if float(torch.maximum(q_start[-1], q_goal[-1])) < TIGHT_ELBOW:  # else the boundary values break it
+    s1, g1, _ = boundary(model1)
+    if float(torch.maximum(s1[-1], g1[-1])) < TIGHT_ELBOW:  # else the boundary values break it
         targets.append((f"humanoid1 elbow<={TIGHT_ELBOW}", model1.with_limits({elbow: (elbow_low, TIGHT_ELBOW)})))
     optimised = {}
     for name, robot in targets:
+        s, g, how = boundary(robot)
         rep = baselines.replay(prim, robot, q)
-        interp = baselines.interpolate(prim, robot, q_start, q_goal)
-        res = generate(prim, robot, q_start, q_goal, generator=torch.Generator().manual_seed(seed))
-        optimised[name] = (robot, res)
-        report.robots.append({"robot": name, "replay": float(rep.log_likelihood.mean()),
-                              "interpolate": float(interp.log_likelihood[0]),
-                              "optimised": float(res.log_likelihood[0]),
-                              "boundary_error": float(res.boundary_error[0]),
-                              "limit_violation": float(res.limit_violation[0]),
-                              "feasible": bool(res.feasible[0])})
+        interp = baselines.interpolate(prim, robot, s, g)
+        res = generate(prim, robot, s, g, generator=torch.Generator().manual_seed(seed))
+        optimised[name] = (robot, res, None)
+        report.robots.append(_row(name, how, rep, interp, res))
 
-    crit = baselines.compare(prim, model1, q_start, q_goal)
+    if _supports(generate, "via"):
+        # the mean demonstration's shoulder flexion at mid-movement, raised by VIA_OFFSET; other joints free
+        s, g, how = boundary(model1)
+        j = 1 if q.shape[-1] > 1 else 0
+        mid = prim.basis.mean_[int(round(VIA_TIME * (prim.M - 1)))].to(q.dtype)
+        via_q = torch.full_like(mid, float("nan"))
+        via_q[j] = mid[j] + VIA_OFFSET
+        res = generate(prim, model1, s, g, via=[(VIA_TIME, via_q)], generator=torch.Generator().manual_seed(seed))
+        name = f"humanoid1 via t={VIA_TIME:g}"
+        optimised[name] = (model1, res, [(VIA_TIME, via_q)])
+        rep = baselines.replay(prim, model1, q)
+        interp = baselines.interpolate(prim, model1, s, g)
+        report.robots.append(_row(name, "via", rep, interp, res))
+    else:
+        report.notes.append("this build's generate has no via= argument: the via-point request is not shown")
+
+    crit = baselines.compare(prim, model1, *boundary(model1)[:2])
     report.criteria = {"ours": float(crit["ours"].log_likelihood[0])}
     report.criteria.update({k: float(crit[k].log_likelihood[0]) for k in ("MV", "MA", "MAV", "MAA")})
 
@@ -139,7 +200,15 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
         starts, goals, robot_list = [], [], []
         for name in ROBOTS:
             robot = robots.load(name)
-            s, gl = _random_requests(q, n_requests, g, robot.joint_limits.to(q.dtype))
+            s, gl = _random_requests(q, n_requests, g, human.joint_limits.to(q.dtype))
+            if match is not None:
+                with torch.no_grad():
+                    m = torch.as_tensor(match(torch.cat([s, gl]), human, robot), dtype=q.dtype)
+                s, gl = m[:n_requests], m[n_requests:]
+            else:
+                lim = robot.joint_limits.to(q.dtype)
+                s = torch.minimum(torch.maximum(s, lim[:, 0] + 1e-3), lim[:, 1] - 1e-3)
+                gl = torch.minimum(torch.maximum(gl, lim[:, 0] + 1e-3), lim[:, 1] - 1e-3)
             starts.append(s)
             goals.append(gl)
             robot_list += [robot] * n_requests
@@ -151,37 +220,52 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
                         "median_ll": float(res.log_likelihood.median()), "feasible": int(res.feasible.sum())}
 
     if plot:
-        report.figure = str(_figure(prim, demos, q, optimised, report, out / f"{kind}.png"))
+        report.figure = str(_figure(prim, q, optimised, report, out / f"{kind}.png"))
     return report
 
 
-def _figure(prim, demos, q, optimised, report, path: Path) -> Path:
+def _row(name, how, rep, interp, res) -> dict:
+    return {"robot": name, "request": how, "replay": float(rep.log_likelihood.mean()),
+            "interpolate": float(interp.log_likelihood[0]), "optimised": float(res.log_likelihood[0]),
+            "boundary_error": float(res.boundary_error[0]), "limit_violation": float(res.limit_violation[0]),
+            "feasible": bool(res.feasible[0]), "status": _status(res)}
+
+
+def _figure(prim, q, optimised, report, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plotting import plot_hand_paths, plot_joint_trajectories, plot_log_likelihoods
     from . import robots
+    from .plotting import plot_hand_paths, plot_joint_trajectories, plot_log_likelihoods
 
     J = len(prim.joint_names)
-    fig = plt.figure(figsize=(3.2 * max(J, 4), 10))
-    grid = fig.add_gridspec(3, max(J, 4))
-    path_axes = [fig.add_subplot(grid[0, : max(J, 4) // 2]), fig.add_subplot(grid[0, max(J, 4) // 2:])]
-    human = robots.load("human_arm")
+    cols = max(J, 4)
+    n_rows = len(report.robots)
+    fig = plt.figure(figsize=(3.1 * cols + 2.8, 11.0 + 0.25 * n_rows), layout="constrained")
+    grid = fig.add_gridspec(3, cols + 1, height_ratios=[1.2, 0.95, 0.45 + 0.1 * n_rows],
+                            width_ratios=[1.0] * cols + [0.8])
+    half = cols // 2
+    path_axes = [fig.add_subplot(grid[0, :half]), fig.add_subplot(grid[0, half:cols])]
+    human = robots.load(DEMONSTRATOR)
     with torch.no_grad():
         training = human.task_features(q, prim.duration)
-        paths = {name: robot.task_features(res.q[0], prim.duration) for name, (robot, res) in optimised.items()}
-    plot_hand_paths(paths, training=training, axes=path_axes)
+        paths = {name: robot.task_features(res.q[0], prim.duration) for name, (robot, res, _) in optimised.items()}
+    plot_hand_paths(paths, training=training, axes=path_axes, training_label=f"demonstrations on {DEMONSTRATOR}",
+                    legend=fig.add_subplot(grid[0, cols]))
     joint_axes = [fig.add_subplot(grid[1, j]) for j in range(J)]
-    plot_joint_trajectories({name: res.q[0] for name, (robot, res) in optimised.items()},
-                            prim.joint_names, axes=joint_axes)
-    bar_ax = fig.add_subplot(grid[2, :])
-    rows = {r["robot"]: {"replay": r["replay"], "interpolation": r["interpolate"], "optimised": r["optimised"]}
-            for r in report.robots}
-    plot_log_likelihoods(rows, ax=bar_ax)
-    fig.suptitle(f"torchmove demo: {report.kind} — grey: demonstrations on human_arm; colours: optimised movements")
-    fig.tight_layout()
+    marks = {name: via for name, (_, _, via) in optimised.items() if via}
+    plot_joint_trajectories({name: res.q[0] for name, (robot, res, _) in optimised.items()}, prim.joint_names,
+                            axes=joint_axes, training=q, marks=marks, legend=fig.add_subplot(grid[1, cols]))
+    ll_ax = fig.add_subplot(grid[2, :cols])
+    rows = {r["robot"]: {"replay (mean)": r["replay"], "interpolation (eq. 4)": r["interpolate"],
+                         "optimised": r["optimised"]} for r in report.robots}
+    plot_log_likelihoods(rows, ax=ll_ax, training=prim.training_log_likelihood,
+                         legend=fig.add_subplot(grid[2, cols]))
+    ll_ax.set_title("log-likelihood of each robot's movement against the training range", fontsize=10)
+    fig.suptitle(f"torchmove demo: {report.kind}, {report.n_demos} demonstrations on {DEMONSTRATOR} (grey) and the "
+                 f"optimised movement for each robot")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
