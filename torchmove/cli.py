@@ -20,6 +20,7 @@ import math
 import os
 import re
 import sys
+import zipfile
 from pathlib import Path
 
 from . import defaults
@@ -200,7 +201,7 @@ def _about(option: str):
         yield
     except UsageError:
         raise
-    except (TorchmoveError, OSError) as exc:
+    except (TorchmoveError, OSError, ValueError) as exc:  # ValueError: e.g. a file that is not UTF-8
         raise UsageError(f"{option}: {_one_line(exc)}") from exc
 
 
@@ -315,6 +316,8 @@ def _load_demos(args):
     path = _input_file("--data", args.data, "a demonstrations file (.npz or .csv)")
     if path.suffix.lower() not in (".npz", ".csv"):
         raise _bad("--data", f"{args.data!r} ends in {path.suffix or 'no suffix'!r}", "a .npz or .csv file")
+    if path.suffix.lower() == ".npz" and not zipfile.is_zipfile(path):
+        raise _bad("--data", f"{args.data!r} is not an NPZ (zip) file", "a .npz written by numpy or torchmove.data.save")
     if args.joint_names:
         if "joint_names" in inspect.signature(data.load).parameters:
             with _about("--data"):
@@ -322,8 +325,9 @@ def _load_demos(args):
         return _plain_demos(path, args.joint_names)
     try:
         return data.load(path)
-    except TorchmoveError as exc:
-        raise UsageError(f"--data: {_one_line(exc)} (a plain file of joint trajectories needs --joint-names "
+    except (TorchmoveError, ValueError) as exc:
+        where = "" if str(path) in str(exc) else f"{str(path)!r}: "
+        raise UsageError(f"--data: {where}{_one_line(exc)} (a plain file of joint trajectories needs --joint-names "
                          f"a,b,c,...)") from exc
 
 
@@ -375,8 +379,6 @@ def cmd_info(args) -> int:
 
 def _read_requests(path: str, n_joints: int):
     """``q_start``, ``q_goal`` (B, J) float64 arrays from an NPZ file, every defect named."""
-    import zipfile
-
     import numpy as np
 
     option = "--requests"
@@ -605,7 +607,8 @@ def cmd_generate(args) -> int:
         from .plotting import plot_generation
 
         fig = plot_generation(prim, robot, res, title=f"torchmove generate: {Path(args.primitive).name} on "
-                                                      f"{args.robot} ({B} request{'s' if B != 1 else ''})")
+                                                      f"{args.robot} ({B} request{'s' if B != 1 else ''})",
+                              via=args.via)
         with _about("--plot"):
             fig.savefig(plot_path, dpi=120)
         print(f"figure: {plot_path}")
@@ -668,7 +671,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of synthetic demonstrations, 5..10000 (default 50)")
     d.add_argument("--requests", type=_int_in(0, 100_000, "a number of requests per robot"), default=100,
                    help="random requests per robot in the batched run, 0..100000 (default 100)")
-    d.add_argument("--seed", type=_int_in(0, 2**63 - 1, "a seed"), default=0, help="random seed (default 0)")
+    d.add_argument("--seed", type=_int_in(0, 2**32 - 1, "a seed"), default=0, help="random seed (default 0)")
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.add_argument("--no-plot", action="store_true", help="no figure")
     d.set_defaults(func=cmd_demo)
@@ -704,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"time samples per demonstration after resampling, >= 3 (default {defaults.M})")
     le.add_argument("--demos", type=_int_in(2, 100_000, "a number of demonstrations"), default=50,
                     help="number of synthetic demonstrations with --synthetic (default 50)")
-    le.add_argument("--seed", type=_int_in(0, 2**63 - 1, "a seed"), default=0,
+    le.add_argument("--seed", type=_int_in(0, 2**32 - 1, "a seed"), default=0,
                     help="seed of the synthetic demonstrations (default 0)")
     le.add_argument("--out", required=True, help="where to save the primitive (.pt; its folder must exist)")
     le.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -739,7 +742,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"weight box margin: |c_i| <= p_i,max (1 + delta) (default {defaults.DELTA}, the paper's)")
     g.add_argument("--strict-box", action="store_true",
                    help="never widen the weight box for a request whose boundary values it cannot reach")
-    g.add_argument("--seed", type=_int_in(0, 2**63 - 1, "a seed"), default=None,
+    g.add_argument("--seed", type=_int_in(0, 2**32 - 1, "a seed"), default=None,
                    help="seed for random initialisations (default: none needed)")
     g.add_argument("--out", default="movements.npz", help="results file, .npz, written exactly here "
                    "(default movements.npz)")

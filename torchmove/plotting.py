@@ -155,12 +155,14 @@ def plot_joint_trajectories(trajectories: Mapping[str, object], joint_names: Seq
                                    color=colours.get(name))
             colours[name] = line.get_color()
     for name, pts in (marks or {}).items():
-        for k, (tv, vals) in enumerate(pts):
+        label = f"via-point ({name})"
+        for tv, vals in pts:
             vals = _np(vals)
             for j in range(J):
                 if np.isfinite(vals[j]):
                     axes[j].plot(tv, vals[j], "D", ms=6, mfc="none", mew=1.5, color=colours.get(name, "k"),
-                                 zorder=5, label=f"via-point ({name})" if (j == 0 and k == 0) else None)
+                                 zorder=5, label=label)
+                    label = None
     for j in range(J):
         ax = axes[j]
         title = joint_names[j]

@@ -1,0 +1,222 @@
+"""The CLI as a user meets it: units, parsing, defaults, exact output paths, progress, reasons, plain data,
+and the features wired to capabilities that other parts of torchmove provide (via-points, boundary
+matching, per-request status, generate-many)."""
+from __future__ import annotations
+
+import argparse
+import inspect
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import torchmove as tm
+from torchmove import cli, defaults
+from torchmove.cli import main as cli_main
+
+NAMES = ["shoulder_abduction", "shoulder_flexion", "shoulder_rotation", "elbow_flexion"]
+
+
+@pytest.fixture(scope="module")
+def prim_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli") / "raise.pt"
+    assert cli_main(["learn", "--synthetic", "hand_raise", "--demos", "12", "--out", str(path), "--no-progress"]) == 0
+    return path
+
+
+def _subparsers(parser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    raise AssertionError("no sub-commands")
+
+
+def test_version(capsys):
+    assert cli_main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"torchmove {tm.__version__}"
+
+
+def test_every_option_and_command_has_help():
+    parser = cli.build_parser()
+    sub = _subparsers(parser)
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    assert set(helps) == set(sub.choices) and all(helps.values())
+    for name, p in [("torchmove", parser), *sub.choices.items()]:
+        for action in p._actions:
+            if isinstance(action, (argparse._HelpAction, argparse._SubParsersAction)):
+                continue
+            assert action.help and len(action.help) > 5, (name, action.dest)
+
+
+def test_defaults_are_read_from_torchmove_defaults(monkeypatch):
+    args = cli.build_parser().parse_args(["learn", "--synthetic", "hand_raise", "--out", "p.pt"])
+    assert (args.components, args.variance, args.M) == (defaults.N_COMPONENTS, defaults.VARIANCE, defaults.M)
+    assert cli.build_parser().parse_args(["generate", "p.pt"]).delta == defaults.DELTA
+    monkeypatch.setattr(defaults, "N_COMPONENTS", 6)
+    monkeypatch.setattr(defaults, "DELTA", 0.7)
+    assert cli.build_parser().parse_args(["learn", "--synthetic", "hand_raise", "--out", "p.pt"]).components == 6
+    assert cli.build_parser().parse_args(["generate", "p.pt"]).delta == 0.7
+
+
+def test_negative_numbers_parse_in_every_list_option():
+    argv = ["generate", "p.pt", "--start", "-0.1,0,0,0", "--goal", "-1e-2,0,-.5,0", "--via", "-0.5:1,2",
+            "--via", "0.25:-0.2,,nan,-1", "--elbow-limit", "-0.01", "--delta", "-0"]
+    parser = cli.build_parser()
+    with pytest.raises(cli._ParseError):  # argparse alone takes "-0.1,0,0,0" for an option
+        parser.parse_args(argv[:4] + argv[6:])
+    with pytest.raises(cli._ParseError, match="outside"):  # -0.5 reached the via parser
+        parser.parse_args(cli._join_negative_values(argv))
+    del argv[6:8]
+    args = parser.parse_args(cli._join_negative_values(argv))
+    assert args.start == [-0.1, 0, 0, 0] and args.goal == [-0.01, 0, -0.5, 0]
+    assert args.via[0][0] == 0.25 and args.via[0][1][0] == -0.2 and np.isnan(args.via[0][1][1:3]).all()
+    assert args.via[0][1][3] == -1 and args.elbow_limit == -0.01 and args.delta == 0
+
+
+def test_elbow_limit_is_in_radians(prim_path, tmp_path):
+    assert cli.radians_limit("2.0944") == pytest.approx(2.0944)
+    with pytest.raises(argparse.ArgumentTypeError, match="looks like degrees"):
+        cli.radians_limit("120")
+    out = tmp_path / "m.npz"
+    # an elbow limit of 0.6 rad binds for these raises (their elbow peaks near 0.75 rad)
+    rc = cli_main(["generate", str(prim_path), "--start", "-0.1,0,0,0.05", "--goal", "2.9,0.1,-0.5,0.05",
+                   "--elbow-limit", "0.6", "--out", str(out), "--no-progress"])
+    assert rc in (0, 3)
+    q = np.load(out)["q"]
+    assert q[..., 3].max() <= 0.6 + 1e-4
+
+
+def test_out_is_written_exactly_where_given_and_loads_without_pickle(prim_path, tmp_path, capsys):
+    out = tmp_path / "run.1.npz"
+    assert cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05", "--out",
+                     str(out), "--no-progress"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.1.npz"]
+    with np.load(out, allow_pickle=False) as z:
+        fields = {k: z[k] for k in z.files}
+    assert fields["q"].shape == (1, 100, 4) and np.isfinite(fields["log_likelihood"]).all()
+    assert f"saved {out}" in capsys.readouterr().out
+
+
+def test_learn_checks_its_output_before_learning(tmp_path, monkeypatch, capsys):
+    def no_learning(*a, **k):
+        raise AssertionError("learn ran although --out cannot be written")
+
+    monkeypatch.setattr(tm.MovementPrimitive, "learn", no_learning)
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path / "missing" / "p.pt", tmp_path / "file" / "p.pt", tmp_path / "p.npz"):
+        assert cli_main(["learn", "--synthetic", "hand_raise", "--out", str(out), "--no-progress"]) == 2
+        assert "--out" in capsys.readouterr().err
+
+
+def test_progress_bar_ends_complete(prim_path, tmp_path, capsys):
+    assert cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05", "--out",
+                     str(tmp_path / "m.npz")]) == 0
+    err = capsys.readouterr().err
+    last = [seg for seg in err.replace("\n", "\r").split("\r") if "generate" in seg][-1]
+    assert "100%" in last and "converged at" in last, last
+
+
+def test_finishing_bars_turns_an_early_stop_into_a_complete_bar(capsys):
+    import tqdm.auto
+
+    original = tqdm.auto.tqdm
+    with cli._finishing_bars():
+        bar = tqdm.auto.tqdm(total=150, desc="generate")
+        bar.update(36)
+        bar.close()
+        full = tqdm.auto.tqdm(total=10, desc="other")
+        full.update(10)
+        full.close()
+    assert tqdm.auto.tqdm is original
+    assert bar.total == 36 and "converged at 36" in bar.desc
+    assert full.total == 10 and "converged" not in full.desc
+
+
+def test_infeasible_requests_print_their_reasons_and_exit_3(prim_path, tmp_path, capsys):
+    req = tmp_path / "req.npz"
+    np.savez(req, q_start=np.array([[0.1, 0, 0, 0], [0.1, 0, 0, 0], [0.1, 0, 0, 0]]),
+             q_goal=np.array([[2.9, 0.1, -0.5, 0.05], [2.9, 0.1, -0.5, 9.0], [2.9, 0.1, -0.5, 0.05]]))
+    assert cli_main(["generate", str(prim_path), "--requests", str(req), "--out", str(tmp_path / "m.npz"),
+                     "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    lines = [l for l in err.splitlines() if l.strip().startswith("request")]
+    assert len(lines) == 1 and lines[0].strip().startswith("request 1:")
+    assert "elbow_flexion" in lines[0] and "9.0000" in lines[0] and "limit" in lines[0]
+    assert "--components" not in err
+    assert np.load(tmp_path / "m.npz")["q"].shape[0] == 3
+
+
+def test_reasons_use_the_results_status_and_reason_when_present():
+    res = SimpleNamespace(feasible=torch.tensor([True, True, False, False]),
+                          status=["ok", "box_widened", "limits_violated", "via_unreachable"],
+                          reason=["", "", "elbow_flexion reaches 2.3 rad, above its limit 2.0944 rad", ""],
+                          boundary_error=torch.zeros(4), limit_violation=torch.tensor([0, 0, 0.2, 0.0]))
+    q = torch.zeros(4, 4)
+    lim = torch.tensor([[-1.0, 1.0]] * 4)
+    got = cli._reasons(res, q, q, lim, NAMES, 0.3)
+    assert [b for b, _ in got] == [2, 3]
+    assert got[0][1] == "limits_violated: elbow_flexion reaches 2.3 rad, above its limit 2.0944 rad"
+    assert "weight box" in got[1][1]
+    # without status: the feasible flag decides, and limits are checked here
+    res2 = SimpleNamespace(feasible=torch.tensor([True, False]), boundary_error=torch.zeros(2),
+                           limit_violation=torch.zeros(2))
+    got2 = cli._reasons(res2, torch.zeros(2, 4), torch.tensor([[0, 0, 0, 0], [0, 0, -1.5, 0.0]]), lim, NAMES, 0.3)
+    assert got2 == [(1, "goal_outside_limits: goal shoulder_rotation = -1.5000 rad is below its lower limit "
+                         "-1.0000 rad")]
+
+
+def test_learn_from_a_plain_npz_with_joint_names(tmp_path, capsys):
+    q = tm.data.synthetic("hand_raise", n=12, seed=3).to_tensor().numpy()
+    np.savez(tmp_path / "plain.npz", q=q)
+    out = tmp_path / "p.pt"
+    assert cli_main(["learn", "--data", str(tmp_path / "plain.npz"), "--joint-names", ",".join(NAMES),
+                     "--out", str(out), "--no-progress"]) == 0
+    prim = tm.MovementPrimitive.load(out)
+    assert prim.joint_names == NAMES and prim.basis.n_components >= defaults.N_COMPONENTS
+    # names in another order than the demonstrator's: refused, naming the file
+    assert cli_main(["learn", "--data", str(tmp_path / "plain.npz"), "--joint-names", ",".join(NAMES[::-1]),
+                     "--out", str(out), "--no-progress"]) == 2
+    assert "--data" in capsys.readouterr().err
+
+
+def test_via_points_when_the_build_supports_them(prim_path, tmp_path, capsys):
+    argv = ["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05", "--via",
+            "0.5:,0.45,,", "--out", str(tmp_path / "m.npz"), "--no-progress"]
+    rc = cli_main(argv)
+    err = capsys.readouterr().err
+    if "via" not in inspect.signature(tm.generate).parameters:
+        assert rc == 2 and "--via" in err and "not supported" in err
+        return
+    assert rc in (0, 3), err
+    q = np.load(tmp_path / "m.npz")["q"][0]
+    assert abs(np.interp(0.5, np.linspace(0, 1, q.shape[0]), q[:, 1]) - 0.45) <= 1e-6
+
+
+def test_match_from_when_the_build_supports_it(prim_path, tmp_path, capsys):
+    argv = ["generate", str(prim_path), "--robot", "humanoid3", "--match-from", "human_arm", "--start", "0.1,0,0,0",
+            "--goal", "2.9,0.1,-0.5,0.05", "--out", str(tmp_path / "m.npz"), "--no-progress"]
+    rc = cli_main(argv)
+    err = capsys.readouterr().err
+    if cli._match_boundary() is None:
+        assert rc == 2 and "--match-from" in err and "not supported" in err
+        return
+    assert rc in (0, 3), err
+    human, robot = tm.robots.load("human_arm"), tm.robots.load("humanoid3")
+    q = torch.as_tensor(np.load(tmp_path / "m.npz")["q"][0])
+    want = human.fk(torch.tensor([0.1, 0, 0, 0], dtype=torch.float64)) / human.reach
+    got = robot.fk(q[0]) / robot.reach
+    assert torch.linalg.norm(got - want) <= 0.05
+
+
+def test_generate_many_is_handed_to_the_lightning_entry_point(tmp_path, monkeypatch, capsys):
+    cfg = tmp_path / "job.yaml"
+    cfg.write_text("data: {}\n")
+    entry = cli._generate_many_entry()
+    if entry is None:
+        assert cli_main(["generate-many", str(cfg)]) == 2
+        assert "not supported" in capsys.readouterr().err
+    seen = []
+    monkeypatch.setattr(cli, "_generate_many_entry", lambda: (lambda argv: seen.append(argv) or 0))
+    assert cli_main(["generate-many", str(cfg), "--trainer.devices", "2"]) == 0
+    assert seen == [[str(cfg), "--trainer.devices", "2"]]
