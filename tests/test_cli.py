@@ -220,3 +220,64 @@ def test_generate_many_is_handed_to_the_lightning_entry_point(tmp_path, monkeypa
     monkeypatch.setattr(cli, "_generate_many_entry", lambda: (lambda argv: seen.append(argv) or 0))
     assert cli_main(["generate-many", str(cfg), "--trainer.devices", "2"]) == 0
     assert seen == [[str(cfg), "--trainer.devices", "2"]]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The wiring to interfaces other parts of torchmove announce (generate(via=, strict_box=) with per-request
+# status / reason / box_scale; torchmove.match_boundary), exercised with stand-ins so it cannot rot before
+# those land; the tests above run against the real ones once they exist.
+def _fake_generate(calls):
+    from torchmove.generation import generate as real
+
+    def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, *, via=None, strict_box=False,
+                 progress=False, generator=None, **kw):
+        res = real(primitive, robot, q_start, q_goal, delta=delta, progress=progress)
+        B = len(res)
+        res.status, res.reason, res.box_scale = ["ok"] * B, [""] * B, torch.ones(B, dtype=torch.float64)
+        if B > 2:
+            res.status[1], res.box_scale[1] = "box_widened", 1.7
+            res.status[2], res.feasible[2] = "via_unreachable", False
+            res.reason[2] = "via-point 0 at t = 0.5: shoulder_flexion = 0.45 rad cannot be met"
+        calls.append({"via": via, "strict_box": strict_box, "delta": delta})
+        return res
+
+    return generate
+
+
+def test_cli_wiring_of_via_strict_box_and_status(prim_path, tmp_path, monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr("torchmove.generation.generate", _fake_generate(calls))
+    req = tmp_path / "req.npz"
+    np.savez(req, q_start=np.tile([0.1, 0, 0, 0], (3, 1)), q_goal=np.tile([2.9, 0.1, -0.5, 0.05], (3, 1)))
+    out = tmp_path / "m.npz"
+    rc = cli_main(["generate", str(prim_path), "--requests", str(req), "--via", "0.5:,0.45,,", "--via",
+                   "0.25:0.3,nan,nan,nan", "--strict-box", "--delta", "0.5", "--out", str(out), "--no-progress"])
+    captured = capsys.readouterr()
+    assert rc == 3
+    (call,) = calls
+    assert call["strict_box"] is True and call["delta"] == 0.5
+    (t0, v0), (t1, v1) = call["via"]
+    assert (t0, t1) == (0.5, 0.25) and torch.isnan(v0[[0, 2, 3]]).all() and float(v0[1]) == 0.45
+    assert float(v1[0]) == 0.3 and torch.isnan(v1[1:]).all()
+    assert "1 request(s) needed a wider weight box" in captured.out and "1.70" in captured.out
+    reasons = [l.strip() for l in captured.err.splitlines() if l.strip().startswith("request")]
+    assert reasons == ["request 2: via_unreachable: via-point 0 at t = 0.5: shoulder_flexion = 0.45 rad cannot be met"]
+    with np.load(out, allow_pickle=False) as z:
+        assert list(z["status"]) == ["ok", "box_widened", "via_unreachable"]
+
+
+def test_cli_wiring_of_match_from(prim_path, tmp_path, monkeypatch, capsys):
+    seen = []
+
+    def match_boundary(q, from_robot, to_robot):
+        seen.append((tuple(q.shape), from_robot.name, to_robot.name))
+        return q + 0.01
+
+    monkeypatch.setattr(tm, "match_boundary", match_boundary, raising=False)
+    out = tmp_path / "m.npz"
+    assert cli_main(["generate", str(prim_path), "--robot", "humanoid3", "--match-from", "humanoid1", "--start",
+                     "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05", "--out", str(out), "--no-progress"]) == 0
+    assert seen == [((2, 4), "humanoid1", "humanoid3")]  # start and goal in one batched call
+    q = np.load(out)["q"][0]
+    assert np.abs(q[0] - np.array([0.11, 0.01, 0.01, 0.01])).max() <= 1e-9
+    assert np.abs(q[-1] - np.array([2.91, 0.11, -0.49, 0.06])).max() <= 1e-9

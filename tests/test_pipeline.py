@@ -134,3 +134,32 @@ def test_cli_reports_missing_npz_keys_unknown_robots_and_bad_output_folders(tmp_
     assert cli_main(["learn", "--synthetic", "hand_raise", "--out", str(tmp_path / "no" / "dir" / "p.pt"),
                      "--no-progress"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_demo_uses_boundary_matching_and_shows_a_via_point_when_the_build_has_them(tmp_path, monkeypatch):
+    """The demo's wiring to torchmove.match_boundary and generate(via=), with stand-ins (see test_cli.py)."""
+    from torchmove import demo
+    from torchmove.generation import generate as real
+
+    matched, vias = [], []
+
+    def match_boundary(q, from_robot, to_robot):
+        matched.append(to_robot.name)
+        return q
+
+    def generate(primitive, robot, q_start, q_goal, *args, via=None, **kw):
+        vias.append(via)
+        return real(primitive, robot, q_start, q_goal, *args, **kw)
+
+    monkeypatch.setattr(tm, "match_boundary", match_boundary, raising=False)
+    monkeypatch.setattr("torchmove.generation.generate", generate)
+    report = demo.run_demo(out_dir=tmp_path, n_demos=12, n_requests=0, progress=False, plot=True)
+    rows = {r["robot"]: r for r in report.robots}
+    assert {rows[n]["request"] for n in ("humanoid1", "humanoid2", "humanoid3", "kibo")} == {"hand-matched"}
+    via_rows = [r for r in report.robots if r["request"] == "via"]
+    assert len(via_rows) == 1 and via_rows[0]["robot"].startswith("humanoid1 via")
+    (t, v), = [v for v in vias if v][0]
+    assert t == demo.VIA_TIME and int((~torch.isnan(v)).sum()) == 1
+    assert set(matched) >= {"humanoid1", "humanoid2", "humanoid3", "kibo"}
+    assert report.notes == [] and "via" in report.render() and pathlib.Path(report.figure).is_file()
