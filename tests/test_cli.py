@@ -180,6 +180,24 @@ def test_learn_from_a_plain_npz_with_joint_names(tmp_path, capsys):
     assert "--data" in capsys.readouterr().err
 
 
+def test_learn_from_a_plain_csv_with_joint_names(tmp_path):
+    q = tm.data.synthetic("hand_raise", n=12, seed=3).to_tensor().numpy()
+    blocks = ["\n".join(",".join(f"{v:.17g}" for v in row) for row in ex[: 80 + i]) for i, ex in enumerate(q)]
+    (tmp_path / "plain.csv").write_text("# twelve raises\n" + ",".join(NAMES) + "\n" + "\n\n".join(blocks) + "\n")
+    out = tmp_path / "p.pt"
+    assert cli_main(["learn", "--data", str(tmp_path / "plain.csv"), "--joint-names", ",".join(NAMES),
+                     "--out", str(out), "--no-progress"]) == 0
+    assert tm.MovementPrimitive.load(out).info["n_demonstrations"] == 12
+
+
+@pytest.mark.parametrize("fmt", ["npz", "csv"])
+def test_learn_from_a_torchmove_demonstrations_file(tmp_path, fmt):
+    path = tm.data.save(tm.data.synthetic("hand_raise", n=12, seed=4), tmp_path / f"demos.{fmt}")
+    out = tmp_path / "p.pt"
+    assert cli_main(["learn", "--data", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert tm.MovementPrimitive.load(out).joint_names == NAMES
+
+
 def test_via_points_when_the_build_supports_them(prim_path, tmp_path, capsys):
     argv = ["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05", "--via",
             "0.5:,0.45,,", "--out", str(tmp_path / "m.npz"), "--no-progress"]

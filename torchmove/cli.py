@@ -272,12 +272,15 @@ def _is_number(text: str) -> bool:
 
 def _plain_demos(path: Path, joint_names: list[str]):
     """Fallback for builds whose ``data.load`` has no ``joint_names``: an NPZ with ``q`` (N, M, J) or (M, J)
-    radians, or a CSV of numbers with J columns (one execution; an optional header row of names)."""
+    radians, or a CSV of J numeric columns, one row per sample, executions separated by blank lines (an
+    optional header row of names, ``#`` comments)."""
     import numpy as np
 
     from .data import Demonstrations
 
-    expected = f"an NPZ with an array q of shape (N, M, {len(joint_names)}) or a CSV of {len(joint_names)} numeric columns"
+    J = len(joint_names)
+    expected = (f"an NPZ with an array q of shape (N, M, {J}) or a CSV of {J} numeric columns (executions "
+                f"separated by blank lines)")
     try:
         if path.suffix.lower() == ".npz":
             with np.load(path, allow_pickle=False) as z:
@@ -285,24 +288,39 @@ def _plain_demos(path: Path, joint_names: list[str]):
                     raise _bad("--data", f"{str(path)!r} has no array q (it has {', '.join(z.files) or 'nothing'})",
                                expected)
                 q = np.asarray(z["q"])
+            if q.dtype.kind not in "fiu":
+                raise _bad("--data", f"{str(path)!r} holds {q.dtype} values", expected)
+            q = q[None] if q.ndim == 2 else q
+            if q.ndim != 3 or q.shape[-1] != J:
+                raise _bad("--data", f"{str(path)!r} holds an array of shape {q.shape} for {J} joint names", expected)
+            execs = list(q.astype(np.float64))
         else:
-            rows = path.read_text(encoding="utf-8").splitlines()
-            rows = [r for r in rows if r.strip() and not r.lstrip().startswith("#")]
-            if rows and not _is_number(rows[0].split(",")[0]):
-                rows = rows[1:]  # a header row
-            q = np.array([[float(c) for c in r.split(",")] for r in rows], dtype=np.float64)
+            execs, cur = [], []
+            lines = path.read_text(encoding="utf-8").splitlines() + [""]
+            for k, line in enumerate(lines):
+                cells = [c.strip() for c in line.split(",")]
+                if line.lstrip().startswith("#") or (not execs and not cur and not all(map(_is_number, cells))
+                                                     and line.strip()):
+                    continue  # a comment or the header row
+                if not line.strip():
+                    if cur:
+                        execs.append(np.array(cur, dtype=np.float64))
+                        cur = []
+                    continue
+                if len(cells) != J or not all(map(_is_number, cells)):
+                    raise _bad("--data", f"{str(path)!r} line {k + 1} has {len(cells)} field(s) {line.strip()[:40]!r}",
+                               expected)
+                cur.append([float(c) for c in cells])
+            if not execs:
+                raise _bad("--data", f"{str(path)!r} holds no rows of numbers", expected)
     except UsageError:
         raise
-    except (ValueError, OSError, UnicodeDecodeError) as exc:
+    except (ValueError, OSError) as exc:  # UnicodeDecodeError is a ValueError
         raise _bad("--data", f"{str(path)!r} could not be read ({_one_line(exc)})", expected) from None
-    if q.dtype.kind not in "fiu":
-        raise _bad("--data", f"{str(path)!r} holds {q.dtype} values", expected)
-    if q.ndim == 2:
-        q = q[None]
-    if q.ndim != 3 or q.shape[-1] != len(joint_names):
-        raise _bad("--data", f"{str(path)!r} holds an array of shape {q.shape} for {len(joint_names)} joint names",
-                   expected)
-    return Demonstrations(q.astype(np.float64), joint_names)
+    with _about("--data"):
+        if len({e.shape[0] for e in execs}) == 1:
+            return Demonstrations(np.stack(execs), joint_names)
+        return Demonstrations(execs, joint_names)
 
 
 def _load_demos(args):
