@@ -522,47 +522,40 @@ def _finishing_bars():
         tqdm_auto.tqdm = original
 
 
-def cmd_generate(args) -> int:
+def _boundary_values(args, prim, robot):
+    """(q_start, q_goal) (B, J) in the primitive's dtype, for ``robot`` (hand-matched with --match-from)."""
     import numpy as np
     import torch
 
-    from . import robots
-    from .generation import generate
-
-    out_path = _output_file("--out", args.out, NPZ_SUFFIXES, "results NPZ")
-    plot_path = _output_file("--plot", args.plot, FIGURE_SUFFIXES, "figure") if args.plot else None
     if args.requests and (args.start is not None or args.goal is not None):
         raise _bad("--requests", "given together with --start/--goal", "either --requests FILE or --start and --goal")
-    if not args.requests and (args.start is None or args.goal is None):
-        missing = "--start" if args.start is None else "--goal"
-        raise _bad(missing, "missing", "--start and --goal (comma-separated joint values in radians, one per joint),"
-                   " or --requests FILE.npz with arrays q_start and q_goal of shape (B, J)")
-    prim = _load_primitive(args.primitive)
-    robot = _robot("--robot", args.robot, args.end_link)
-    J = len(prim.joint_names)
     source = None
     if args.match_from:
         source = _robot("--match-from", args.match_from, args.end_link)
         if _match_boundary() is None:
             raise _bad("--match-from", "not supported by this build of torchmove (no torchmove.match_boundary)",
                        "a build with hand-position matching of boundary values")
-    J_in = source.dof if source is not None else J
-    joints_in = list(source.joint_names) if source is not None else list(prim.joint_names)
+    joints_in = list(source.joint_names if source is not None else prim.joint_names)
     if args.requests:
-        q_start, q_goal = _read_requests(args.requests, J_in)
+        q_start, q_goal = _read_requests(args.requests, len(joints_in))
     else:
         for opt, vals in (("--start", args.start), ("--goal", args.goal)):
-            if len(vals) != J_in:
-                raise _bad(opt, f"{len(vals)} value(s) given", f"{J_in} joint values in radians, one per joint "
-                           f"({', '.join(joints_in)})")
+            if len(vals) != len(joints_in):
+                raise _bad(opt, f"{len(vals)} value(s) given", f"{len(joints_in)} joint values in radians, one per "
+                           f"joint ({', '.join(joints_in)})")
         q_start, q_goal = np.asarray([args.start], dtype=np.float64), np.asarray([args.goal], dtype=np.float64)
     q_start = torch.as_tensor(q_start, dtype=prim.dtype)
     q_goal = torch.as_tensor(q_goal, dtype=prim.dtype)
-    if source is not None:
-        with _about("--match-from"):
-            matched = _match_boundary()(torch.cat([q_start, q_goal]), source, robot)
-        matched = torch.as_tensor(matched, dtype=prim.dtype)
-        q_start, q_goal = matched[: q_start.shape[0]], matched[q_start.shape[0]:]
+    if source is None:
+        return q_start, q_goal
+    with _about("--match-from"):
+        matched = torch.as_tensor(_match_boundary()(torch.cat([q_start, q_goal]), source, robot), dtype=prim.dtype)
+    return matched[: q_start.shape[0]], matched[q_start.shape[0]:]
+
+
+def _target_robot(args, prim):
+    """--robot, with --elbow-limit applied, checked against the primitive's joints."""
+    robot = _robot("--robot", args.robot, args.end_link)
     if args.elbow_limit is not None:
         elbow = robot.joint_names[-1]
         lo = float(robot.joint_limits[-1, 0])
@@ -571,12 +564,19 @@ def cmd_generate(args) -> int:
                        "an upper elbow limit in radians above the lower one")
         with _about("--elbow-limit"):
             robot = robot.with_limits({elbow: (lo, args.elbow_limit)})
-    if len(robot.joint_names) != J:
-        raise _bad("--robot", f"{args.robot!r} has {robot.dof} joints {list(robot.joint_names)}",
-                   f"a robot with the primitive's {J} joints {list(prim.joint_names)}")
+    if list(robot.joint_names) != list(prim.joint_names):
+        raise _bad("--robot", f"{args.robot!r} has the joints {list(robot.joint_names)}",
+                   f"a robot with the primitive's joints {list(prim.joint_names)}")
+    return robot
+
+
+def _generate_kwargs(args, prim, generate) -> dict:
+    """Keyword arguments for ``generate``; the optional capabilities only when asked for and available."""
+    import torch
 
     params = inspect.signature(generate).parameters
     kwargs = {"delta": args.delta, "progress": not args.no_progress}
+    J = len(prim.joint_names)
     if args.via:
         if "via" not in params:
             raise _bad("--via", "not supported by this build of torchmove (generate has no via= argument)",
@@ -593,18 +593,10 @@ def cmd_generate(args) -> int:
         kwargs["strict_box"] = True
     if args.seed is not None:
         kwargs["generator"] = torch.Generator().manual_seed(args.seed)
+    return kwargs
 
-    import warnings
 
-    from .errors import TorchmoveWarning
-
-    with _finishing_bars(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", TorchmoveWarning)  # the CLI prints every reason itself
-        with _about("generate"):
-            res = generate(prim, robot, q_start, q_goal, **kwargs)
-    out = {k: v for k, v in res.to_numpy().items() if v is not None}
-    with _about("--out"), open(out_path, "wb") as fh:
-        np.savez(fh, **out)
+def _print_summary_of(args, prim, res, out_path) -> None:
     ll = res.log_likelihood
     B = ll.numel()
     tr = prim.training_log_likelihood
@@ -614,13 +606,40 @@ def cmd_generate(args) -> int:
           f"max {float(res.boundary_error.max()):.1e} rad, limit violation max {float(res.limit_violation.max()):.1e}"
           f" rad; optimiser stopped after {res.steps} iterations ({n_conv}/{B} converged); saved {out_path}")
     status = getattr(res, "status", None)
-    if status is not None:
-        widened = [b for b, s in enumerate(status) if s == "box_widened"]
-        if widened:
-            scale = getattr(res, "box_scale", None)
-            top = f" (box scale up to {float(scale.max()):.2f})" if scale is not None else ""
-            print(f"{len(widened)} request(s) needed a wider weight box than delta = {args.delta:g}{top}; "
-                  f"--strict-box keeps the box")
+    widened = [b for b, s in enumerate(status or []) if s == "box_widened"]
+    if widened:
+        scale = getattr(res, "box_scale", None)
+        top = f" (box scale up to {float(scale.max()):.2f})" if scale is not None else ""
+        print(f"{len(widened)} request(s) needed a wider weight box than delta = {args.delta:g}{top}; "
+              f"--strict-box keeps the box")
+
+
+def cmd_generate(args) -> int:
+    import warnings
+
+    import numpy as np
+
+    from .errors import TorchmoveWarning
+    from .generation import generate
+
+    out_path = _output_file("--out", args.out, NPZ_SUFFIXES, "results NPZ")
+    plot_path = _output_file("--plot", args.plot, FIGURE_SUFFIXES, "figure") if args.plot else None
+    if not args.requests and (args.start is None or args.goal is None):
+        raise _bad("--start" if args.start is None else "--goal", "missing", "--start and --goal (comma-separated "
+                   "joint values in radians, one per joint), or --requests FILE.npz with arrays q_start and q_goal "
+                   "of shape (B, J)")
+    prim = _load_primitive(args.primitive)
+    robot = _target_robot(args, prim)
+    q_start, q_goal = _boundary_values(args, prim, robot)
+    kwargs = _generate_kwargs(args, prim, generate)
+    with _finishing_bars(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", TorchmoveWarning)  # the CLI prints every reason itself
+        with _about("generate"):
+            res = generate(prim, robot, q_start, q_goal, **kwargs)
+    with _about("--out"), open(out_path, "wb") as fh:  # exactly this path (np.savez would append .npz)
+        np.savez(fh, **{k: v for k, v in res.to_numpy().items() if v is not None})
+    _print_summary_of(args, prim, res, out_path)
+    B = len(res)
     if plot_path is not None:
         from .plotting import plot_generation
 
