@@ -229,8 +229,9 @@ def cmd_demo(args) -> int:
         probe = out / ".torchmove-write-test"
         probe.write_bytes(b"")
         probe.unlink()
-    report = run_demo(kind=args.kind, out_dir=out, n_demos=args.demos, n_requests=args.requests,
-                      seed=args.seed, progress=not args.no_progress, plot=not args.no_plot)
+    with _finishing_bars():
+        report = run_demo(kind=args.kind, out_dir=out, n_demos=args.demos, n_requests=args.requests,
+                          seed=args.seed, progress=not args.no_progress, plot=not args.no_plot)
     print(report.render())
     return 0
 
@@ -810,6 +811,10 @@ def main(argv: list[str] | None = None) -> int:
     _set_threads(args.threads)
     try:
         return args.func(args)
+    except BrokenPipeError:  # the output was piped into e.g. `head`: stop quietly, as other tools do
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except (TorchmoveError, OSError) as exc:
         print(f"torchmove: error: {_one_line(exc)}", file=sys.stderr)
         return 2
