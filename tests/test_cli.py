@@ -180,14 +180,28 @@ def test_learn_from_a_plain_npz_with_joint_names(tmp_path, capsys):
     assert "--data" in capsys.readouterr().err
 
 
-def test_learn_from_a_plain_csv_with_joint_names(tmp_path):
+def test_learn_from_plain_csv_files_with_joint_names(tmp_path):
     q = tm.data.synthetic("hand_raise", n=12, seed=3).to_tensor().numpy()
-    blocks = ["\n".join(",".join(f"{v:.17g}" for v in row) for row in ex[: 80 + i]) for i, ex in enumerate(q)]
-    (tmp_path / "plain.csv").write_text("# twelve raises\n" + ",".join(NAMES) + "\n" + "\n\n".join(blocks) + "\n")
+    files = []
+    for i, ex in enumerate(q):  # one execution per file, of different lengths
+        rows = "\n".join(",".join(f"{v:.17g}" for v in row) for row in ex[: 80 + i])
+        files.append(tmp_path / f"raise{i}.csv")
+        files[-1].write_text(f"# raise {i}\n" + ",".join(NAMES) + "\n" + rows + "\n")
     out = tmp_path / "p.pt"
-    assert cli_main(["learn", "--data", str(tmp_path / "plain.csv"), "--joint-names", ",".join(NAMES),
-                     "--out", str(out), "--no-progress"]) == 0
+    assert cli_main(["learn", "--data", *map(str, files), "--joint-names", ",".join(NAMES), "--out", str(out),
+                     "--no-progress"]) == 0
     assert tm.MovementPrimitive.load(out).info["n_demonstrations"] == 12
+
+
+def test_learn_from_several_torchmove_files(tmp_path, capsys):
+    a = tm.data.save(tm.data.synthetic("hand_raise", n=6, seed=4), tmp_path / "a.npz")
+    b = tm.data.save(tm.data.synthetic("hand_raise", n=6, seed=5), tmp_path / "b.csv")
+    out = tmp_path / "p.pt"
+    assert cli_main(["learn", "--data", str(a), str(b), "--out", str(out), "--no-progress"]) == 0
+    assert tm.MovementPrimitive.load(out).info["n_demonstrations"] == 12
+    c = tm.data.save(tm.data.synthetic("hand_raise", n=6, seed=6, duration=2.0), tmp_path / "c.npz")
+    assert cli_main(["learn", "--data", str(a), str(c), "--out", str(out), "--no-progress"]) == 2
+    assert "--data" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("fmt", ["npz", "csv"])
@@ -235,9 +249,13 @@ def test_generate_many_is_handed_to_the_lightning_entry_point(tmp_path, monkeypa
         assert cli_main(["generate-many", str(cfg)]) == 2
         assert "not supported" in capsys.readouterr().err
     seen = []
-    monkeypatch.setattr(cli, "_generate_many_entry", lambda: (lambda argv: seen.append(argv) or 0))
-    assert cli_main(["generate-many", str(cfg), "--trainer.devices", "2"]) == 0
-    assert seen == [[str(cfg), "--trainer.devices", "2"]]
+    import torchmove.lightning as tl
+
+    monkeypatch.setattr(tl, "generate_many", lambda config=None, args=None: seen.append((config, args)) or {},
+                        raising=False)
+    assert cli_main(["generate-many", str(cfg), "--trainer.devices=2", "--data.n", "8"]) == 0
+    assert seen == [(str(cfg), ["--trainer.devices=2", "--data.n", "8"])]
+    assert "done" in capsys.readouterr().out
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -287,9 +305,9 @@ def test_cli_wiring_of_via_strict_box_and_status(prim_path, tmp_path, monkeypatc
 def test_cli_wiring_of_match_from(prim_path, tmp_path, monkeypatch, capsys):
     seen = []
 
-    def match_boundary(q, from_robot, to_robot):
+    def match_boundary(q, from_robot, to_robot):  # returns a (q, residual) pair, as torchmove.retarget's Match
         seen.append((tuple(q.shape), from_robot.name, to_robot.name))
-        return q + 0.01
+        return SimpleNamespace(q=q + 0.01, residual=torch.zeros(q.shape[0]))
 
     monkeypatch.setattr(tm, "match_boundary", match_boundary, raising=False)
     out = tmp_path / "m.npz"

@@ -273,15 +273,13 @@ def _is_number(text: str) -> bool:
 
 def _plain_demos(path: Path, joint_names: list[str]):
     """Fallback for builds whose ``data.load`` has no ``joint_names``: an NPZ with ``q`` (N, M, J) or (M, J)
-    radians, or a CSV of J numeric columns, one row per sample, executions separated by blank lines (an
-    optional header row of names, ``#`` comments)."""
+    radians, or a CSV of one execution: rows of J numbers (an optional header row of names, ``#`` comments)."""
     import numpy as np
 
     from .data import Demonstrations
 
     J = len(joint_names)
-    expected = (f"an NPZ with an array q of shape (N, M, {J}) or a CSV of {J} numeric columns (executions "
-                f"separated by blank lines)")
+    expected = f"an NPZ with an array q of shape (N, M, {J}) or a CSV of {J} numeric columns (one execution)"
     try:
         if path.suffix.lower() == ".npz":
             with np.load(path, allow_pickle=False) as z:
@@ -289,65 +287,74 @@ def _plain_demos(path: Path, joint_names: list[str]):
                     raise _bad("--data", f"{str(path)!r} has no array q (it has {', '.join(z.files) or 'nothing'})",
                                expected)
                 q = np.asarray(z["q"])
-            if q.dtype.kind not in "fiu":
-                raise _bad("--data", f"{str(path)!r} holds {q.dtype} values", expected)
-            q = q[None] if q.ndim == 2 else q
-            if q.ndim != 3 or q.shape[-1] != J:
-                raise _bad("--data", f"{str(path)!r} holds an array of shape {q.shape} for {J} joint names", expected)
-            execs = list(q.astype(np.float64))
         else:
-            execs, cur = [], []
-            lines = path.read_text(encoding="utf-8").splitlines() + [""]
-            for k, line in enumerate(lines):
+            rows = []
+            for k, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
                 cells = [c.strip() for c in line.split(",")]
-                if line.lstrip().startswith("#") or (not execs and not cur and not all(map(_is_number, cells))
-                                                     and line.strip()):
-                    continue  # a comment or the header row
-                if not line.strip():
-                    if cur:
-                        execs.append(np.array(cur, dtype=np.float64))
-                        cur = []
-                    continue
+                if not line.strip() or line.lstrip().startswith("#") or (not rows and cells == joint_names):
+                    continue  # blank, a comment or the header row
                 if len(cells) != J or not all(map(_is_number, cells)):
-                    raise _bad("--data", f"{str(path)!r} line {k + 1} has {len(cells)} field(s) {line.strip()[:40]!r}",
-                               expected)
-                cur.append([float(c) for c in cells])
-            if not execs:
+                    raise _bad("--data", f"{str(path)!r} line {k + 1} is {line.strip()[:40]!r}", expected)
+                rows.append([float(c) for c in cells])
+            if not rows:
                 raise _bad("--data", f"{str(path)!r} holds no rows of numbers", expected)
+            q = np.array(rows, dtype=np.float64)
     except UsageError:
         raise
     except (ValueError, OSError) as exc:  # UnicodeDecodeError is a ValueError
         raise _bad("--data", f"{str(path)!r} could not be read ({_one_line(exc)})", expected) from None
+    if q.dtype.kind not in "fiu":
+        raise _bad("--data", f"{str(path)!r} holds {q.dtype} values", expected)
+    q = q[None] if q.ndim == 2 else q
+    if q.ndim != 3 or q.shape[-1] != J:
+        raise _bad("--data", f"{str(path)!r} holds an array of shape {q.shape} for {J} joint names", expected)
     with _about("--data"):
-        if len({e.shape[0] for e in execs}) == 1:
-            return Demonstrations(np.stack(execs), joint_names)
-        return Demonstrations(execs, joint_names)
+        return Demonstrations(q.astype(np.float64), joint_names)
 
 
-def _load_demos(args):
+def _load_data_file(name: str, joint_names: list[str] | None):
     from . import data
 
-    if args.synthetic:
-        if args.joint_names:
-            raise _bad("--joint-names", "given with --synthetic", "it only with --data (a plain NPZ or CSV file)")
-        with _about("--demos"):
-            return data.synthetic(args.synthetic, n=args.demos, seed=args.seed)
-    path = _input_file("--data", args.data, "a demonstrations file (.npz or .csv)")
+    path = _input_file("--data", name, "a demonstrations file (.npz or .csv)")
     if path.suffix.lower() not in (".npz", ".csv"):
-        raise _bad("--data", f"{args.data!r} ends in {path.suffix or 'no suffix'!r}", "a .npz or .csv file")
+        raise _bad("--data", f"{name!r} ends in {path.suffix or 'no suffix'!r}", "a .npz or .csv file")
     if path.suffix.lower() == ".npz" and not zipfile.is_zipfile(path):
-        raise _bad("--data", f"{args.data!r} is not an NPZ (zip) file", "a .npz written by numpy or torchmove.data.save")
-    if args.joint_names:
+        raise _bad("--data", f"{name!r} is not an NPZ (zip) file", "a .npz written by numpy or torchmove.data.save")
+    if joint_names:
         if "joint_names" in inspect.signature(data.load).parameters:
             with _about("--data"):
-                return data.load(path, joint_names=args.joint_names)
-        return _plain_demos(path, args.joint_names)
+                return data.load(path, joint_names=joint_names)
+        return _plain_demos(path, joint_names)
     try:
         return data.load(path)
     except (TorchmoveError, ValueError) as exc:
         where = "" if str(path) in str(exc) else f"{str(path)!r}: "
         raise UsageError(f"--data: {where}{_one_line(exc)} (a plain file of joint trajectories needs --joint-names "
                          f"a,b,c,...)") from exc
+
+
+def _load_demos(args):
+    """The demonstrations: synthetic, or every --data file's executions together."""
+    from . import data
+    from .data import Demonstrations
+
+    if args.synthetic:
+        if args.joint_names:
+            raise _bad("--joint-names", "given with --synthetic", "it only with --data (a plain NPZ or CSV file)")
+        with _about("--demos"):
+            return data.synthetic(args.synthetic, n=args.demos, seed=args.seed)
+    loaded = [_load_data_file(name, args.joint_names) for name in args.data]
+    if len(loaded) == 1:
+        return loaded[0]
+    first = loaded[0]
+    for name, d in zip(args.data[1:], loaded[1:]):
+        if list(d.joint_names) != list(first.joint_names) or d.duration != first.duration:
+            raise _bad("--data", f"{name!r} has joints {list(d.joint_names)} and duration {d.duration} s, "
+                       f"{args.data[0]!r} {list(first.joint_names)} and {first.duration} s",
+                       "files of the same joints and duration")
+    with _about("--data"):
+        return Demonstrations([e for d in loaded for e in d.executions], list(first.joint_names),
+                              duration=first.duration)
 
 
 def cmd_learn(args) -> int:
@@ -550,7 +557,8 @@ def _boundary_values(args, prim, robot):
     if source is None:
         return q_start, q_goal
     with _about("--match-from"):
-        matched = torch.as_tensor(_match_boundary()(torch.cat([q_start, q_goal]), source, robot), dtype=prim.dtype)
+        matched = _match_boundary()(torch.cat([q_start, q_goal]), source, robot)
+        matched = torch.as_tensor(getattr(matched, "q", matched), dtype=prim.dtype)  # a Match(q, residual) or q
     return matched[: q_start.shape[0]], matched[q_start.shape[0]:]
 
 
@@ -663,14 +671,21 @@ def cmd_generate(args) -> int:
 
 
 def _generate_many_entry():
+    """``run(config, args) -> exit code`` for torchmove.lightning's generation job, if this build has one."""
     try:
         from . import lightning as tl
     except ImportError:
         return None
-    for name in ("generate_many_main", "generate_many_cli"):
-        fn = getattr(tl, name, None)
-        if callable(fn):
-            return fn
+    fn = getattr(tl, "generate_many", None)
+    if callable(fn):  # generate_many(config=, args=) -> the output folder's index
+        def run(config, args):
+            fn(config=config, args=list(args))
+            print(f"generate-many: {config} done")
+            return 0
+        return run
+    fn = getattr(tl, "generate_many_main", None)
+    if callable(fn):  # generate_many_main(argv) -> exit code
+        return lambda config, args: int(fn([config, *args]) or 0)
     return None
 
 
@@ -679,9 +694,8 @@ def cmd_generate_many(args) -> int:
     entry = _generate_many_entry()
     if entry is None:
         raise _bad("generate-many", "not supported by this build of torchmove (no torchmove.lightning."
-                   "generate_many_main)", "a build with distributed generation on Lightning")
-    rc = entry([args.config, *args.rest])
-    return int(rc or 0)
+                   "generate_many)", "a build with distributed generation on Lightning")
+    return entry(args.config, args.rest)
 
 
 # --------------------------------------------------------------------------------------------- parser
@@ -722,8 +736,10 @@ def build_parser() -> argparse.ArgumentParser:
     src = le.add_mutually_exclusive_group(required=True)
     src.add_argument("--synthetic", choices=["hand_raise", "figure3"],
                      help="demonstrations from the embedded synthetic demonstrator")
-    src.add_argument("--data", help="demonstrations file: .npz or .csv written by torchmove.data.save, or a plain "
-                     "file of joint trajectories in radians with --joint-names")
+    src.add_argument("--data", nargs="+", metavar="FILE",
+                     help="demonstrations file(s): .npz or .csv written by torchmove.data.save, or plain files of "
+                          "joint trajectories in radians with --joint-names (NPZ: array q (N, M, J); CSV: one "
+                          "execution per file); the executions of all files are used")
     le.add_argument("--joint-names", type=_name_list, default=None,
                     help="joint names of a plain --data file, comma-separated in column order (e.g. "
                          "shoulder_abduction,shoulder_flexion,shoulder_rotation,elbow_flexion)")
@@ -811,6 +827,8 @@ def main(argv: list[str] | None = None) -> int:
     _set_threads(args.threads)
     try:
         return args.func(args)
+    except SystemExit as exc:  # a command that hands over to another parser (generate-many: LightningCLI)
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     except BrokenPipeError:  # the output was piped into e.g. `head`: stop quietly, as other tools do
         with contextlib.suppress(OSError, ValueError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

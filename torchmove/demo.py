@@ -155,7 +155,8 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
         if match is None or robot.name == DEMONSTRATOR:
             return q_start, q_goal, "joint"
         with torch.no_grad():
-            m = torch.as_tensor(match(torch.stack([q_start, q_goal]), human, robot), dtype=q.dtype)
+            m = match(torch.stack([q_start, q_goal]), human, robot)
+            m = torch.as_tensor(getattr(m, "q", m), dtype=q.dtype)  # a Match(q, residual) or q
         return m[0], m[1], "hand-matched"
 
     targets = [(name, robots.load(name)) for name in ROBOTS]
@@ -203,7 +204,8 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
             s, gl = _random_requests(q, n_requests, g, human.joint_limits.to(q.dtype))
             if match is not None:
                 with torch.no_grad():
-                    m = torch.as_tensor(match(torch.cat([s, gl]), human, robot), dtype=q.dtype)
+                    m = match(torch.cat([s, gl]), human, robot)
+                    m = torch.as_tensor(getattr(m, "q", m), dtype=q.dtype)
                 s, gl = m[:n_requests], m[n_requests:]
             else:
                 lim = robot.joint_limits.to(q.dtype)
