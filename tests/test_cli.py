@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -142,7 +143,7 @@ def test_infeasible_requests_print_their_reasons_and_exit_3(prim_path, tmp_path,
     err = capsys.readouterr().err
     lines = [l for l in err.splitlines() if l.strip().startswith("request")]
     assert len(lines) == 1 and lines[0].strip().startswith("request 1:")
-    assert "elbow_flexion" in lines[0] and "9.0000" in lines[0] and "limit" in lines[0]
+    assert "elbow_flexion" in lines[0] and re.search(r"\b9(\.0+)? rad", lines[0]) and "limit" in lines[0]
     assert "--components" not in err
     assert np.load(tmp_path / "m.npz")["q"].shape[0] == 3
 
@@ -221,8 +222,12 @@ def test_via_points_when_the_build_supports_them(prim_path, tmp_path, capsys):
         assert rc == 2 and "--via" in err and "not supported" in err
         return
     assert rc in (0, 3), err
-    q = np.load(tmp_path / "m.npz")["q"][0]
-    assert abs(np.interp(0.5, np.linspace(0, 1, q.shape[0]), q[:, 1]) - 0.45) <= 1e-6
+    with np.load(tmp_path / "m.npz") as z:
+        q = z["q"][0]
+        if "via_error" in z.files:  # met exactly on the continuous movement
+            assert float(z["via_error"][0]) <= 1e-9
+    # t = 0.5 lies between two of the M samples: their linear interpolation is close, not exact
+    assert abs(np.interp(0.5, np.linspace(0, 1, q.shape[0]), q[:, 1]) - 0.45) <= 2e-3
 
 
 def test_match_from_when_the_build_supports_it(prim_path, tmp_path, capsys):
