@@ -81,6 +81,9 @@ def test_initial_weights_warm_start_generate(prim):
     res = tm.generate(prim, robot, qs, qg, init=w, steps=5)
     ref = tm.generate(prim, robot, qs, qg, steps=5)
     torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, atol=1e-6, rtol=0)
+    # the module itself as init= is the same warm start as its weights
+    direct = tm.generate(prim, robot, qs, qg, init=model, steps=5)
+    torch.testing.assert_close(direct.q, res.q, atol=0, rtol=0)
     with pytest.raises(tm.errors.ShapeError):
         model.initial_weights(qs[:, :3], qg[:, :3])
 

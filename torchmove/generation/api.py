@@ -89,6 +89,8 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             0.5); "quasi-newton": first step length when no curvature model is available (default 0.5).
             tol: relative improvement counted as progress (scales the stopping tests).
         init: "interpolate" (paper eq. 4, projected onto the constraints), "mean" (zero component weights),
+            an object with ``initial_weights(q_start, q_goal, robot) -> (B, J, p + 1)`` (e.g. a trained
+            :class:`torchmove.lightning.AmortizedGenerator`: a warm start),
             "random" (uniform in the box, from ``generator``) or a (B, J, p + 1) weight tensor.
         generator: torch.Generator for init="random" (the result is deterministic for a given seed).
         progress: show a tqdm progress bar.
@@ -185,7 +187,10 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                 scale_ = prob.box_scale
                 prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta, via_t, vq)
                 prob.box_scale = scale_
-        init_g = init[gi] if torch.is_tensor(init) else init
+        if callable(getattr(init, "initial_weights", None)):   # an amortized generator: its weights
+            init_g = init.initial_weights(qs[gi], qg[gi], rb).detach().to(dtype=dtype, device=device)
+        else:
+            init_g = init[gi] if torch.is_tensor(init) else init
         u0 = _initial(prob, basis, init_g, generator, gi.numel())
         objective = factory(primitive, rb)
         hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
