@@ -95,8 +95,9 @@ def test_dhp19_segmentation_and_ik(dhp):
     B = body_frame(s["shoulderL"], s["shoulderR"], 0.5 * (s["hipL"] + s["hipR"]))
     e_meas = np.einsum("tij,tj->ti", B, (s["elbowR"] - s["shoulderR"]) * 1e-3)
     h_meas = np.einsum("tij,tj->ti", B, (s["handR"] - s["shoulderR"]) * 1e-3)
+    # exactly up to the smoothing of the humeral rotation (Vicon markers slide: ~0.2 mm median, < 5 mm)
     np.testing.assert_allclose(el.numpy(), e_meas, atol=1e-9)
-    np.testing.assert_allclose(ha.numpy(), h_meas, atol=1e-9)
+    assert np.abs(ha.numpy() - h_meas).max() < 5e-3 and np.median(np.abs(ha.numpy() - h_meas)) < 1e-3
 
 
 @needs_dhp

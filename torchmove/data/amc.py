@@ -362,6 +362,7 @@ class MocapArm:
         frames: (T,) frame numbers of the file.
         raw: {bone: (T, n_dof)} the file's own values for the arm's bones (degrees as written).
         source: the file paths.
+        quality: the IK quality report (:class:`torchmove.data.ik.IKQuality`) of the take.
     """
 
     q: torch.Tensor
@@ -373,6 +374,7 @@ class MocapArm:
     frames: np.ndarray
     raw: dict[str, np.ndarray]
     source: str = ""
+    quality: Any = None
 
     @property
     def duration(self) -> float:
@@ -386,6 +388,7 @@ class MocapArm:
         segs = segments if segments is not None else [(0, self.q.shape[0])]
         meta = {"source": self.source, "upper_arm": self.upper_arm, "forearm": self.forearm}
         meta.update(kw.pop("metadata", {}))
+        kw.setdefault("quality", self.quality)
         return Demonstrations.from_segments(self.q, segs, self.joint_names, M=M, rate=self.rate, metadata=meta, **kw)
 
 
@@ -440,4 +443,4 @@ def read_amc(asf_path: str | os.PathLike, amc_path: str | os.PathLike, arm: str 
                  "pelvis": pel}
     raw = {b: motion[b] for b in (clav, hum, rad) if b in motion}
     return MocapArm(res.q, list(res.joint_names), sk.length_m(hum), sk.length_m(rad), rate, positions, frames, raw,
-                    source=f"{asf_path} + {amc_path}")
+                    source=f"{asf_path} + {amc_path}", quality=res.quality)

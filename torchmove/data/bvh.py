@@ -322,4 +322,5 @@ def read_bvh(path: str | os.PathLike, joints: tuple[str, str, str] = ("RightArm"
     frames = np.arange(bvh.motion.shape[0])
     raw = {n: bvh.motion[:, bvh.joints[n].channel_index: bvh.joints[n].channel_index + len(bvh.joints[n].channels)]
            for n in joints}
-    return MocapArm(res.q, list(res.joint_names), Lu, Lf, bvh.rate, positions, frames, raw, source=str(path))
+    return MocapArm(res.q, list(res.joint_names), Lu, Lf, bvh.rate, positions, frames, raw, source=str(path),
+                    quality=res.quality)

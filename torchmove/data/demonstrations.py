@@ -107,7 +107,7 @@ class Demonstrations:
     """
 
     #: metadata keys holding one entry per execution (subset by indexing / split)
-    _PER_EXECUTION = ("segments", "segment_durations")
+    _PER_EXECUTION = ("segments", "segment_durations", "ik_quality")
 
     def __init__(
         self,
@@ -446,6 +446,7 @@ class Demonstrations:
         min_length: int = 3,
         rate: float | None = None,
         metadata: dict | None = None,
+        quality: Any = None,
     ) -> Demonstrations:
         """Cut one long take into executions.
 
@@ -460,6 +461,9 @@ class Demonstrations:
             min_length: segments shorter than this many samples are refused.
             rate: the take's sample rate in Hz (stored in ``metadata["rate"]``).
             metadata: extra information; ``metadata["segments"]`` receives the ranges.
+            quality: optional IK quality report of the take (:class:`torchmove.data.ik.IKQuality`, e.g.
+                ``from_markers(...).quality``): ``metadata["ik_quality"]`` receives one summary dict per
+                segment (position residual, singular / out-of-limit frames, jumps within the segment).
 
         Raises:
             ShapeError: q not (T, J); no segments; a segment out of range, empty or shorter than
@@ -488,6 +492,11 @@ class Demonstrations:
                 )
         meta = dict(metadata or {})
         meta["segments"] = segs
+        if quality is not None:
+            if not hasattr(quality, "subset") or getattr(quality, "n_frames", None) != T:
+                raise IncompatibleError(f"quality is {type(quality).__name__} of {getattr(quality, 'n_frames', '?')} "
+                                        f"frames; expected the IKQuality report of this take ({T} frames)")
+            meta["ik_quality"] = [quality.subset(a, b).summary() for a, b in segs]
         if rate is not None:
             rate = float(rate)
             if not math.isfinite(rate) or rate <= 0:

@@ -33,7 +33,7 @@ import torch
 
 from torchmove.errors import DataFormatError, IncompatibleError, ParameterError, ShapeError
 
-__all__ = ["IKResult", "from_markers", "from_hand_path", "elbow_from_swivel", "arm_fk", "fill_gaps", "body_frame", "FRAMES", "HUMAN_ARM_LIMITS",
+__all__ = ["IKResult", "IKQuality", "solve_arm_angles", "from_markers", "from_hand_path", "elbow_from_swivel", "arm_fk", "fill_gaps", "body_frame", "FRAMES", "HUMAN_ARM_LIMITS",
            "directions_to_angles"]
 
 JOINTS = ["shoulder_abduction", "shoulder_flexion", "shoulder_rotation", "elbow_flexion"]
@@ -71,6 +71,7 @@ class IKResult:
         upper_arm_lengths / forearm_lengths: per-frame lengths, (T,) or (N, T).
         joint_names: the four joint names of the ``human_arm`` convention.
         filled: per marker name, the frame indices that were filled by interpolation (NaN gaps).
+        quality: :class:`IKQuality` (a list of them, one per execution, for batched input).
 
     Unpacks as ``q, (upper_arm, forearm) = from_markers(...)``.
     """
@@ -82,6 +83,7 @@ class IKResult:
     forearm_lengths: torch.Tensor
     joint_names: list[str] = field(default_factory=lambda: list(JOINTS))
     filled: dict = field(default_factory=dict)
+    quality: Any = None
 
     @property
     def lengths(self) -> tuple[Any, Any]:
@@ -362,6 +364,292 @@ def directions_to_angles(d: np.ndarray, u: np.ndarray, limits: np.ndarray | None
     return np.stack([a, f, r, e], -1)
 
 
+# ---------------------------------------------------------------------------------------------- continuous IK
+@dataclass
+class IKQuality:
+    """Per-take quality report of :func:`from_markers` (one take; batched input gives one per execution).
+
+    Attributes:
+        confidence: (T,) confidence in [0, 1] of the humeral rotation: 1 where the elbow is bent beyond
+            ``straight_band`` (the rotation is determined by the markers), going smoothly to 0 as the elbow
+            straightens (the rotation is then carried through from the determined frames on both sides).
+        position_residual: (T,) metres: the larger of the elbow and the hand distance between FK of the
+            returned angles (with the measured segment lengths) and the measured markers (after the
+            body / recording frame). 0 up to rounding where the confidence is 1.
+        singular_frames: frame indices where the confidence is below 1 (straight elbow) or the upper arm
+            points straight forward/back (abduction undefined).
+        out_of_limit_frames: frame indices where some joint lies outside ``limits`` (no equivalent branch
+            inside them exists there).
+        out_of_limit_joints: per joint name, how many frames are outside its limits.
+        jumps: frame indices t where some angle changes by more than ``jump_tol`` rad from frame t - 1
+            while the markers' segment directions change by less than that.
+        straight_band: the elbow angle (rad) above which the rotation counts as determined.
+        limits: (4, 2) the joint limits used for the branch choice (rad).
+    """
+
+    confidence: np.ndarray
+    position_residual: np.ndarray
+    singular_frames: np.ndarray
+    out_of_limit_frames: np.ndarray
+    out_of_limit_joints: dict
+    jumps: np.ndarray
+    straight_band: float
+    limits: np.ndarray
+    jump_tol: float = 1.0
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.confidence.shape[0])
+
+    def summary(self) -> dict:
+        """A JSON-able dict: frame count, residual (max, median; m), counts and the first indices."""
+        res = self.position_residual
+        return {
+            "n_frames": self.n_frames,
+            "position_residual_max_m": float(res.max()) if res.size else 0.0,
+            "position_residual_median_m": float(np.median(res)) if res.size else 0.0,
+            "n_singular": int(self.singular_frames.size),
+            "n_out_of_limits": int(self.out_of_limit_frames.size),
+            "out_of_limit_joints": {k: int(v) for k, v in self.out_of_limit_joints.items()},
+            "n_jumps": int(self.jumps.size),
+            "jumps": self.jumps[:20].tolist(),
+            "straight_band_rad": float(self.straight_band),
+            "min_confidence": float(self.confidence.min()) if self.confidence.size else 1.0,
+        }
+
+    def subset(self, start: int, stop: int) -> "IKQuality":
+        """The report of frames ``start:stop`` (indices rebased to the segment)."""
+        def sel(idx: np.ndarray) -> np.ndarray:
+            idx = idx[(idx >= start) & (idx < stop)]
+            return idx - start
+
+        oot = sel(self.out_of_limit_frames)
+        return IKQuality(self.confidence[start:stop].copy(), self.position_residual[start:stop].copy(),
+                         sel(self.singular_frames), oot, self._joint_counts(start, stop),
+                         sel(self.jumps[self.jumps > start]), self.straight_band, self.limits, self.jump_tol)
+
+    def _joint_counts(self, start: int, stop: int) -> dict:
+        per = getattr(self, "_per_joint", None)
+        if per is None:
+            return dict(self.out_of_limit_joints)
+        return {k: int(v[start:stop].sum()) for k, v in per.items()}
+
+    def __repr__(self) -> str:
+        s = self.summary()
+        return (f"IKQuality(frames={s['n_frames']}, residual max {s['position_residual_max_m'] * 1e3:.2f} mm, "
+                f"singular={s['n_singular']}, out_of_limits={s['n_out_of_limits']}, jumps={s['n_jumps']})")
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _direction_noise(Lu: np.ndarray, Lf: np.ndarray) -> np.ndarray:
+    """Robust per-take noise level (rad) of the segment directions from the measured segment lengths
+    (B, T) each: rigid segments keep their length, so the spread of a length (MAD, as a standard
+    deviation) over the length is the marker noise in angle; the larger of the two segments'."""
+    def rel(L: np.ndarray) -> np.ndarray:
+        med = np.median(L, axis=1)
+        return 1.4826 * np.median(np.abs(L - med[:, None]), axis=1) / np.maximum(med, 1e-12)
+
+    return np.maximum(rel(Lu), rel(Lf))
+
+
+def _viterbi(cand: np.ndarray, unary: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Branch choice over time: cand (B, T, K, 4) candidate angle vectors, unary (B, T, K) costs,
+    weight (B, T, K, 4) per-joint trust of each candidate. Transition cost from candidate i at t-1 to j at t:
+    the sum over joints of min(weight[t-1, i], weight[t, j]) |wrap(q_t,j - q_t-1,i)|, plus 1000 when one of
+    these weighted steps exceeds 1 rad (a branch flip), so limits decide only among continuous paths. Returns (B, T) indices of the chosen candidates."""
+    B, T, K, _ = cand.shape
+    cost = unary[:, 0].copy()
+    back = np.zeros((B, T, K), dtype=np.int64)
+    for t in range(1, T):
+        w = np.minimum(weight[:, t - 1, :, None], weight[:, t, None, :])        # (B, Kprev, K, 4)
+        diff = np.abs(_wrap(cand[:, t, None, :, :] - cand[:, t - 1, :, None, :]))  # (B, Kprev, K, 4)
+        wd = w * diff
+        # a step of more than 1 rad in a trusted joint is a branch flip unless nothing else is possible
+        tot = cost[:, :, None] + wd.sum(-1) + 1e3 * (wd.max(-1) > 1.0)
+        arg = np.argmin(tot, axis=1)
+        cost = np.take_along_axis(tot, arg[:, None, :], 1)[:, 0] + unary[:, t]
+        back[:, t] = arg
+    path = np.zeros((B, T), dtype=np.int64)
+    path[:, -1] = np.argmin(cost, axis=1)
+    for t in range(T - 1, 0, -1):
+        path[:, t - 1] = np.take_along_axis(back[:, t], path[:, t, None], 1)[:, 0]
+    return path
+
+
+def _carry(x: np.ndarray, conf: np.ndarray) -> np.ndarray:
+    """Continuous angle (B, T) from wrapped measurements x where each frame is trusted by conf in [0, 1]:
+    unwrap through the fully determined frames (conf == 1), interpolate linearly in time between them
+    (held at the ends), then move each partly determined frame towards its measurement by its confidence
+    (``carried + conf * wrap(x - carried)``). No determined frame: the best-confidence frames are used;
+    no confidence at all: 0."""
+    B, T = x.shape
+    out = np.zeros_like(x)
+    t = np.arange(T)
+    for b in range(B):  # short loop over executions (IK is preprocessing)
+        c = conf[b]
+        if not (c > 0).any():
+            continue
+        det = c >= 1.0 - 1e-12
+        if not det.any():
+            det = c >= c.max() - 1e-12
+        xv = np.unwrap(x[b, det])
+        base = np.interp(t, t[det], xv) if not det.all() else xv
+        dev = _wrap(x[b] - base)
+        # a measurement opposite to the carried angle (|dev| -> pi) fades out, so the blend stays continuous
+        out[b] = base + c * _smoothstep((np.pi - np.abs(dev)) / (0.5 * np.pi)) * dev
+    return out
+
+
+def _smooth_rotation(r: np.ndarray, e: np.ndarray, conf: np.ndarray, noise: np.ndarray,
+                     accel: float = 0.05) -> np.ndarray:
+    """Inverse-variance smoothing of the carried rotation (B, T): per take, the minimiser of
+    ``sum_t w_t (x_t - r_t)^2 + sum_t (D2 x)_t^2 / accel^2`` with ``w_t = conf_t sin^2(e_t) / noise^2`` (the
+    rotation measured through a forearm direction of noise ``noise`` rad has std ``noise / sin e``) and D2
+    the second difference over frames. Takes with no measurable noise are returned unchanged (exact
+    markers determine the rotation exactly)."""
+    from scipy.linalg import solveh_banded
+
+    out = r.copy()
+    B, T = r.shape
+    if T < 3:
+        return out
+    # D2^T D2 as a symmetric banded matrix (upper form, 3 super-diagonals incl. the main)
+    dtd = np.zeros((3, T))
+    main = np.full(T, 6.0)
+    main[[0, -1]] = 1.0
+    main[[1, -2]] = 5.0
+    if T == 3:
+        main[1] = 4.0
+    off1 = np.full(T - 1, -4.0)
+    off1[[0, -1]] = -2.0
+    dtd[2] = main
+    dtd[1, 1:] = off1
+    dtd[0, 2:] = 1.0
+    for b in range(B):
+        if not noise[b] > 1e-9:
+            continue
+        w = conf[b] * np.sin(e[b]) ** 2 / noise[b] ** 2
+        ab = dtd / accel ** 2
+        ab = ab.copy()
+        ab[2] += w
+        out[b] = solveh_banded(ab, w * r[b])
+    return out
+
+
+def _shift_into(x: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Shift each (B, T) row by the multiple of 2 pi that best fits [low, high] (least total violation,
+    then the median closest to the interval's centre)."""
+    out = x.copy()
+    for b in range(x.shape[0]):
+        best_key = None
+        for k in range(-3, 4):
+            r = x[b] + 2 * np.pi * k
+            viol = float((np.maximum(low - r, 0) + np.maximum(r - high, 0)).sum())
+            key = (round(viol, 9), abs(float(np.median(r)) - 0.5 * (low + high)))
+            if best_key is None or key < best_key:
+                best_key, out[b] = key, r
+    return out
+
+
+def solve_arm_angles(d: np.ndarray, u: np.ndarray, limits: np.ndarray | None = None, *,
+                     singular_tol: float = 1e-6, straight_tol: float = 1e-3, straight_band: Any = "auto",
+                     noise: Any = None, limit_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous, in-limits joint angles from unit upper-arm directions d and forearm directions u.
+
+    Args:
+        d, u: (B, T, 3) unit directions in the robot's base frame.
+        limits: (4, 2) joint limits (rad), default ``human_arm``'s.
+        singular_tol: ``cos f`` below which the abduction is undefined (carried through from both sides).
+        straight_tol: ``sin e`` below which the humeral rotation has confidence 0.
+        straight_band: elbow angle (rad) above which the rotation has confidence 1 (smoothstep in
+            between); ``"auto"``: 5 times ``noise`` (at least ``asin(straight_tol)``).
+        noise: (B,) direction noise (rad) of each take, e.g. from the spread of the measured segment
+            lengths (what :func:`from_markers` passes: ~0.1 rad for 2 cm marker noise on a human arm, 0
+            for exact markers); None: 0.
+        limit_weight: cost per radian outside the limits, against radians of frame-to-frame motion.
+
+    Returns:
+        (q (B, T, 4), confidence (B, T) of the rotation, band (B,) the straight band used).
+
+    Per frame there are four equivalent solutions: the shoulder pair (a, f) / (a + pi, pi - f) (which turns
+    the upper-arm frame by pi, so r -> r + pi) times the elbow pair (r, e) / (r + pi, -e). A four-state
+    dynamic programme over time picks the sequence with the smallest limit violation plus
+    confidence-weighted joint motion; each angle is then made continuous (:func:`_carry`) and shifted by
+    the multiple of 2 pi that best fits the limits.
+    """
+    lim = HUMAN_ARM_LIMITS if limits is None else np.asarray(limits, dtype=np.float64)
+    B, T, _ = d.shape
+    cf = np.sqrt(np.maximum(d[..., 1] ** 2 + d[..., 2] ** 2, 0.0))
+    a0 = np.arctan2(-d[..., 1], -d[..., 2])
+    f0 = np.arctan2(d[..., 0], cf)
+    conf_a = (cf > singular_tol).astype(np.float64)
+    R12 = _rx(-a0) @ _ry(-f0)
+    ul = np.einsum("btji,btj->bti", R12, u)
+    se = np.sqrt(np.maximum(ul[..., 0] ** 2 + ul[..., 1] ** 2, 0.0))
+    e0 = np.arctan2(se, -ul[..., 2])
+    r0 = np.arctan2(ul[..., 1], ul[..., 0])
+    lo_band = math.asin(min(max(float(straight_tol), 0.0), 1.0))
+    nz = np.zeros(B) if noise is None else np.broadcast_to(np.asarray(noise, dtype=np.float64), (B,))
+    if isinstance(straight_band, str):
+        if straight_band != "auto":
+            raise ParameterError(f"straight_band = {straight_band!r}; expected 'auto' or an elbow angle in rad")
+        band = np.minimum(np.maximum(5.0 * nz, lo_band), 1.2)
+    else:
+        bv = float(straight_band)
+        if not math.isfinite(bv) or not 0 <= bv < math.pi / 2:
+            raise ParameterError(f"straight_band = {straight_band!r}; expected 'auto' or an angle in [0, pi/2) rad")
+        band = np.full(B, max(bv, lo_band))
+    s_hi = np.sin(band)[:, None, None]
+    s_lo = min(float(straight_tol), 1.0)
+    e_lo = lim[3, 0]
+
+    def straighten(e: np.ndarray) -> np.ndarray:
+        # a noisy straight arm reads as a small hyperextension: below the lower elbow limit by less than
+        # the straight band, the elbow is put on the limit (the rotation then has ~no confidence)
+        return np.where((e < e_lo) & (e > e_lo - np.sin(band)[:, None, None] - 1e-12), e_lo, e)
+
+    def confidence(e: np.ndarray) -> np.ndarray:
+        s = np.abs(np.sin(e))
+        return np.where(s_hi > s_lo * (1 + 1e-9), _smoothstep((s - s_lo) / np.maximum(s_hi - s_lo, 1e-300)),
+                        (s > s_lo).astype(np.float64))
+
+    # four candidates (shoulder branch s, elbow branch k): (a0 + s pi, s pi + (-1)^s f0, r0 + (s + k) pi, (-1)^k e0)
+    cands = []
+    for s in (0, 1):
+        for k in (0, 1):
+            cands.append(np.stack([_wrap(a0 + s * np.pi), _wrap(s * np.pi + (1 - 2 * s) * f0),
+                                   _wrap(r0 + (s + k) * np.pi), (1 - 2 * k) * e0], -1))
+    C = np.stack(cands, -2)                                                  # (B, T, 4, 4)
+    viol = _limit_violation(C, lim[:, 0], lim[:, 1])                          # (B, T, 4, 4)
+    C[..., 3] = straighten(C[..., 3])
+    conf_k = confidence(C[..., 3])                                           # (B, T, 4) per candidate
+    viol[..., 0] *= conf_a[..., None]
+    viol[..., 2] *= conf_k
+    unary = limit_weight * viol.sum(-1) + np.array([0.0, 1e-9, 2e-9, 3e-9])  # ties: the first branch
+    weight = np.stack([np.broadcast_to(conf_a[..., None], conf_k.shape), np.ones_like(conf_k), conf_k,
+                       np.ones_like(conf_k)], -1)
+    path = _viterbi(C, unary, weight)
+    q = np.take_along_axis(C, path[..., None, None], 2)[..., 0, :]          # (B, T, 4)
+    a = _shift_into(_carry(q[..., 0], conf_a), *lim[0])
+    f = _shift_into(np.unwrap(q[..., 1], axis=-1), *lim[1])
+    # the rotation measured in the upper-arm frame of the chosen (carried) shoulder angles
+    R12 = _rx(-a) @ _ry(-f)
+    ul = np.einsum("btji,btj->bti", R12, u)
+    kb = (path % 2).astype(np.float64)                                       # elbow branch
+    sgn = 1.0 - 2.0 * kb
+    e = straighten((sgn * np.arctan2(np.sqrt(np.maximum(ul[..., 0] ** 2 + ul[..., 1] ** 2, 0.0)),
+                                     -ul[..., 2]))[..., None])[..., 0]
+    conf_r = confidence(e[..., None])[..., 0]
+    r_meas = np.arctan2(sgn * ul[..., 1], sgn * ul[..., 0])
+    r = _carry(r_meas, conf_r)
+    r = _shift_into(_smooth_rotation(r, e, conf_r, nz), *lim[2])
+    return np.stack([a, f, r, e], -1), conf_r, band
+
+
 # ---------------------------------------------------------------------------------------------- main
 def from_markers(
     shoulder: Any,
@@ -375,6 +663,9 @@ def from_markers(
     max_gap: int = 10,
     singular_tol: float = 1e-6,
     straight_tol: float = 1e-3,
+    straight_band: Any = "auto",
+    limits: Any = None,
+    jump_tol: float = 1.0,
     check_units: bool = True,
 ) -> IKResult:
     """Joint angles of the 4-DOF arm (``human_arm`` convention) from shoulder, elbow and hand markers.
@@ -394,14 +685,27 @@ def from_markers(
         scale: multiply positions by this to get metres (e.g. 0.001 for millimetres).
         max_gap: longest NaN gap (frames) filled by interpolation.
         singular_tol: ``cos f`` below which the abduction angle is undefined (interpolated in time).
-        straight_tol: ``sin e`` below which the arm counts as straight and the humeral rotation is
-            interpolated in time.
+        straight_tol: ``sin e`` below which the arm counts as straight (rotation confidence 0).
+        straight_band: elbow angle (rad) above which the humeral rotation counts as determined
+            (confidence 1; smoothstep down to 0 at ``straight_tol``); below it the rotation is carried
+            through from the determined frames on both sides, weighted by the confidence. ``"auto"``
+            (default): 5 times the take's direction noise, measured by the spread of the segment lengths
+            (~0.5 rad for 2 cm marker noise on a human arm; ~0 for rigid, exact markers, which then
+            determine the rotation exactly wherever the elbow is not straight).
+        limits: (4, 2) joint limits (rad) of the demonstrator that choose among equivalent branches;
+            default: ``robot``'s limits if given, else ``human_arm``'s (:data:`HUMAN_ARM_LIMITS`).
+        jump_tol: frame-to-frame angle change (rad) reported as a jump in the quality report when the
+            markers' directions change by less.
         check_units: refuse arms whose total length is outside [0.05, 3] m (hinting at mm/cm/inch).
 
     Returns:
         :class:`IKResult` (``q`` (T, 4) or (N, T, 4) in the promoted dtype of the floating torch inputs,
-        else float64 (computed in float64 throughout); measured segment lengths). Unpacks as
-        ``q, (upper_arm, forearm)``.
+        else float64 (computed in float64 throughout); measured segment lengths; ``quality``: an
+        :class:`IKQuality` report, a list of them for batched input). Unpacks as ``q, (upper_arm, forearm)``.
+
+    The angles are continuous over the take (unwrapped; no jump the markers do not show) and, among the
+    four equivalent solutions of each frame, inside ``limits`` wherever one is (see
+    :func:`solve_arm_angles`).
 
     Raises:
         ShapeError, DataFormatError (long NaN gaps, coincident markers, implausible units),
@@ -482,7 +786,7 @@ def from_markers(
         Rb = body_frame(markers["left_shoulder"] @ Rf.T, markers["right_shoulder"] @ Rf.T, markers["pelvis"] @ Rf.T)
         U = np.einsum("btij,btj->bti", Rb, U)
         F = np.einsum("btij,btj->bti", Rb, F)
-    limits = None
+    lim_robot = None
     if robot is not None:
         rn = list(getattr(robot, "joint_names", []))
         if rn != JOINTS:
@@ -490,16 +794,59 @@ def from_markers(
                                     f"robot like torchmove.robots.load('human_arm')")
         lim = getattr(robot, "joint_limits", None)
         if lim is not None:
-            limits = np.asarray(torch.as_tensor(lim).detach().cpu().numpy(), dtype=np.float64)
+            lim_robot = np.asarray(torch.as_tensor(lim).detach().cpu().numpy(), dtype=np.float64)
+    lims = _check_limits(limits) if limits is not None else (lim_robot if lim_robot is not None else HUMAN_ARM_LIMITS)
+    jump_tol = float(jump_tol)
+    if not math.isfinite(jump_tol) or jump_tol <= 0:
+        raise ParameterError(f"jump_tol = {jump_tol}; expected a positive angle in rad")
     d = U / Lu[..., None]
     u = F / Lf[..., None]
-    q = directions_to_angles(d, u, limits=limits, singular_tol=singular_tol, straight_tol=straight_tol)
+    q, conf, band = solve_arm_angles(d, u, lims, singular_tol=singular_tol, straight_tol=straight_tol,
+                                     straight_band=straight_band, noise=_direction_noise(Lu, Lf))
+    quality = _quality(q, conf, band, d, u, U, F, Lu, Lf, lims, jump_tol, singular_tol)
     qt = torch.as_tensor(q, dtype=out_dtype)
     Lu_t, Lf_t = torch.as_tensor(Lu, dtype=out_dtype), torch.as_tensor(Lf, dtype=out_dtype)
     mu, mf = Lu_t.median(-1).values, Lf_t.median(-1).values
     if not batched:
-        return IKResult(qt[0], float(mu[0]), float(mf[0]), Lu_t[0], Lf_t[0], filled=filled)
-    return IKResult(qt, mu, mf, Lu_t, Lf_t, filled=filled)
+        return IKResult(qt[0], float(mu[0]), float(mf[0]), Lu_t[0], Lf_t[0], filled=filled, quality=quality[0])
+    return IKResult(qt, mu, mf, Lu_t, Lf_t, filled=filled, quality=quality)
+
+
+def _check_limits(limits: Any) -> np.ndarray:
+    if isinstance(limits, torch.Tensor):
+        limits = limits.detach().cpu().numpy()
+    try:
+        lim = np.asarray(limits, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ShapeError("limits could not be read as numbers; expected a (4, 2) array of [low, high] in rad") from None
+    if lim.shape != (4, 2):
+        raise ShapeError(f"limits has shape {lim.shape}; expected (4, 2) = [low, high] per joint {JOINTS}, rad")
+    if not np.isfinite(lim).all() or (lim[:, 0] > lim[:, 1]).any():
+        raise ParameterError(f"limits = {lim.tolist()}; expected finite [low, high] with low <= high per joint")
+    return lim
+
+
+def _quality(q: np.ndarray, conf: np.ndarray, band: np.ndarray, d: np.ndarray, u: np.ndarray, U: np.ndarray,
+             F: np.ndarray, Lu: np.ndarray, Lf: np.ndarray, lims: np.ndarray, jump_tol: float,
+             singular_tol: float) -> list[IKQuality]:
+    el, ha = arm_fk(torch.as_tensor(q), torch.as_tensor(Lu), torch.as_tensor(Lf))
+    res = np.maximum(np.linalg.norm(el.numpy() - U, axis=-1), np.linalg.norm(ha.numpy() - (U + F), axis=-1))
+    cf = np.sqrt(d[..., 1] ** 2 + d[..., 2] ** 2)
+    tol = 1e-9
+    outside = (q < lims[:, 0] - tol) | (q > lims[:, 1] + tol)                 # (B, T, 4)
+    dq = np.abs(np.diff(q, axis=1)).max(-1)                                    # (B, T-1)
+    ang = lambda x: np.arccos(np.clip((x[:, 1:] * x[:, :-1]).sum(-1), -1.0, 1.0))  # noqa: E731
+    dmark = np.maximum(ang(d), ang(u)) if q.shape[1] > 1 else dq
+    out = []
+    for b in range(q.shape[0]):
+        per = {n: outside[b, :, j] for j, n in enumerate(JOINTS)}
+        rep = IKQuality(conf[b].copy(), res[b], np.flatnonzero((conf[b] < 1.0) | (cf[b] <= singular_tol)),
+                        np.flatnonzero(outside[b].any(-1)), {n: int(v.sum()) for n, v in per.items()},
+                        np.flatnonzero((dq[b] > jump_tol) & (dmark[b] < jump_tol)) + 1, float(band[b]), lims,
+                        jump_tol)
+        rep._per_joint = per
+        out.append(rep)
+    return out
 
 
 def elbow_from_swivel(hand: np.ndarray, upper_arm: float, forearm: float, swivel: Any = 0.45,
