@@ -393,3 +393,24 @@ def test_training_demonstrations_project_inside_the_weight_box():
     assert (w[..., :-1] >= low[:, :-1] * (1 + 1e-6) - 1e-12).all()
     # the offset is the small mean residual, not a large value cancelling a component
     assert w[..., -1].abs().max() < 0.05
+
+
+def test_noisy_curves_get_a_smoothing_fit_without_warning():
+    # smooth demonstrations plus white noise of 0.05 rad (IK noise of real takes): no degree <= 30 fits
+    # the noisy components; the fit smooths them (GCV degree), reports the error, and does not warn
+    g = torch.Generator().manual_seed(1)
+    t = torch.linspace(0, 1, 100, dtype=F64)
+    amp = torch.randn(12, 1, 1, generator=g, dtype=F64)
+    clean = (amp * torch.sin(torch.pi * t)[None, :, None] + 0.5 * t[None, :, None]).expand(12, 100, 2).clone()
+    q = clean + 0.05 * torch.randn(12, 100, 2, generator=g, dtype=F64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        b = PCABasis.fit(q, n_components=4)
+    assert b.metadata["smoothing_fit"] and b.metadata["smoothing_degrees"]
+    assert b.metadata["fit_error_max"] == pytest.approx(float(b.fit_error_.max()))
+    assert all(d < 30 for d in b.metadata["smoothing_degrees"].values())
+    # the first component (the sine) is kept: fitted well; noise components are smoothed (large error)
+    assert float(b.fit_error_[:, 1].max()) < 0.2 and float(b.fit_error_.max()) > 0.05
+    # the smoothed mean is closer to the noise-free mean than the noisy sample mean
+    mean_fit, _ = b.evaluate()
+    assert float((mean_fit - clean.mean(0)).abs().max()) < float((q.mean(0) - clean.mean(0)).abs().max())

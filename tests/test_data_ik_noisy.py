@@ -148,3 +148,27 @@ def test_cmu_takes_are_continuous(take):
     assert np.abs(np.diff(q, axis=0)).max() < 0.5
     d = arm.demonstrations(M=100)
     assert "ik_quality" in d.metadata
+
+
+@pytest.mark.skipif(not (DHP / "S1_1_2.mat").is_file(), reason=f"DHP19 data not found at {DHP}")
+@pytest.mark.parametrize("noise_mm", [0.0, 20.0])
+def test_basis_fit_on_noisy_real_raises_does_not_warn(noise_mm):
+    import warnings
+
+    from torchmove.basis import PCABasis
+
+    s = _dhp("S1_1_2")
+    rng = np.random.default_rng(0)
+    n = lambda x: x + noise_mm * rng.standard_normal(x.shape)  # noqa: E731
+    pelvis = 0.5 * (s["hipL"] + s["hipR"])
+    res = from_markers(n(s["shoulderR"]), n(s["elbowR"]), n(s["handR"]),
+                       torso=(s["shoulderL"], s["shoulderR"], pelvis), scale=1e-3)
+    assert res.quality.jumps.size == 0
+    demos = Demonstrations.from_segments(res.q, segment(s["handR"][:, 2], "up", expected=10), res.joint_names,
+                                         M=100, rate=100.0, quality=res.quality)
+    for nc in (None, 4):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            b = PCABasis.fit(demos, n_components=nc)
+        assert np.isfinite(b.metadata["fit_error_max"])
+        assert b.metadata["smoothing_fit"] == (noise_mm > 0)

@@ -24,8 +24,14 @@ Conventions (units and normalisation):
   RMS(fit - b_i) / RMS(b_i) (= RMS residual, since RMS(b_i) = 1); the error of the mean is
   RMS(fit - mean) / max(RMS(mean - time average of mean), sqrt(eps) max(1, max|mean|)).
   The chosen degree is ``.degree`` and the errors ``.fit_error_`` (J, p + 1): column 0 the mean,
-  columns 1..p the components (masked slots 0). If the cap is reached first the cap is used, and a
-  ``RuntimeWarning`` is given when the worst error exceeds ``warn_tol`` (5 %).
+  columns 1..p the components (masked slots 0). If no degree up to the cap reaches ``fit_tol``, the cap
+  is the degree. At the full cap (``max_degree`` = 30, the highest well-conditioned degree on a uniform
+  grid, or M - 1) a curve whose error there still exceeds ``warn_tol`` (5 %) is noise at the sampling
+  scale (IK noise of real takes): it gets a smoothing fit at the degree minimising generalised
+  cross-validation, ``GCV_d = (err_d / (1 - (d + 1) / M))^2`` (its higher Legendre coefficients are zero;
+  ``metadata["smoothing_fit"]`` True, ``"smoothing_degrees"`` {"joint,curve": degree}; no warning).
+  Below the full cap (a user-set ``max_degree``) such a curve gives a ``RuntimeWarning`` instead. The errors are in ``fit_error_`` and
+  ``metadata["fit_error_max"]``.
 * A trajectory (eq. 3): ``q_j(t) = mean_j(t) + sum_i c_ji b_ji(t) + c_j,p+1``; weights (..., J, p + 1).
 * ``project(q)``: the component weights are the least-squares weights of ``q - mean`` on the fitted
   components alone at the training instants (``min_c || q_j - mean_j - B_j c ||``, pseudo-inverse with
@@ -134,9 +140,9 @@ class PCABasis(nn.Module):
             fit_tol: relative RMS tolerance of the automatic degree choice (> 0).
             max_degree: cap of the automatic degree (the cap is min(M - 1, max_degree)); 30 keeps the
                 Legendre least squares well conditioned (cond ~13 on 100 uniform samples; ~1e4 at 50).
-            warn_tol: when the cap is reached without meeting ``fit_tol``, a RuntimeWarning is given if the
-                worst relative error still exceeds ``warn_tol`` (e.g. the figure "3", whose cusp gives
-                ~1-3 % at degree 30, fits without a warning).
+            warn_tol: curves still missed by more than this at the cap get the smoothing fit, or a
+                RuntimeWarning below the default cap (see the module docstring; the figure "3", whose cusp
+                gives ~1-3 % at degree 30, fits at the cap without either).
 
         Raises:
             ShapeError: q not 3-D, N < 2, M < 2, J < 1, or fewer demonstrations than needed for
@@ -249,28 +255,54 @@ class PCABasis(nn.Module):
             resid = legendre_eval(t, coef) - flat
             err = resid.pow(2).mean(0).sqrt().reshape(j, p + 1) / scales
             err = torch.cat([err[:, :1], torch.where(mask, err[:, 1:], torch.zeros_like(err[:, 1:]))], -1)
-            return coef, err
+            return coef, err, resid
 
+        smoothing, smoothing_degrees = False, {}
         if auto:
             cap = min(m - 1, int(max_degree))
-            chosen = None
+            chosen, fits = None, []
             for d in range(cap + 1):
-                coef, err = fit_at(d)
+                coef, err, resid = fit_at(d)
+                fits.append((coef, err, resid))
                 if bool((err <= fit_tol).all()):
                     chosen = d
                     break
             if chosen is None:
                 chosen = cap
-                if float(err.max()) > warn_tol:
+                coef, err, resid = fits[cap]
+                # a curve the cap misses by more than warn_tol is noisy (IK noise of real takes): it gets a
+                # smoothing fit at the degree minimising generalised cross-validation,
+                # (err_d / (1 - (d + 1) / M))^2 (its higher Legendre coefficients are zero)
+                errs = torch.stack([e for _, e, _ in fits])                       # (cap + 1, J, p + 1)
+                dof = 1.0 - torch.arange(1, cap + 2, dtype=f64, device=device) / m
+                gcv = errs.pow(2) / dof.clamp_min(1e-12).pow(2)[:, None, None]
+                best = gcv.argmin(0)                                              # (J, p + 1)
+                # only at the full cap (30, the highest well-conditioned degree, or M - 1): a curve missed by
+                # more than warn_tol there is noise at the sampling scale; a lower, user-set cap warns
+                full_cap = cap >= min(m - 1, 30)
+                noisy = (err > warn_tol) & full_cap
+                if bool(noisy.any()):
+                    smoothing = True
+                    coef = coef.clone().reshape(cap + 1, j, p + 1)
+                    err = err.clone()
+                    for jj, kk in noisy.nonzero().tolist():
+                        dj = int(best[jj, kk])
+                        coef[:, jj, kk] = 0.0
+                        coef[: dj + 1, jj, kk] = fits[dj][0].reshape(dj + 1, j, p + 1)[:, jj, kk]
+                        err[jj, kk] = errs[dj, jj, kk]
+                    coef = coef.reshape(cap + 1, -1)
+                    smoothing_degrees = {f"{jj},{kk}": int(best[jj, kk]) for jj, kk in noisy.nonzero().tolist()}
+                bad = (err > warn_tol) & ~noisy
+                if bool(bad.any()):
                     warnings.warn(
                         f"PCABasis: no polynomial degree <= {cap} fits every curve to the relative RMS "
-                        f"tolerance {fit_tol:g}; the worst error at degree {cap} is {float(err.max()):.3g} "
-                        f"(> {warn_tol:g}). The components may be noisy: lower `variance` or smooth the "
-                        f"data (a much higher degree is ill-conditioned on a uniform grid).",
+                        f"tolerance {fit_tol:g}; the worst error at degree {cap} is {float(err[bad].max()):.3g} "
+                        f"(> {warn_tol:g}) and still falling with the degree (not noise). Raise max_degree "
+                        f"or pass degree= (a much higher degree is ill-conditioned on a uniform grid).",
                         RuntimeWarning, stacklevel=2)
             degree = chosen
         else:
-            coef, err = fit_at(degree)
+            coef, err, _ = fit_at(degree)
         coef = coef.reshape(degree + 1, j, p + 1)
         tensors = {
             "mean_coef_": coef[:, :, 0].contiguous(),
@@ -289,7 +321,9 @@ class PCABasis(nn.Module):
         metadata = {"degree": int(degree), "n_components": int(p), "M": int(m), "n_joints": int(j),
                     "n_demonstrations": int(n), "variance": None if variance is None else float(variance),
                     "n_components_requested": n_components, "degree_requested": "auto" if auto else int(degree),
-                    "fit_tol": float(fit_tol), "max_degree": int(max_degree)}
+                    "fit_tol": float(fit_tol), "max_degree": int(max_degree), "smoothing_fit": smoothing,
+                    "smoothing_degrees": smoothing_degrees,
+                    "fit_error_max": float(err.max())}
         return cls(tensors, metadata)
 
     def _check_consistency(self) -> None:
