@@ -279,10 +279,11 @@ def test_constant_joint_keeps_mean_without_components():
     w = b.project(q)
     assert torch.isfinite(w).all() and torch.all(w[:, 1, :-1] == 0)
     assert torch.isfinite(b.interpolate(torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64))).all()
-    # all joints constant: p = 0, only offsets
-    b0 = PCABasis.fit(torch.ones(5, 10, 2, dtype=F64), variance=0.8)
-    assert b0.n_components == 0
-    assert torch.allclose(b0.trajectory(torch.zeros(2, 1, dtype=F64)), torch.ones(10, 2, dtype=F64))
+    # all joints constant (identical or all-zero demonstrations): refused, not a basis of 0 components
+    for const in (torch.ones(5, 10, 2, dtype=F64), torch.zeros(5, 10, 2, dtype=F64)):
+        for kw in ({"variance": 0.8}, {"n_components": 2}):
+            with pytest.raises(DataFormatError, match="no variance"):
+                PCABasis.fit(const, **kw)
     # a fixed n_components on a constant joint is masked, not an error
     b1 = PCABasis.fit(q, n_components=3)
     assert int(b1.n_components_per_joint_[1]) == 0 and int(b1.n_components_per_joint_[0]) == 3

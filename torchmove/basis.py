@@ -232,6 +232,10 @@ class PCABasis(nn.Module):
         else:
             p = n_components
             p_j = torch.clamp(rank, max=p)
+        if int(p_j.max()) == 0:
+            raise DataFormatError(
+                f"q has no variance in any joint (the {n} demonstrations are identical{' and all zero' if bool((x == 0).all()) else ''}); "
+                f"expected demonstrations that differ (a PCA basis needs at least one component)")
         slots = torch.arange(p, device=device)
         mask = slots[None, :] < p_j[:, None]                   # (J, p)
         maskf = mask.to(f64)

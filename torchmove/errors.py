@@ -63,3 +63,7 @@ def require_last_dim(x: torch.Tensor, size: int, name: str, what: str = "feature
         raise ShapeError(
             f"{name} has shape {tuple(x.shape)}; expected its last dimension to be {size} ({what})"
         )
+
+
+class NonFiniteDataError(NonFiniteError, DataFormatError):
+    """NaN or inf values in a data file (both a :class:`NonFiniteError` and a :class:`DataFormatError`)."""

@@ -6,7 +6,8 @@
   :func:`from_hand_path` for a hand path alone (elbow placed by a swivel angle).
 - :func:`segment`: split a take of repetitions into executions (index ranges).
 - :func:`read_amc` (CMU ASF/AMC), :func:`read_bvh` (BVH): motion-capture readers.
-- :func:`load` / :func:`save`: CSV and NPZ files of :class:`Demonstrations`.
+- :func:`load` / :func:`save`: CSV and NPZ files of :class:`Demonstrations` (also plain files holding only
+  joint trajectories: ``load(path, joint_names=[...])``).
 
 Readers are imported lazily so that ``import torchmove.data`` stays light.
 """
@@ -37,8 +38,8 @@ _LAZY = {
     "MocapArm": ("torchmove.data.amc", "MocapArm"),
     "read_bvh": ("torchmove.data.bvh", "read_bvh"),
     "parse_bvh": ("torchmove.data.bvh", "parse_bvh"),
-    "load": ("torchmove.data.io", "load"),
-    "save": ("torchmove.data.io", "save"),
+    "load": ("torchmove.data.demonstrations", "load"),
+    "save": ("torchmove.data.demonstrations", "save"),
 }
 
 __all__ = sorted(["Demonstrations", "resample_trajectory", "HUMAN_ARM_JOINTS", *_LAZY])

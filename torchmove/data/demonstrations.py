@@ -19,14 +19,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchmove.data import io as _io
 from torchmove.errors import (
+    DataFormatError,
     IncompatibleError,
+    NonFiniteDataError,
     NonFiniteError,
     ParameterError,
     ShapeError,
 )
 
-__all__ = ["Demonstrations", "resample_trajectory"]
+__all__ = ["Demonstrations", "resample_trajectory", "load", "save"]
 
 
 def _as_float_tensor(x: Any, name: str) -> torch.Tensor:
@@ -421,16 +424,13 @@ class Demonstrations:
     # ------------------------------------------------------------------ files
     def save(self, path: Any, format: str | None = None) -> Any:
         """Write to a .csv or .npz file (see :mod:`torchmove.data.io`). Returns the path."""
-        from torchmove.data.io import save
-
         return save(self, path, format=format)
 
     @classmethod
-    def load(cls, path: Any, format: str | None = None, robot: Any = None) -> Demonstrations:
-        """Read a .csv or .npz file written by :meth:`save` (see :mod:`torchmove.data.io`)."""
-        from torchmove.data.io import load
-
-        return load(path, format=format, robot=robot)
+    def load(cls, path: Any, format: str | None = None, robot: Any = None, *,
+             joint_names: Sequence[str] | None = None, duration: float | None = None) -> Demonstrations:
+        """Read a .csv or .npz file (see :func:`load`)."""
+        return load(path, format=format, robot=robot, joint_names=joint_names, duration=duration)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -507,3 +507,86 @@ class Demonstrations:
             duration = float(np.mean(meta["segment_durations"])) if rate is not None else 1.0
         demos = cls([x[a:b] for a, b in segs], joint_names, duration=duration, robot=robot, metadata=meta)
         return demos.resample(M) if M is not None else demos
+
+
+def save(demos: Demonstrations, path: Any, format: str | None = None) -> Any:
+    """Write ``demos`` to ``path`` as CSV or NPZ (by ``format`` or the suffix; see :mod:`torchmove.data.io`).
+    Returns the path.
+
+    Metadata entries that are not JSON-serialisable are dropped; the robot is not stored (its name is
+    kept in the metadata as ``"robot"``). Raises DataFormatError for a missing folder / unwritable path.
+    """
+    if not isinstance(demos, Demonstrations):
+        raise ParameterError(f"save() got {type(demos).__name__}; expected a torchmove.data.Demonstrations")
+    meta = dict(demos.metadata)
+    if demos.robot is not None and "robot" not in meta:
+        meta["robot"] = getattr(demos.robot, "name", None)
+    return _io.write_arrays(path, demos.numpy(), demos.joint_names, demos.duration, meta, format=format)
+
+
+def load(path: Any, format: str | None = None, robot: Any = None, *, joint_names: Sequence[str] | None = None,
+         duration: float | None = None) -> Demonstrations:
+    """Read :class:`Demonstrations` from a CSV or NPZ file: torchmove's own (written by :func:`save`) or a
+    plain one holding only joint trajectories (see :mod:`torchmove.data.io`).
+
+    Args:
+        path: the file.
+        format: ``"csv"`` or ``"npz"`` (default: from the suffix).
+        robot: optional Robot (or bundled robot name) to attach; validated against the joint names and,
+            when the file names no joints and ``joint_names`` is None, the source of the names.
+        joint_names: the joint names of a plain file (one per column of q); for a file that names its
+            joints, they must agree.
+        duration: seconds per execution when the file does not say (default 1.0); must agree if it does.
+
+    Raises:
+        DataFormatError naming the field: missing file, non-UTF-8 text, junk header / metadata, truncated
+            or inconsistent rows, a string / wrongly shaped field, object arrays, not a zip, NaN or inf
+            values, a newer format version. ParameterError: bad format / joint_names / duration.
+        IncompatibleError: joint_names (or the robot's) differ from the file's.
+        plus the validation errors of :class:`Demonstrations` (fewer than 2 samples, ...).
+    """
+    execs, names, file_duration, meta = _io.read_arrays(path, format)
+    J = execs[0].shape[1]
+    header = meta.pop("plain_csv_header", None)
+    if header is not None and joint_names is None:
+        raise DataFormatError(f"{path}: header {header} is not 'execution,sample,<joint names...>'; expected "
+                              f"torchmove's header, or pass joint_names=[...] to read a plain CSV of joint angles")
+    if joint_names is not None:
+        if isinstance(joint_names, str):
+            joint_names = [n.strip() for n in joint_names.split(",")]
+        given = [str(n) for n in joint_names]
+        if len(given) != J:
+            raise IncompatibleError(f"joint_names has {len(given)} names {given}; the file {str(path)!r} holds "
+                                    f"{J} joints; expected one name per joint")
+        if names is not None and names != given:
+            raise IncompatibleError(f"joint_names {given} differ from the file's joint names {names}; expected "
+                                    f"the same names (or omit joint_names)")
+        names = given
+    if names is None:
+        if robot is not None:
+            if isinstance(robot, str):
+                from torchmove import robots as _robots
+
+                robot = _robots.load(robot)
+            names = list(getattr(robot, "joint_names", []))
+        else:
+            raise ParameterError(f"joint_names: the file {str(path)!r} names no joints; expected "
+                                 f"joint_names=[...] ({J} names) or a robot")
+    if duration is not None:
+        try:
+            duration = float(duration)
+        except (TypeError, ValueError):
+            raise ParameterError(f"duration = {duration!r}; expected a positive number of seconds") from None
+        if file_duration is not None and abs(file_duration - duration) > 1e-12 * max(1.0, duration):
+            raise IncompatibleError(f"duration = {duration} differs from the file's duration {file_duration}; "
+                                    f"expected the same (or omit duration)")
+    dur = duration if duration is not None else (file_duration if file_duration is not None else 1.0)
+    for i, x in enumerate(execs):
+        bad = ~np.isfinite(x)
+        if bad.any():
+            m, j = (int(v) for v in np.argwhere(bad)[0])
+            raise NonFiniteDataError(f"{path}: q holds {int(bad.sum())} NaN/inf value(s), first in execution {i} at "
+                                  f"sample {m}, joint {j}; expected finite joint angles")
+    qs = [torch.as_tensor(x) for x in execs]
+    q: Any = torch.stack(qs) if len({x.shape[0] for x in qs}) == 1 else qs
+    return Demonstrations(q, names, duration=dur, robot=robot, metadata=meta)

@@ -1,6 +1,7 @@
-"""CSV and NPZ files of :class:`~torchmove.data.Demonstrations`.
+"""CSV and NPZ files of joint trajectories (array level; :mod:`torchmove.data.demonstrations` builds the
+:class:`~torchmove.data.Demonstrations` from them, so this module imports nothing of the container).
 
-CSV (``.csv``, text, one row per sample)::
+torchmove CSV (``.csv``, UTF-8 text, one row per sample)::
 
     # torchmove-demonstrations 1
     # duration: 1.0
@@ -10,42 +11,49 @@ CSV (``.csv``, text, one row per sample)::
     0,1,...
 
 * lines starting with ``#`` before the header are optional ``key: value`` comments (``duration`` in
-  seconds, ``metadata`` as JSON); files without them load with duration 1.0;
+  seconds, ``metadata`` as JSON); other ``#`` lines are comments; files without them load with duration 1.0;
 * ``execution``: integer id of the execution; rows of one execution are contiguous;
 * ``sample``: 0, 1, ..., M_i - 1 within the execution (uniform in time);
 * then one column per joint (radians), named by the joint. Values are written with ``repr`` precision
   (float64 round-trips exactly).
 
-NPZ (``.npz``, ``numpy.savez_compressed``, loaded with ``allow_pickle=False``): ``format_version`` (int),
-``q`` (N, M_max, J) float zero-padded, ``lengths`` (N,) int64, ``joint_names`` (J,) str, ``duration``
+Plain CSV (one execution per file): rows of J joint values (radians), optionally after a header row of J
+joint names (``metadata["plain_csv_header"]`` then holds it; :func:`torchmove.data.load` accepts such a
+header only together with ``joint_names=``, so a mistyped torchmove header is not taken for joint names);
+``#`` lines are comments.
+
+torchmove NPZ (``.npz``, ``numpy.savez_compressed``, loaded with ``allow_pickle=False``): ``format_version``
+(int), ``q`` (N, M_max, J) float zero-padded, ``lengths`` (N,) int64, ``joint_names`` (J,) str, ``duration``
 (float), ``metadata_json`` (str, JSON).
+
+Plain NPZ: only ``q``, (N, M, J) (N executions) or (M, J) (one execution); optional ``joint_names``
+(J,) str, ``duration`` (a scalar) and ``lengths`` (N,).
 """
 from __future__ import annotations
 
 import csv
 import json
-import zipfile
 import math
 import os
 import pathlib
+import zipfile
 from typing import Any
 
 import numpy as np
-import torch
 
-from torchmove.data.demonstrations import Demonstrations
 from torchmove.errors import DataFormatError, ParameterError
 
-__all__ = ["load", "save", "FORMAT_VERSION"]
+__all__ = ["read_arrays", "write_arrays", "file_format", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 _MAGIC = "torchmove-demonstrations"
 
 
-def _format(path: pathlib.Path, format: str | None) -> str:
-    fmt = (format or path.suffix.lstrip(".")).lower()
+def file_format(path: pathlib.Path, format: str | None) -> str:
+    """``"csv"`` or ``"npz"`` from ``format`` or the suffix (ParameterError otherwise)."""
+    fmt = (format or path.suffix.lstrip(".")).lower() if isinstance(format, (str, type(None))) else None
     if fmt not in ("csv", "npz"):
-        raise ParameterError(f"cannot tell the file format of {str(path)!r} (format={format!r}); expected a "
+        raise ParameterError(f"format = {format!r} for {str(path)!r}: cannot tell the file format; expected a "
                              f".csv or .npz path, or format='csv' / 'npz'")
     return fmt
 
@@ -61,83 +69,144 @@ def _json_metadata(meta: dict) -> str:
     return json.dumps(clean)
 
 
-def save(demos: Demonstrations, path: str | os.PathLike, format: str | None = None) -> pathlib.Path:
-    """Write ``demos`` to ``path`` as CSV or NPZ (by ``format`` or the suffix). Returns the path.
+def write_arrays(path: str | os.PathLike, execs: list[np.ndarray], names: list[str], duration: float,
+                 meta: dict, format: str | None = None) -> pathlib.Path:
+    """Write executions (each (M_i, J)) in the torchmove CSV / NPZ format. Returns the path.
 
-    Metadata entries that are not JSON-serialisable are dropped; the robot is not stored (its name is
-    kept in the metadata as ``"robot"``).
+    Raises DataFormatError when the folder is missing or the file cannot be written.
     """
-    if not isinstance(demos, Demonstrations):
-        raise ParameterError(f"save() got {type(demos).__name__}; expected a torchmove.data.Demonstrations")
     path = pathlib.Path(path)
-    fmt = _format(path, format)
-    meta = dict(demos.metadata)
-    if demos.robot is not None and "robot" not in meta:
-        meta["robot"] = getattr(demos.robot, "name", None)
-    execs = demos.numpy()
-    if fmt == "csv":
-        with open(path, "w", newline="") as fh:
-            fh.write(f"# {_MAGIC} {FORMAT_VERSION}\n")
-            fh.write(f"# duration: {demos.duration!r}\n")
-            fh.write(f"# metadata: {_json_metadata(meta)}\n")
-            w = csv.writer(fh)
-            w.writerow(["execution", "sample", *demos.joint_names])
+    fmt = file_format(path, format)
+    if not path.parent.is_dir():
+        raise DataFormatError(f"path {str(path)!r}: folder {str(path.parent)!r} does not exist; expected an "
+                              f"existing folder to write the .{fmt} file into")
+    try:
+        if fmt == "csv":
+            with open(path, "w", newline="", encoding="utf-8") as fh:
+                fh.write(f"# {_MAGIC} {FORMAT_VERSION}\n")
+                fh.write(f"# duration: {float(duration)!r}\n")
+                fh.write(f"# metadata: {_json_metadata(meta)}\n")
+                w = csv.writer(fh)
+                w.writerow(["execution", "sample", *names])
+                for i, x in enumerate(execs):
+                    for m, row in enumerate(np.asarray(x, dtype=np.float64)):
+                        w.writerow([i, m, *(repr(float(v)) for v in row)])
+        else:
+            lengths = np.array([x.shape[0] for x in execs], dtype=np.int64)
+            q = np.zeros((len(execs), int(lengths.max()), len(names)), dtype=execs[0].dtype)
             for i, x in enumerate(execs):
-                for m, row in enumerate(x.astype(np.float64)):
-                    w.writerow([i, m, *(repr(float(v)) for v in row)])
-    else:
-        lengths = demos.lengths.numpy().astype(np.int64)
-        q = np.zeros((len(execs), int(lengths.max()), demos.n_joints), dtype=execs[0].dtype)
-        for i, x in enumerate(execs):
-            q[i, : x.shape[0]] = x
-        with open(path, "wb") as fh:
-            np.savez_compressed(
-                fh, format_version=np.int64(FORMAT_VERSION), q=q, lengths=lengths,
-                joint_names=np.array(demos.joint_names, dtype=str), duration=np.float64(demos.duration),
-                metadata_json=np.array(_json_metadata(meta)),
-            )
+                q[i, : x.shape[0]] = x
+            with open(path, "wb") as fh:
+                np.savez_compressed(
+                    fh, format_version=np.int64(FORMAT_VERSION), q=q, lengths=lengths,
+                    joint_names=np.array(names, dtype=str), duration=np.float64(duration),
+                    metadata_json=np.array(_json_metadata(meta)),
+                )
+    except OSError as exc:
+        raise DataFormatError(f"path {str(path)!r} cannot be written ({exc.strerror or exc}); expected a writable "
+                              f"file path") from None
     return path
 
 
-def _load_csv(path: pathlib.Path) -> tuple[list[np.ndarray], list[str], float, dict]:
-    duration, meta = 1.0, {}
-    with open(path, newline="") as fh:
-        lines = fh.read().splitlines()
+def _number(value: str, path: pathlib.Path, lineno: int, field: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        raise DataFormatError(f"{path} line {lineno}: {field} = {value.strip()!r} is not a number; expected a "
+                              f"number") from None
+    return v
+
+
+def _read_csv(path: pathlib.Path) -> tuple[list[np.ndarray], list[str] | None, float | None, dict]:
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            text = fh.read()
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(f"{path}: byte {exc.start} is not UTF-8 text ({exc.reason}); expected a UTF-8 CSV "
+                              f"file of joint angles") from None
+    if "\x00" in text:
+        raise DataFormatError(f"{path}: contains NUL bytes (a binary file?); expected a UTF-8 CSV file")
+    lines = text.splitlines()
+    duration: float | None = None
+    meta: dict = {}
+    torchmove_file = False
     k = 0
     while k < len(lines) and (lines[k].startswith("#") or not lines[k].strip()):
         line = lines[k].lstrip("#").strip()
         if line.startswith(_MAGIC):
+            torchmove_file = True
+            parts = line.split()
             try:
-                ver = int(line.split()[1])
+                ver = int(parts[1])
             except (IndexError, ValueError):
-                raise DataFormatError(f"{path}: malformed version line {lines[k]!r}") from None
+                raise DataFormatError(f"{path} line {k + 1}: format_version in {lines[k]!r} is not an integer; "
+                                      f"expected '# {_MAGIC} {FORMAT_VERSION}'") from None
             if ver > FORMAT_VERSION:
-                raise DataFormatError(f"{path}: format version {ver} is newer than this torchmove reads "
+                raise DataFormatError(f"{path}: format_version {ver} is newer than this torchmove reads "
                                       f"({FORMAT_VERSION}); upgrade torchmove")
         elif line.startswith("duration:"):
-            try:
-                duration = float(line.split(":", 1)[1])
-            except ValueError:
-                raise DataFormatError(f"{path} line {k + 1}: bad duration {line!r}; expected a number") from None
+            duration = _number(line.split(":", 1)[1], path, k + 1, "duration")
         elif line.startswith("metadata:"):
             try:
                 meta = json.loads(line.split(":", 1)[1])
             except json.JSONDecodeError as exc:
-                raise DataFormatError(f"{path} line {k + 1}: metadata is not valid JSON ({exc})") from None
+                raise DataFormatError(f"{path} line {k + 1}: metadata is not valid JSON ({exc}); expected "
+                                      f"'# metadata: {{...}}'") from None
+            if not isinstance(meta, dict):
+                raise DataFormatError(f"{path} line {k + 1}: metadata is a JSON {type(meta).__name__}; expected "
+                                      f"a JSON object")
         k += 1
     if k >= len(lines):
-        raise DataFormatError(f"{path}: no header row; expected 'execution,sample,<joint names...>'")
-    header = next(csv.reader([lines[k]]))
-    header = [h.strip() for h in header]
-    if len(header) < 3 or header[0] != "execution" or header[1] != "sample":
+        raise DataFormatError(f"{path}: no data rows; expected a header 'execution,sample,<joint names...>' or "
+                              f"rows of joint angles")
+    try:
+        rows = list(csv.reader(lines[k:]))
+    except csv.Error as exc:
+        raise DataFormatError(f"{path}: malformed CSV ({exc}); expected comma-separated values") from None
+    header = [h.strip() for h in rows[0]]
+    if len(header) >= 2 and header[0] == "execution" and header[1] == "sample":
+        return _read_csv_executions(path, rows, header, k, duration, meta)
+    if torchmove_file:
         raise DataFormatError(f"{path} line {k + 1}: header {header}; expected 'execution,sample,<joint names...>'")
+    # plain CSV: one execution, an optional header of joint names
+    names: list[str] | None = None
+    first = 0
+    try:
+        [float(c) for c in header]
+    except ValueError:
+        names, first = header, 1
+        if any(not n for n in names):
+            raise DataFormatError(f"{path} line {k + 1}: header {header} has an empty joint name; expected one "
+                                  f"name per column")
+    vals = []
+    J = len(names) if names is not None else None
+    for n, row in enumerate(rows[first:]):
+        lineno = k + 1 + first + n
+        if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
+            continue
+        if J is None:
+            J = len(row)
+        if len(row) != J:
+            raise DataFormatError(f"{path} line {lineno}: {len(row)} fields; expected {J} joint values — the file "
+                                  f"may be truncated")
+        vals.append([_number(c, path, lineno, f"column {i + 1}") for i, c in enumerate(row)])
+    if not vals:
+        raise DataFormatError(f"{path}: no data rows; expected rows of joint angles")
+    if names is not None:
+        meta = dict(meta, plain_csv_header=names)
+    return [np.array(vals, dtype=np.float64)], names, duration, meta
+
+
+def _read_csv_executions(path, rows, header, k, duration, meta):
     names = header[2:]
+    if not names:
+        raise DataFormatError(f"{path} line {k + 1}: header {header} names no joint; expected "
+                              f"'execution,sample,<joint names...>'")
     J = len(names)
-    rows = list(csv.reader(lines[k + 1:]))
     execs: list[np.ndarray] = []
     cur_id, cur = None, []
     seen = set()
-    for n, row in enumerate(rows):
+    for n, row in enumerate(rows[1:]):
         lineno = k + 2 + n
         if not row or all(not c.strip() for c in row):
             continue
@@ -169,56 +238,105 @@ def _load_csv(path: pathlib.Path) -> tuple[list[np.ndarray], list[str], float, d
     return execs, names, duration, meta
 
 
-def _load_npz(path: pathlib.Path) -> tuple[list[np.ndarray], list[str], float, dict]:
+def _scalar(z: Any, key: str, path: pathlib.Path, kind: type) -> Any:
+    a = np.asarray(z[key])
+    if a.shape != () or a.dtype.kind not in ("i", "u", "f") or (kind is int and a.dtype.kind == "f"
+                                                                and float(a) != int(a)):
+        raise DataFormatError(f"{path}: {key} has shape {a.shape} and dtype {a.dtype}; expected a single "
+                              f"{'integer' if kind is int else 'number'}")
+    return kind(a)
+
+
+def _read_npz(path: pathlib.Path) -> tuple[list[np.ndarray], list[str] | None, float | None, dict]:
     try:
-        with np.load(path, allow_pickle=False) as z:
+        zf = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise DataFormatError(f"{path}: not a readable NPZ (zip of .npy arrays) file ({type(exc).__name__}: "
+                              f"{exc}); expected a .npz file holding q") from None
+    if not isinstance(zf, np.lib.npyio.NpzFile):
+        raise DataFormatError(f"{path}: a single .npy array, not an NPZ archive; expected a .npz file holding q "
+                              f"(numpy.savez(path, q=...))")
+    try:
+        with zf as z:
             files = set(z.files)
-            need = {"format_version", "q", "lengths", "joint_names", "duration"}
-            if not need <= files:
-                raise DataFormatError(f"{path}: missing arrays {sorted(need - files)}; expected a torchmove "
-                                      f"demonstrations NPZ with {sorted(need)}")
-            ver = int(z["format_version"])
-            if ver > FORMAT_VERSION:
-                raise DataFormatError(f"{path}: format version {ver} is newer than this torchmove reads "
-                                      f"({FORMAT_VERSION}); upgrade torchmove")
+            if "q" not in files:
+                raise DataFormatError(f"{path}: missing arrays ['q'] (it holds {sorted(files)}); expected q (N, M, J) or "
+                                      f"(M, J) joint angles")
+            torchmove_file = "format_version" in files
+            if torchmove_file:
+                ver = _scalar(z, "format_version", path, int)
+                if ver > FORMAT_VERSION:
+                    raise DataFormatError(f"{path}: format_version {ver} is newer than this torchmove reads "
+                                          f"({FORMAT_VERSION}); upgrade torchmove")
+                need = {"q", "lengths", "joint_names", "duration"}
+                if not need <= files:
+                    raise DataFormatError(f"{path}: missing arrays {sorted(need - files)}; expected a torchmove "
+                                          f"demonstrations NPZ with {sorted(need | {'format_version'})}")
             q = np.asarray(z["q"])
-            lengths = np.asarray(z["lengths"]).astype(np.int64)
-            names = [str(s) for s in z["joint_names"].tolist()]
-            duration = float(z["duration"])
-            meta = json.loads(str(z["metadata_json"])) if "metadata_json" in files else {}
+            if q.dtype.kind not in ("f", "i", "u"):
+                raise DataFormatError(f"{path}: q has dtype {q.dtype}; expected real numbers (joint angles, rad)")
+            if q.ndim == 2 and not torchmove_file:
+                q = q[None]
+            if q.ndim != 3:
+                raise DataFormatError(f"{path}: q has shape {q.shape}; expected (N, M, J) or (M, J) joint angles")
+            q = q.astype(np.float64) if q.dtype.kind != "f" else q
+            lengths = np.full(q.shape[0], q.shape[1], dtype=np.int64)
+            if "lengths" in files:
+                lengths = np.asarray(z["lengths"])
+                if lengths.dtype.kind not in ("i", "u") or lengths.shape != (q.shape[0],):
+                    raise DataFormatError(f"{path}: lengths has shape {lengths.shape} and dtype {lengths.dtype}; "
+                                          f"expected ({q.shape[0]},) integers")
+                lengths = lengths.astype(np.int64)
+                if (lengths > q.shape[1]).any() or (lengths < 0).any():
+                    raise DataFormatError(f"{path}: lengths {lengths.tolist()[:10]} outside [0, {q.shape[1]}]; "
+                                          f"expected the samples of each execution in q (N, M_max, J)")
+            names = None
+            if "joint_names" in files:
+                jn = np.asarray(z["joint_names"])
+                if jn.dtype.kind not in ("U", "S") or jn.shape != (q.shape[2],):
+                    raise DataFormatError(f"{path}: joint_names has shape {jn.shape} and dtype {jn.dtype}; "
+                                          f"expected ({q.shape[2]},) strings, one per joint of q")
+                names = [str(s) for s in jn.tolist()]
+            duration = _scalar(z, "duration", path, float) if "duration" in files else None
+            meta = {}
+            if "metadata_json" in files:
+                mj = np.asarray(z["metadata_json"])
+                if mj.dtype.kind != "U" or mj.shape != ():
+                    raise DataFormatError(f"{path}: metadata_json has shape {mj.shape} and dtype {mj.dtype}; "
+                                          f"expected one JSON string")
+                try:
+                    meta = json.loads(str(mj))
+                except json.JSONDecodeError as exc:
+                    raise DataFormatError(f"{path}: metadata_json is not valid JSON ({exc})") from None
+                if not isinstance(meta, dict):
+                    raise DataFormatError(f"{path}: metadata_json is a JSON {type(meta).__name__}; expected an object")
     except DataFormatError:
         raise
-    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
-        raise DataFormatError(f"{path}: not a readable torchmove demonstrations NPZ ({type(exc).__name__}: {exc})") from None
-    if q.ndim != 3 or lengths.shape != (q.shape[0],) or (lengths > q.shape[1]).any() or (lengths < 0).any():
-        raise DataFormatError(f"{path}: q {q.shape} and lengths {lengths.shape} are inconsistent; expected "
-                              f"q (N, M_max, J) and lengths (N,) <= M_max")
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, TypeError) as exc:
+        raise DataFormatError(f"{path}: not a readable NPZ of joint trajectories ({type(exc).__name__}: {exc}); "
+                              f"expected arrays without pickled objects, q among them") from None
     return [q[i, : lengths[i]] for i in range(q.shape[0])], names, duration, meta
 
 
-def load(path: str | os.PathLike, format: str | None = None, robot: Any = None) -> Demonstrations:
-    """Read :class:`Demonstrations` from a CSV or NPZ file written by :func:`save` (or by hand, CSV).
+def read_arrays(path: str | os.PathLike, format: str | None = None
+                ) -> tuple[list[np.ndarray], list[str] | None, float | None, dict]:
+    """Read a torchmove or plain CSV / NPZ file (see the module docstring).
 
-    Args:
-        path: the file.
-        format: ``"csv"`` or ``"npz"`` (default: from the suffix).
-        robot: optional Robot to attach (validated against the joint names).
+    Returns:
+        (executions: list of (M_i, J) float arrays, joint names or None when the file has none,
+        duration in seconds or None, metadata dict).
 
     Raises:
-        DataFormatError: missing file, wrong header, truncated/inconsistent rows, newer format version.
-        plus the validation errors of :class:`Demonstrations` (NaN, fewer than 2 samples, ...).
+        DataFormatError naming the field: missing file, not UTF-8 / not a zip, wrong header, truncated or
+        inconsistent rows, non-numeric values, wrongly shaped fields, a newer format version.
+        ParameterError: an unknown format.
     """
     path = pathlib.Path(path)
-    fmt = _format(path, format)
+    fmt = file_format(path, format)
     if not path.is_file():
-        raise DataFormatError(f"demonstrations file {str(path)!r} does not exist; expected a .{fmt} file written by "
-                              f"torchmove.data.save")
-    execs, names, duration, meta = _load_csv(path) if fmt == "csv" else _load_npz(path)
-    if not (math.isfinite(duration) and duration > 0):
-        raise DataFormatError(f"{path}: duration {duration}; expected a positive number of seconds")
-    qs = [torch.as_tensor(x) for x in execs]
-    if len({x.shape[0] for x in qs}) == 1:
-        q: Any = torch.stack(qs)
-    else:
-        q = qs
-    return Demonstrations(q, names, duration=duration, robot=robot, metadata=meta)
+        raise DataFormatError(f"path {str(path)!r} does not exist (or is not a file); expected a .{fmt} file of "
+                              f"joint trajectories")
+    execs, names, duration, meta = _read_csv(path) if fmt == "csv" else _read_npz(path)
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise DataFormatError(f"{path}: duration = {duration}; expected a positive number of seconds")
+    return execs, names, duration, meta
