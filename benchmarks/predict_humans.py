@@ -1,0 +1,204 @@
+"""Prediction benchmark (issue 13): does a generated movement predict what a person actually did?
+
+Leave-one-out on every demonstration set: learn a primitive (4 components per joint, 5 states (7 for the
+letters and the figure "3"), min_covar 0.05, human_arm) from the other demonstrations, ask each method for
+a movement with the held-out demonstration's own start and goal on the demonstrator, and compare it with
+the held-out demonstration:
+
+* hand error: mean over time of |hand_pred(t) - hand_true(t)| / reach (normalised time, no alignment), and
+  the same after dynamic time warping of the two hand paths ("aligned");
+* joint error: mean over time of the Euclidean joint-angle difference (rad), unaligned and aligned.
+
+Methods: ours (tm.generate), eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of
+the training weights conditioned on start and goal: torchmove.prior.conditioned_weights) and MAP (HMM +
+weight prior: torchmove.prior.map_objective through torchmove.generation.solve). Also the held-out
+log-likelihoods against the training 5 % quantile.
+
+Run: ``OMP_NUM_THREADS=1 python -m benchmarks.predict_humans [--quick] [--out docs/predict_humans.md]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+import warnings
+
+import numpy as np
+import torch
+
+import torchmove as tm
+from torchmove import baselines
+from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
+from torchmove.prior import conditioned_weights, map_objective, weight_prior
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
+HMM_KW = {"min_covar": 0.05}
+
+
+# ------------------------------------------------------------------------------------------- data sets
+def dhp19(name: str) -> Demonstrations:
+    from scipy.io import loadmat
+
+    s = loadmat(DATA / "dhp19_vicon" / f"{name}.mat")["XYZPOS"][0, 0]
+    s = {k: np.asarray(s[k], dtype=np.float64) for k in s.dtype.names}
+    pelvis = 0.5 * (s["hipL"] + s["hipR"])
+    ik = from_markers(s["shoulderR"], s["elbowR"], s["handR"], torso=(s["shoulderL"], s["shoulderR"], pelvis),
+                      scale=1e-3)
+    segs = segment(s["handR"][:, 2], "up", expected=10)
+    return Demonstrations.from_segments(ik.q, segs, ik.joint_names, M=100, rate=100.0, quality=ik.quality,
+                                        metadata={"source": f"DHP19 {name}"})
+
+
+def letter(ch: str) -> Demonstrations:
+    """A pbdlib letter drawn on a vertical plane 0.3 m in front of the shoulder (0.24 m tall), IK with the
+    elbow placed by the default swivel."""
+    from scipy.io import loadmat
+
+    demos = loadmat(DATA / "pbdlib_2Dletters" / f"{ch}.mat")["demos"][0]
+    pos = np.stack([demos[k]["pos"][0, 0].T for k in range(len(demos))])     # (N, 200, 2)
+    lo, hi = pos.reshape(-1, 2).min(0), pos.reshape(-1, 2).max(0)
+    u = (pos - 0.5 * (lo + hi)) / (0.5 * (hi - lo).max())                     # [-1, 1]
+    hand = np.stack([np.full(u.shape[:2], 0.30), -0.15 - 0.12 * u[..., 0], -0.05 + 0.12 * u[..., 1]], -1)
+    ik = from_hand_path(hand, 0.28, 0.29)
+    return Demonstrations(ik.q, ik.joint_names, duration=1.0).resample(100)
+
+
+def sets(quick: bool):
+    out = {}
+    if (DATA / "dhp19_vicon" / "S1_1_2.mat").is_file():
+        out["DHP19 raises (S1_1_2)"] = (dhp19("S1_1_2"), 5)
+        out["DHP19 curls (S1_1_6)"] = (dhp19("S1_1_6"), 5)
+    if (DATA / "pbdlib_2Dletters" / "S.mat").is_file():
+        out["letter S"] = (letter("S")[:10], 7)
+        out["letter Z"] = (letter("Z")[:10], 7)
+    out["synthetic hand_raise"] = (tm.data.synthetic("hand_raise", n=10, seed=0), 5)
+    out["synthetic figure3"] = (tm.data.synthetic("figure3", n=10, seed=0), 7)
+    if quick:
+        out = {k: (v[:6], s) for k, (v, s) in list(out.items())[:2]}
+    return out
+
+
+# ------------------------------------------------------------------------------------------- metrics
+def dtw_mean(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean point distance along the best monotone alignment of two paths (T, D) (dynamic time warping)."""
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    T, U = d.shape
+    cost = np.full((T + 1, U + 1), np.inf)
+    steps = np.zeros((T + 1, U + 1))
+    cost[0, 0] = 0.0
+    for i in range(1, T + 1):
+        for j in range(1, U + 1):
+            c, n = cost[i - 1, j - 1], steps[i - 1, j - 1]
+            if cost[i - 1, j] < c:
+                c, n = cost[i - 1, j], steps[i - 1, j]
+            if cost[i, j - 1] < c:
+                c, n = cost[i, j - 1], steps[i, j - 1]
+            cost[i, j] = c + d[i - 1, j - 1]
+            steps[i, j] = n + 1
+    return float(cost[T, U] / steps[T, U])
+
+
+def errors(robot, q_pred: torch.Tensor, q_true: torch.Tensor) -> dict:
+    with torch.no_grad():
+        hp = robot.fk(q_pred).numpy() / robot.reach
+        ht = robot.fk(q_true).numpy() / robot.reach
+    qp, qt = q_pred.numpy(), q_true.numpy()
+    return {"hand": float(np.linalg.norm(hp - ht, axis=-1).mean()), "hand_aligned": dtw_mean(hp, ht),
+            "joint": float(np.linalg.norm(qp - qt, axis=-1).mean()), "joint_aligned": dtw_mean(qp, qt)}
+
+
+# ------------------------------------------------------------------------------------------- one fold
+def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_weights) -> tuple[dict, float, np.ndarray]:
+    prim = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4, hmm_kwargs=HMM_KW)
+    qt = test.to_tensor()[0]
+    qs, qg = qt[0][None], qt[-1][None]
+    lim = robot.joint_limits
+    # the demonstrator's limits, widened to hold the demonstrations (real takes touch them)
+    allq = torch.cat([train.to_tensor().reshape(-1, 4), qt])
+    lim = torch.stack([torch.minimum(lim[:, 0], allq.min(0).values - 1e-3), torch.maximum(lim[:, 1], allq.max(0).values + 1e-3)], -1)
+    preds = {}
+    preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
+    preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
+    for name, fn in baselines.CRITERIA.items():
+        preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
+    prior = weight_prior(prim.basis, train.to_tensor())
+    preds["ProMP"] = prim.basis.trajectory(conditioned_weights(prim.basis, prior, qs, qg))[0]
+    from torchmove.generation import solve
+
+    for lam in map_weights:
+        preds[f"MAP({lam:g})"] = solve(prim, robot, qs, qg, joint_limits=lim, objective_factory=map_objective(prior, lam),
+                                      history="objective").q[0]
+    with torch.no_grad():
+        held = float(prim.log_likelihood(qt[None], robot)[0])
+        train_ll = prim.training_log_likelihood.numpy()
+    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, train_ll
+
+
+def run(quick: bool, map_weights) -> dict:
+    torch.set_num_threads(1)
+    robot = tm.robots.load("human_arm")
+    results = {}
+    for name, (demos, n_states) in sets(quick).items():
+        t0 = time.perf_counter()
+        per, held_ok = [], []
+        for i, train, test in demos.leave_one_out():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                e, held, tr = fold(train, test, robot, n_states, map_weights)
+            per.append(e)
+            held_ok.append(held >= np.quantile(tr, 0.05))
+        methods = list(per[0])
+        res = {m: {k: float(np.median([p[m][k] for p in per])) for k in per[0][m]} for m in methods}
+        results[name] = {"n": len(demos), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
+                         "seconds": time.perf_counter() - t0}
+        print(f"{name}: {time.perf_counter() - t0:.0f} s, held-out >= q05: {np.mean(held_ok):.0%}", file=sys.stderr)
+        for m in methods:
+            print(f"  {m:10s} hand {res[m]['hand']:.4f} aligned {res[m]['hand_aligned']:.4f} joint {res[m]['joint']:.3f}"
+                  f" aligned {res[m]['joint_aligned']:.3f}", file=sys.stderr)
+    return results
+
+
+def markdown(results: dict) -> str:
+    names = list(results)
+    methods = list(results[names[0]]["median"])
+    lines = ["# Predicting what people do (leave-one-out)", "",
+             "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans` (see its docstring for the "
+             "protocol). Median over the held-out demonstrations of the normalised hand-path error (mean "
+             "distance over time / reach); the best method per set in bold.", ""]
+    for key, title in (("hand", "hand-path error, same normalised time"), ("hand_aligned", "hand-path error, time-aligned (DTW)"),
+                       ("joint", "joint error (rad), same normalised time"), ("joint_aligned", "joint error (rad), time-aligned (DTW)")):
+        lines += [f"## {title}", "", "| set | N | " + " | ".join(methods) + " |",
+                  "|---|---|" + "---|" * len(methods)]
+        for n in names:
+            vals = [results[n]["median"][m][key] for m in methods]
+            best = int(np.argmin(vals))
+            cells = [(f"**{v:.4f}**" if i == best else f"{v:.4f}") for i, v in enumerate(vals)]
+            lines.append(f"| {n} | {results[n]['n']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## Held-out log-likelihood", "", "Fraction of held-out demonstrations whose log-likelihood is at or "
+              "above the 5 % quantile of the training demonstrations' (goal >= 90 %).", "",
+              "| set | fraction |", "|---|---|"]
+    lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} |" for n in names]
+    lines += ["", f"Run time per set (s, 1 thread): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="two sets of 6 demonstrations (a smoke test)")
+    ap.add_argument("--out", default=str(REPO / "docs" / "predict_humans.md"), help="markdown output path")
+    ap.add_argument("--json", default=None, help="also write the raw results here")
+    ap.add_argument("--map-weights", default="1", help="comma-separated prior weights of the MAP objective")
+    a = ap.parse_args(argv)
+    res = run(a.quick, [float(x) for x in a.map_weights.split(",")])
+    pathlib.Path(a.out).write_text(markdown(res))
+    if a.json:
+        pathlib.Path(a.json).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
