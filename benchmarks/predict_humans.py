@@ -187,15 +187,49 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def figure(results: dict, path: pathlib.Path) -> None:
+    """Grouped bars of the median hand-path error per set and method (unaligned and DTW-aligned)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    methods = list(results[names[0]]["median"])
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
+    width = 0.8 / len(methods)
+    x = np.arange(len(names))
+    for ax, key, title in ((axes[0], "hand", "same normalised time"), (axes[1], "hand_aligned", "time-aligned (DTW)")):
+        for k, m in enumerate(methods):
+            ax.bar(x + (k - (len(methods) - 1) / 2) * width, [results[n]["median"][m][key] for n in names], width,
+                   label=m)
+        ax.set_ylabel("median hand error / reach")
+        ax.set_title(f"Leave-one-out prediction error, {title}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[1].set_xticks(x)
+    axes[1].set_xticklabels(names, rotation=15)
+    axes[0].legend(ncol=len(methods), fontsize=8, loc="upper left", bbox_to_anchor=(0, -0.02, 1, 0), mode="expand")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two sets of 6 demonstrations (a smoke test)")
     ap.add_argument("--out", default=str(REPO / "docs" / "predict_humans.md"), help="markdown output path")
     ap.add_argument("--json", default=None, help="also write the raw results here")
-    ap.add_argument("--map-weights", default="1", help="comma-separated prior weights of the MAP objective")
+    ap.add_argument("--map-weights", default="1,10", help="comma-separated prior weights of the MAP objective")
+    ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
-    res = run(a.quick, [float(x) for x in a.map_weights.split(",")])
-    pathlib.Path(a.out).write_text(markdown(res))
+    if a.from_json:
+        res = json.loads(pathlib.Path(a.from_json).read_text())
+    else:
+        res = run(a.quick, [float(x) for x in a.map_weights.split(",")])
+    out = pathlib.Path(a.out)
+    fig = out.with_suffix(".png")
+    figure(res, fig)
+    out.write_text(markdown(res) + f"\n![median hand error per set and method]({fig.name})\n")
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps(res, indent=1))
 
