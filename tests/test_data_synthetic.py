@@ -1,7 +1,6 @@
 """Tests of the synthetic demonstrator torchmove.data.synthetic."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -16,13 +15,11 @@ LIMITS = torch.tensor([[-0.5, 3.1], [-0.9, 3.1], [-1.5, 1.5], [-0.05, 2.6]], dty
 
 
 @pytest.mark.parametrize("kind", ["hand_raise", "figure3"])
-def test_shape_names_determinism_speed(kind):
-    t0 = time.perf_counter()
+def test_shape_names_determinism(kind):
+    # (no wall-clock bound here: a timed test fails on a loaded machine; speed belongs in benchmarks/)
     d = synthetic(kind)
-    elapsed = time.perf_counter() - t0
     assert isinstance(d, Demonstrations)
     assert d.joint_names == NAMES and len(d) == 50 and d.M == 100 and d.duration == 1.0
-    assert elapsed < 0.5  # typically a few ms (figure3 ~20-60 ms incl. IK)
     q = d.to_tensor()
     assert torch.equal(q, synthetic(kind).to_tensor())  # deterministic per seed
     assert not torch.equal(q, synthetic(kind, seed=1).to_tensor())
