@@ -328,3 +328,55 @@ def test_load_refuses_a_text_file_with_a_clear_error(tmp_path):
     f.write_text("root:x:0:0:root:/root:/bin/bash\n")
     with pytest.raises(DataFormatError, match="not a readable torchmove primitive"):
         MovementPrimitive.load(f)
+
+
+# ------------------------------------------------------------------ one set of defaults (issue 11 item 1)
+def test_learn_defaults_are_torchmove_defaults(demos, human):
+    from torchmove import defaults
+    from torchmove.basis import PCABasis
+
+    prim = MovementPrimitive.learn(demos, human)
+    q = demos.to_tensor()
+    p_var = PCABasis.fit(q, variance=defaults.VARIANCE).n_components_per_joint_
+    expect = torch.clamp(p_var, min=defaults.N_COMPONENTS)
+    assert torch.equal(prim.basis.n_components_per_joint_, expect)
+    assert prim.basis.n_components_per_joint_.min() >= 4       # the 80 % threshold alone keeps 1-2
+    assert int(p_var.max()) < 4
+    assert prim.hmm.n_states == defaults.N_STATES_BY_MOVEMENT["hand_raise"] and prim.M == defaults.M
+    f3 = tm.data.synthetic("figure3", n=20, seed=1)
+    assert MovementPrimitive.learn(f3, human).hmm.n_states == 7   # the paper's 7 states for the "3"
+    raw = MovementPrimitive.learn(q, human)                        # a plain tensor: no movement kind
+    assert raw.hmm.n_states == defaults.N_STATES
+
+
+def test_learn_keeps_more_components_where_the_variance_threshold_asks(human):
+    # a high threshold needs more than 4 components on some joints: each joint keeps its own need
+    from torchmove.basis import PCABasis
+
+    q = tm.data.synthetic("figure3", n=40, seed=2).to_tensor()
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        need = PCABasis.fit(q, variance=0.99).n_components_per_joint_
+        prim = MovementPrimitive.learn(q, human, variance=0.99)
+    assert int(need.max()) > 4 and int(need.min()) != int(need.max())
+    got = prim.basis.n_components_per_joint_
+    assert torch.equal(got, need.clamp_min(4))
+    mask = prim.basis.component_mask
+    assert torch.equal(mask.sum(-1), got)
+    # masked slots are zero and bounded to [0, 0]
+    lo, hi = prim.basis.bounds(0.3)
+    p = prim.basis.n_components
+    assert bool((hi[:, :p][~mask] == 0).all()) and bool((prim.basis.component_coef_[:, ~mask] == 0).all())
+    # min_components=1: exactly what the threshold asks; n_components: a fixed count for every joint
+    assert torch.equal(MovementPrimitive.learn(q[:, :, :], human, variance=0.8, min_components=1)
+                       .basis.n_components_per_joint_, PCABasis.fit(q, variance=0.8).n_components_per_joint_)
+    assert MovementPrimitive.learn(q, human, n_components=3).basis.n_components_per_joint_.tolist() == [3] * 4
+    with pytest.raises(ParameterError, match="min_components"):
+        MovementPrimitive.learn(q, human, min_components=0)
+
+
+def test_learn_default_components_capped_by_few_demonstrations(human):
+    q = tm.data.synthetic("hand_raise", n=3, seed=4).to_tensor()
+    prim = MovementPrimitive.learn(q, human)
+    assert prim.basis.n_components_per_joint_.max() <= 2    # rank of 3 centred demonstrations

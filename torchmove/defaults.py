@@ -9,7 +9,11 @@ box that rarely reaches new boundary values.
 from __future__ import annotations
 
 N_COMPONENTS = 4
-"""Components per joint (at least; a joint whose variance threshold needs more keeps more)."""
+"""Components per joint (at least; a joint whose variance threshold needs more keeps more):
+``MovementPrimitive.learn`` without a component count keeps ``max(N_COMPONENTS, p_j(VARIANCE))`` for
+joint j (capped by N - 1 demonstrations, M samples and the joint's rank). Four components and the
+constant offset give each joint five weights, one more than the four boundary conditions of eq. (4),
+so the weight box can meet new start/goal values with one degree of freedom left to optimise."""
 
 VARIANCE = 0.8
 """PCA threshold of eq. (2): the smallest p whose eigenvalues explain this fraction."""

@@ -31,6 +31,7 @@ from torch import nn
 
 from .basis import FORMAT as BASIS_FORMAT
 from .basis import FORMAT_VERSION as BASIS_FORMAT_VERSION
+from . import defaults
 from .basis import PCABasis
 from .errors import (DataFormatError, IncompatibleError, ParameterError, ShapeError, require_finite)
 
@@ -123,6 +124,40 @@ def _split_hmm_kwargs(hmm_cls, hmm_kwargs: dict[str, Any] | None) -> tuple[dict,
     return c, f
 
 
+def _fit_basis_at_least(q: torch.Tensor, variance: float, min_components: int, degree: Any,
+                        fit_tol: float) -> PCABasis:
+    """PCABasis of q (N, M, J) keeping per joint ``max(min_components, p_j(variance))`` components.
+
+    PCABasis.fit keeps either a variance-selected count per joint or one fixed count for all; this takes
+    the per-joint counts of the first (degree 0: the counts do not depend on the degree), fits with the
+    largest needed count, and masks each joint's slots beyond its own need (masked slots are zero and
+    bounded to [0, 0], PCABasis's convention for unused slots).
+    """
+    n, m, _ = q.shape
+    p_var = PCABasis.fit(q, variance=variance, degree=0).n_components_per_joint_
+    cap = min(n - 1, m)
+    need = torch.clamp(p_var.clamp_min(min_components), max=cap)
+    need = torch.where(p_var == 0, torch.zeros_like(need), need)   # constant joints keep none
+    p = max(int(need.max()), 1)
+    basis = PCABasis.fit(q, n_components=p, degree=degree, fit_tol=fit_tol)
+    keep = torch.arange(p, device=need.device)[None, :] < need[:, None]          # (J, p)
+    if bool((basis.component_mask & ~keep).any()):
+        st = basis.to_dict()
+        t = st["tensors"]
+        mask = t["component_mask"] & keep.to(t["component_mask"].device)
+        mf = mask.to(t["component_coef_"].dtype)
+        t["component_mask"] = mask
+        t["component_coef_"] = t["component_coef_"] * mf
+        t["eigenvectors_"] = t["eigenvectors_"] * mf[:, None, :]
+        t["explained_variance_ratio_"] = t["explained_variance_ratio_"] * mf
+        t["projection_max_"] = t["projection_max_"] * mf
+        t["fit_error_"] = torch.cat([t["fit_error_"][:, :1], t["fit_error_"][:, 1:] * mf], -1)
+        t["n_components_per_joint_"] = mask.sum(-1).to(torch.int64)
+        st["metadata"] = {**st["metadata"], "variance": float(variance), "min_components": int(min_components)}
+        basis = PCABasis.from_dict(st)
+    return basis
+
+
 class MovementPrimitive(nn.Module):
     """A learned movement class: joint-space :class:`PCABasis` + task-space :class:`GaussianHMM`.
 
@@ -167,24 +202,41 @@ class MovementPrimitive(nn.Module):
 
     # ------------------------------------------------------------------ learning
     @classmethod
-    def learn(cls, demos: Any, demonstrator: Any, n_states: int = 5, topology: Any = "left-right",
-              variance: float = 0.8, M: int = 100, hmm_kwargs: dict[str, Any] | None = None, *,
-              n_components: int | None = None, degree: int | str = "auto", fit_tol: float = 1e-3,
-              duration: float | None = None, progress: bool = False) -> "MovementPrimitive":
+    def learn(cls, demos: Any, demonstrator: Any, n_states: int | None = None, topology: Any = "left-right",
+              variance: float | None = None, M: int | None = None, hmm_kwargs: dict[str, Any] | None = None, *,
+              n_components: int | None = None, min_components: int | None = None, degree: int | str = "auto",
+              fit_tol: float = 1e-3, duration: float | None = None,
+              progress: bool = False) -> "MovementPrimitive":
         """Learn a primitive from demonstrations (paper Sec. II and III-A).
+
+        The defaults are :mod:`torchmove.defaults` (the paper's, shared with the CLI and the demo): with no
+        component count every joint keeps ``max(min_components, p_j)`` components, ``min_components =
+        defaults.N_COMPONENTS = 4`` and ``p_j`` the smallest count whose eigenvalues explain ``variance``
+        (eq. 2, ``defaults.VARIANCE = 0.8``) of joint j's variance. The paper's case studies keep four
+        components per joint; the 1-2 that the 80 % threshold alone keeps on smooth data give a weight box
+        that rarely reaches new boundary values (generation then ends away from the requested goal).
+        Counts are capped by what the data support (N - 1 demonstrations, M samples, the joint's rank;
+        a constant joint keeps none).
 
         Args:
             demos: :class:`torchmove.data.Demonstrations`, or an (N, M_i, J) tensor/array or a list of
                 (M_i, J) executions (joint names are then the demonstrator's, duration ``duration`` or 1 s).
             demonstrator: the :class:`torchmove.Robot` that performed the demonstrations (or a bundled
                 robot's name); its forward kinematics gives the HMM's task-space features.
-            n_states: HMM states (5 for hand raising, 7 for the figure "3" in the paper).
+            n_states: HMM states; None = ``defaults.N_STATES_BY_MOVEMENT`` for a movement whose
+                ``demos.metadata["kind"]`` it names (5 for hand raising, 7 for the figure "3", the paper's
+                choices), else ``defaults.N_STATES`` (5).
             topology: HMM topology ("left-right", "ergodic", ... as GaussianHMM accepts).
-            variance: PCA threshold of eq. (2) in (0, 1] (ignored when ``n_components`` is given).
-            M: number of time samples the demonstrations are resampled to (>= 3).
+            variance: PCA threshold of eq. (2) in (0, 1]; None = ``defaults.VARIANCE`` (ignored when
+                ``n_components`` is given).
+            M: number of time samples the demonstrations are resampled to (>= 3); None = ``defaults.M``.
             hmm_kwargs: GaussianHMM constructor arguments (covariance_type, n_mix, min_covar, ...) and/or
                 fit arguments (n_iter, tol, init, n_init, ...), told apart by name.
-            n_components, degree, fit_tol: passed to :meth:`PCABasis.fit`.
+            n_components: a fixed number of components for every joint (then ``variance`` and
+                ``min_components`` are not used), passed to :meth:`PCABasis.fit`.
+            min_components: the least number of components per joint when ``n_components`` is None
+                (default ``defaults.N_COMPONENTS``); 1 keeps exactly what the variance threshold asks.
+            degree, fit_tol: passed to :meth:`PCABasis.fit`.
             duration: seconds per movement when ``demos`` is not a Demonstrations (default 1.0); for a
                 Demonstrations it must be None or equal to ``demos.duration``.
             progress: show EM progress.
@@ -198,6 +250,19 @@ class MovementPrimitive(nn.Module):
         from .hmm import GaussianHMM
 
         robot = _load_robot(demonstrator)
+        if M is None:
+            M = defaults.M
+        if n_states is None:
+            kind = getattr(demos, "metadata", None) or {}
+            kind = kind.get("kind") if isinstance(kind, dict) else None
+            n_states = defaults.N_STATES_BY_MOVEMENT.get(kind, defaults.N_STATES) if isinstance(kind, str) \
+                else defaults.N_STATES
+        if variance is None:
+            variance = defaults.VARIANCE
+        if min_components is None:
+            min_components = defaults.N_COMPONENTS
+        if isinstance(min_components, bool) or not isinstance(min_components, Integral) or min_components < 1:
+            raise ParameterError(f"min_components is {min_components!r}; expected an integer >= 1")
         if isinstance(M, bool) or not isinstance(M, Integral) or M < 3:
             raise ParameterError(f"M is {M!r}; expected an integer >= 3 (time samples per demonstration)")
         M = int(M)
@@ -224,7 +289,10 @@ class MovementPrimitive(nn.Module):
         if demos.is_ragged or demos.M != M:
             demos = demos.resample(M)
         q = demos.to_tensor(torch.float64)
-        basis = PCABasis.fit(q, variance=variance, n_components=n_components, degree=degree, fit_tol=fit_tol)
+        if n_components is None:
+            basis = _fit_basis_at_least(q, variance, int(min_components), degree, fit_tol)
+        else:
+            basis = PCABasis.fit(q, variance=variance, n_components=n_components, degree=degree, fit_tol=fit_tol)
         dur = float(demos.duration)
         feats = robot.task_features(q, dur).to(torch.float64)
         require_finite(feats, "task features of the demonstrations")
@@ -243,6 +311,7 @@ class MovementPrimitive(nn.Module):
             mean_obs_ll = float(hmm.log_prob(feats.mean(0)))
         info = {
             "n_demonstrations": int(q.shape[0]), "variance": variance, "n_components": n_components,
+            "min_components": None if n_components is not None else int(min_components),
             "degree": degree, "fit_tol": float(fit_tol), "n_states": int(n_states),
             "mean_observation_log_likelihood": mean_obs_ll,
             "hmm_kwargs": {k: v for k, v in (hmm_kwargs or {}).items()
