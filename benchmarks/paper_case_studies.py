@@ -139,42 +139,12 @@ def position(ll, lo, hi):
     return (ll - lo) / (hi - lo)
 
 
-def ik_match(target_robot, ref_robot, q_ref, lam=1e-6, maxiter=500):
-    """Boundary values for ``target_robot`` whose normalized hand positions are closest, in least
-    squares, to ``ref_robot``'s at ``q_ref`` (B, J).
-
-    min_q  sum_b || fk_t(q_b) / reach_t - fk_r(q_ref_b) / reach_r ||^2 + lam || q_b - q_ref_b ||^2,
-    low <= q <= high (the target robot's joint limits), from q_ref (clipped into the limits); the tiny
-    ``lam`` term only picks, among the exact solutions (a 4-DOF arm has a one-parameter family for a hand
-    position), the one nearest to model 1's posture. L-BFGS-B (scipy) with torch autograd gradients.
-
-    Returns (q (B, J), residual (B,) = normalized position error, dimensionless).
-    """
-    from scipy.optimize import minimize
-
-    q_ref = q_ref.detach().to(torch.float64)
-    B, J = q_ref.shape
-    with torch.no_grad():
-        x_ref = ref_robot.fk(q_ref) / ref_robot.reach
-    lim = target_robot.joint_limits.to(torch.float64)
-    lo = (lim[:, 0] + 1e-6).expand(B, J)
-    hi = (lim[:, 1] - 1e-6).expand(B, J)
-    q0 = torch.minimum(torch.maximum(q_ref, lo), hi)
-
-    def f(x):
-        q = torch.tensor(x, dtype=torch.float64).reshape(B, J).requires_grad_(True)
-        r = target_robot.fk(q) / target_robot.reach - x_ref
-        val = (r * r).sum() + lam * ((q - q_ref) ** 2).sum()
-        (g,) = torch.autograd.grad(val, q)
-        return float(val.detach()), g.reshape(-1).numpy()
-
-    bounds = list(zip(lo.reshape(-1).tolist(), hi.reshape(-1).tolist()))
-    res = minimize(f, q0.reshape(-1).numpy(), jac=True, method="L-BFGS-B", bounds=bounds,
-                   options=dict(maxiter=maxiter, ftol=1e-16, gtol=1e-12))
-    q = torch.tensor(res.x, dtype=torch.float64).reshape(B, J)
-    with torch.no_grad():
-        resid = (target_robot.fk(q) / target_robot.reach - x_ref).norm(dim=-1)
-    return q, resid
+def ik_match(target_robot, ref_robot, q_ref):
+    """Boundary values for ``target_robot`` whose normalized hand positions are closest, in least squares,
+    to ``ref_robot``'s at ``q_ref`` (B, J), within the target's limits: :func:`torchmove.match_boundary`
+    (batched damped Gauss-Newton from the same joint values). Returns (q (B, J), residual (B,))."""
+    m = tm.match_boundary(q_ref.detach().to(torch.float64), ref_robot, target_robot, match="hand")
+    return m.q, m.residual
 
 
 def norm_path(robot, q):

@@ -22,9 +22,10 @@ _LAZY = {
     "MovementPrimitive": ("torchmove.primitive", "MovementPrimitive"),
     "generate": ("torchmove.generation", "generate"),
     "GenerationResult": ("torchmove.generation", "GenerationResult"),
+    "match_boundary": ("torchmove.retarget", "match_boundary"),
 }
 _SUBMODULES = {"hmm", "robots", "data", "baselines", "lightning", "errors", "kinematics", "basis",
-               "primitive", "generation", "plotting", "cli"}
+               "primitive", "generation", "plotting", "cli", "retarget"}
 
 __all__ = sorted(list(_LAZY) + list(_SUBMODULES))
 

@@ -38,7 +38,7 @@ from .errors import (DataFormatError, IncompatibleError, ParameterError, ShapeEr
 __all__ = ["MovementPrimitive", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "torchmove.MovementPrimitive"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 def _load_robot(robot: Any):
@@ -158,6 +158,28 @@ def _fit_basis_at_least(q: torch.Tensor, variance: float, min_components: int, d
     return basis
 
 
+def _rotated_hmm(hmm: nn.Module, R: torch.Tensor) -> nn.Module:
+    """A copy of ``hmm`` scoring features of a frame rotated by R (x_source = R x_robot, per 3-vector block):
+    means ``R^T mu``, covariances ``R^T S R`` (block-diagonal R over position and velocity). A Gaussian's
+    density is invariant under the rotation (det R = 1), so every likelihood is unchanged."""
+    import copy
+
+    new = copy.deepcopy(hmm)
+    if bool((R == torch.eye(3, dtype=R.dtype)).all()):
+        return new
+    D = hmm.n_features
+    if D % 3:
+        raise IncompatibleError(f"the HMM has {D} features; a frame rotation needs 3-vector blocks")
+    Rb = torch.block_diag(*([R] * (D // 3))).to(hmm.dtype)
+    if getattr(hmm, "covariance_type", "full") == "diag" and bool(((Rb != 0).sum(0) > 1).any()):
+        raise ParameterError("base_rotation is not an axis permutation, so a 'diag' covariance HMM cannot be "
+                             "expressed in the robot's frame; use covariance_type='full'")
+    new.means_ = hmm.means_ @ Rb
+    new.covars_ = Rb.T @ hmm.covars_ @ Rb
+    new.requires_grad_(False)
+    return new
+
+
 class MovementPrimitive(nn.Module):
     """A learned movement class: joint-space :class:`PCABasis` + task-space :class:`GaussianHMM`.
 
@@ -179,7 +201,7 @@ class MovementPrimitive(nn.Module):
                  *, training_log_likelihood: torch.Tensor | None = None,
                  mean_log_likelihood: torch.Tensor | None = None, demonstrator: Any = None,
                  demonstrator_record: dict[str, Any] | None = None, info: dict[str, Any] | None = None,
-                 hmm_config: dict[str, Any] | None = None):
+                 hmm_config: dict[str, Any] | None = None, demonstrations: torch.Tensor | None = None):
         super().__init__()
         self.basis = basis
         self.hmm = hmm
@@ -195,6 +217,12 @@ class MovementPrimitive(nn.Module):
                              if training_log_likelihood is None else training_log_likelihood)
         self.register_buffer("mean_log_likelihood", torch.tensor(float("nan"), dtype=dt, device=dev)
                              if mean_log_likelihood is None else mean_log_likelihood)
+        if demonstrations is not None:
+            if not isinstance(demonstrations, torch.Tensor) or demonstrations.dim() != 3 or tuple(
+                    demonstrations.shape[1:]) != (self.M, len(self.joint_names)) or demonstrations.shape[0] < 1:
+                raise ShapeError(f"demonstrations have shape {tuple(getattr(demonstrations, 'shape', ()))}; "
+                                 f"expected (N, M={self.M}, J={len(self.joint_names)})")
+        self.register_buffer("demonstrations", demonstrations)
         self.demonstrator = demonstrator
         self.demonstrator_record = dict(demonstrator_record or {})
         self.info = dict(info or {})
@@ -321,7 +349,8 @@ class MovementPrimitive(nn.Module):
                       **{k: v for k, v in ctor.items()}}
         prim = cls(basis, hmm, list(robot.joint_names), M, dur, training_log_likelihood=train_ll.detach(),
                    mean_log_likelihood=mean_ll.detach(), demonstrator=robot,
-                   demonstrator_record=_robot_record(robot), info=info, hmm_config=hmm_config)
+                   demonstrator_record=_robot_record(robot), info=info, hmm_config=hmm_config,
+                   demonstrations=q.detach().clone())
         if isinstance(topology, torch.Tensor):
             prim._topology_tensor = topology.detach().clone()
         return prim
@@ -413,8 +442,84 @@ class MovementPrimitive(nn.Module):
                 return t.dtype
         return self.dtype
 
+    # ------------------------------------------------------------------ retargeting
+    def retarget(self, robot: Any, correspondence: Any = None, wrist_posture: dict[str, float] | None = None, *,
+                 base_rotation: Any = None, direction_weight: float = 0.1,
+                 continuity: float = 1e-3) -> "MovementPrimitive":
+        """A primitive for ``robot``'s own joints (any arm: other joint order, conventions, limits, wrists).
+
+        The training demonstrations (kept in the primitive) are carried into ``robot``'s joint space by
+        :func:`torchmove.retarget.retarget_trajectories` (posture matching: the same normalised hand path as
+        far as the robot's limits allow, and the same upper-arm and forearm directions; continuous in time;
+        the joints that do not move the wrist centre held at ``wrist_posture``), or by an explicit
+        ``correspondence`` ``{demonstrator joint: (robot joint, sign, offset)}``; the joint-space basis is
+        learned from them with the component rule this primitive was learned with; the task-space HMM is
+        this one, unchanged (expressed in the robot's base frame when ``base_rotation`` (3, 3), robot base ->
+        demonstrator base, is not the identity: rotated means and covariances, the same likelihoods).
+
+        Returns a new primitive whose ``demonstrator`` is ``robot``, whose ``demonstrations`` are the
+        retargeted ones, whose ``training_log_likelihood`` is this primitive's (the HMM's training range)
+        and whose ``info["retarget"]`` records the source, settings, the hand-path error (fraction of the
+        reach) and the retargeted demonstrations' own log-likelihoods ("replay").
+
+        Raises:
+            IncompatibleError: the primitive keeps no demonstrations (a format-1 file) or no demonstrator.
+            ParameterError / IncompatibleError: bad correspondence, wrist posture or rotation.
+        """
+        from . import retarget as rt
+
+        dst = _load_robot(robot)
+        if self.demonstrations is None:
+            raise IncompatibleError("this primitive keeps no training demonstrations (a file of format "
+                                    "version 1); learn it again with this torchmove to retarget it")
+        if self.demonstrator is None:
+            raise IncompatibleError("this primitive has no demonstrator robot to carry its demonstrations from")
+        R = rt._check_rotation(base_rotation)
+        q_src = self.demonstrations.to(torch.float64)
+        q = rt.retarget_trajectories(q_src, self.demonstrator.to(torch.float64), dst, correspondence=correspondence,
+                                     wrist_posture=wrist_posture, base_rotation=R,
+                                     direction_weight=direction_weight, continuity=continuity)
+        info = dict(self.info)
+        if info.get("n_components") is not None:
+            basis = PCABasis.fit(q, n_components=min(int(info["n_components"]), q.shape[0] - 1),
+                                 degree=info.get("degree", "auto"), fit_tol=info.get("fit_tol", 1e-3))
+        else:
+            basis = _fit_basis_at_least(q, float(info.get("variance") or defaults.VARIANCE),
+                                        int(info.get("min_components") or defaults.N_COMPONENTS),
+                                        info.get("degree", "auto"), float(info.get("fit_tol", 1e-3)))
+        basis = basis.to(self.dtype)
+        hmm = _rotated_hmm(self.hmm, R)
+        hdt = self.hmm_dtype
+        with torch.no_grad():
+            feats = dst.task_features(q, self.duration).to(hdt)
+            replay = hmm.log_prob(feats)
+            mean_ll = hmm.log_prob(dst.task_features(basis.mean_.to(torch.float64), self.duration).to(hdt))
+            err = rt.hand_error(q, dst, q_src, self.demonstrator.to(torch.float64), base_rotation=R)
+        corr = None
+        if correspondence is not None:
+            corr = [[q_src_name, dn, s_, o_] for q_src_name, (dn, s_, o_) in
+                    ((self.joint_names[a], (dst.joint_names[b], sg, of))
+                     for a, b, sg, of in rt._parse_correspondence(correspondence, self.demonstrator, dst))]
+        info["retarget"] = {
+            "from": self.demonstrator_name, "from_joints": list(self.joint_names), "to": getattr(dst, "name", None),
+            "base_rotation": R.tolist(), "correspondence": corr,
+            "wrist_posture": {k: float(v) for k, v in (wrist_posture or {}).items()},
+            "direction_weight": float(direction_weight), "continuity": float(continuity),
+            "hand_error_median": float(err.median()), "hand_error_max": float(err.max()),
+            "replay_log_likelihood": [float(v) for v in replay],
+        }
+        prim = type(self)(basis, hmm, list(dst.joint_names), self.M, self.duration,
+                          training_log_likelihood=self.training_log_likelihood.detach().clone(),
+                          mean_log_likelihood=mean_ll.detach().to(self.dtype), demonstrator=dst,
+                          demonstrator_record=_robot_record(dst), info=info, hmm_config=dict(self.hmm_config),
+                          demonstrations=q.to(self.dtype))
+        topo = getattr(self, "_topology_tensor", None)
+        if topo is not None:
+            prim._topology_tensor = topo.clone()
+        return prim
+
     # ------------------------------------------------------------------ persistence
-    def _payload(self) -> dict[str, Any]:
+    def _payload(self, format_version: int = FORMAT_VERSION) -> dict[str, Any]:
         tensors: dict[str, torch.Tensor] = {}
         bd = self.basis.to_dict()
         for k, v in bd["tensors"].items():
@@ -430,6 +535,8 @@ class MovementPrimitive(nn.Module):
             tensors["hmm_topology"] = topo.detach().cpu().clone()
         tensors["training_log_likelihood"] = self.training_log_likelihood.detach().cpu().clone()
         tensors["mean_log_likelihood"] = self.mean_log_likelihood.detach().cpu().clone()
+        if format_version >= 2 and self.demonstrations is not None:
+            tensors["demonstrations"] = self.demonstrations.detach().cpu().clone()
         import torchmove
         metadata = {"joint_names": self.joint_names, "M": self.M, "duration": self.duration,
                     "basis": {"format": bd["format"], "format_version": bd["format_version"],
@@ -440,7 +547,7 @@ class MovementPrimitive(nn.Module):
             text = json.dumps(metadata, sort_keys=True)
         except TypeError as exc:
             raise ParameterError(f"primitive metadata is not JSON-serialisable ({exc})") from exc
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "metadata": text, "tensors": tensors,
+        return {"format": FORMAT, "format_version": int(format_version), "metadata": text, "tensors": tensors,
                 "checksum": _checksum(text, tensors)}
 
     def save(self, path: str | Path) -> Path:
@@ -514,7 +621,7 @@ class MovementPrimitive(nn.Module):
                        mean_log_likelihood=tensors["mean_log_likelihood"],
                        demonstrator=_robot_from_record(md.get("demonstrator")),
                        demonstrator_record=md.get("demonstrator"), info=md.get("info"),
-                       hmm_config=md["hmm"])
+                       hmm_config=md["hmm"], demonstrations=tensors.get("demonstrations"))
             if "hmm_topology" in tensors:
                 prim._topology_tensor = tensors["hmm_topology"]
         except DataFormatError:

@@ -1,0 +1,183 @@
+"""Retargeting (issue 14) and boundary matching between arms (issue 11 item 4).
+
+Real humanoid arms come from ``../shared/robots`` (or $TORCHMOVE_ROBOTS); those tests skip without them.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+
+import pytest
+import torch
+
+import torchmove as tm
+from torchmove import retarget as rt
+from torchmove.errors import IncompatibleError, ParameterError, ShapeError
+from torchmove.primitive import MovementPrimitive
+
+torch.set_num_threads(1)
+F64 = torch.float64
+REPO = pathlib.Path(__file__).resolve().parents[1]
+ROBOTS = pathlib.Path(os.environ.get("TORCHMOVE_ROBOTS", REPO.parent / "shared" / "robots"))
+needs_robots = pytest.mark.skipif(not (ROBOTS / "human.urdf").is_file(),
+                                  reason=f"real robot URDFs not found at {ROBOTS} (set TORCHMOVE_ROBOTS)")
+ISB = rt.base_rotation(forward="x", left="-z", up="y")
+
+
+def real_robot(name):
+    from torchmove.kinematics import Robot
+
+    if name == "human":
+        return Robot.from_urdf(ROBOTS / "human.urdf", end_link="right_hand_virtual", base_link="right_clavicle"), ISB
+    if name == "g1":
+        return Robot.from_urdf(ROBOTS / "g1_29dof_rev_1_0.urdf", end_link="right_wrist_pitch_link",
+                               base_link="torso_link"), None
+    if name == "romeo":
+        return Robot.from_urdf(ROBOTS / "romeo_small.urdf", end_link="r_wrist", base_link="torso"), None
+    t = (ROBOTS / "icub.urdf").read_text()
+    for tag in ("visual", "collision"):
+        t = re.sub(rf"<{tag}>.*?</{tag}>", "", t, flags=re.S)
+    t = re.sub(r"<material.*?</material>", "", t, flags=re.S)
+    return Robot.from_urdf(t, end_link="r_hand", base_link="chest"), ISB
+
+
+@pytest.fixture(scope="module")
+def human():
+    return tm.robots.load("human_arm")
+
+
+# ------------------------------------------------------------------------------------------- frames
+def test_base_rotation():
+    assert torch.equal(rt.base_rotation(), torch.eye(3, dtype=F64))
+    R = rt.base_rotation(forward="x", left="-z", up="y")
+    # the robot's y axis (up) maps to the ROS z axis; its z axis (right) to -y
+    assert torch.equal(R @ torch.tensor([0.0, 1, 0], dtype=F64), torch.tensor([0.0, 0, 1], dtype=F64))
+    assert torch.equal(R @ torch.tensor([0.0, 0, 1], dtype=F64), torch.tensor([0.0, -1, 0], dtype=F64))
+    with pytest.raises(ParameterError, match="right-handed"):
+        rt.base_rotation(forward="x", left="z", up="y")
+    with pytest.raises(ParameterError, match="forward"):
+        rt.base_rotation(forward="w")
+
+
+def test_arm_joints_bundled(human):
+    assert rt.arm_joints(human) == list(human.joint_names)
+
+
+# ------------------------------------------------------------------------------------ match_boundary
+def test_match_boundary_same_convention_reaches_the_hand_and_is_batch_independent(human):
+    h2 = tm.robots.load("humanoid3")
+    q = tm.data.synthetic("figure3", n=6, seed=3).to_tensor()[:, [0, -1]].reshape(-1, 4)
+    m = tm.match_boundary(q, "humanoid1", h2)
+    assert m.q.shape == (12, 4) and m.residual.shape == (12,)
+    assert float(m.residual.max()) < 1e-6
+    ref = tm.robots.load("humanoid1").fk(q) / tm.robots.load("humanoid1").reach
+    assert torch.allclose(h2.fk(m.q) / h2.reach, ref, atol=1e-6)
+    lim = h2.joint_limits
+    assert bool(((m.q >= lim[:, 0]) & (m.q <= lim[:, 1])).all())
+    one = tm.match_boundary(q[3], "humanoid1", h2)
+    assert one.q.shape == (4,) and torch.allclose(one.q, m.q[3], atol=1e-9)
+    # humanoid3 with a tight elbow limit: the result stays within it
+    tight = h2.with_limits(elbow_flexion=(0.0, 0.5))
+    mt = tm.match_boundary(q, "humanoid1", tight)
+    assert float(mt.q[:, 3].max()) <= 0.5 + 1e-12
+
+
+def test_match_boundary_errors(human):
+    with pytest.raises(ShapeError, match="q"):
+        tm.match_boundary(torch.zeros(3, 5), human, "humanoid2")
+    with pytest.raises(ParameterError, match="match"):
+        tm.match_boundary(torch.zeros(4), human, "humanoid2", match="closest")
+    with pytest.raises(ParameterError, match="lam"):
+        tm.match_boundary(torch.zeros(4), human, "humanoid2", lam=-1.0)
+
+
+def test_retarget_trajectories_identity_and_correspondence(human):
+    q = tm.data.synthetic("hand_raise", n=4, seed=5).to_tensor()[:, :40]
+    same = rt.retarget_trajectories(q, human, human)
+    # posture matching onto itself gives the same angles (the humeral rotation of a nearly straight arm is
+    # weakly determined, hence the looser angle tolerance) and the same hand path
+    assert torch.allclose(same, q, atol=1e-3)
+    assert float(rt.hand_error(same, human, q, human).max()) < 1e-6
+    corr = {n: (n, 1.0, 0.0) for n in human.joint_names}
+    assert torch.equal(rt.retarget_trajectories(q, human, human, correspondence=corr), q)
+    flipped = rt.retarget_trajectories(q, human, human, correspondence={"elbow_flexion": ("elbow_flexion", -1, 0.5)})
+    assert torch.allclose(flipped[..., 3], (0.5 - q[..., 3]).clamp(*human.joint_limits[3].tolist()))
+    assert bool((flipped[..., :3] == 0).all())          # joints left out are held at 0
+    with pytest.raises(IncompatibleError, match="wrist"):
+        rt.retarget_trajectories(q, human, human, correspondence={"wrist": "elbow_flexion"})
+
+
+# ---------------------------------------------------------------------------------- the primitive
+@pytest.fixture(scope="module")
+def prim(human):
+    return MovementPrimitive.learn(tm.data.synthetic("hand_raise", n=20, seed=0), human)
+
+
+def test_primitive_keeps_its_demonstrations_and_old_files_load(prim, tmp_path):
+    assert prim.demonstrations.shape == (20, 100, 4)
+    p = prim.save(tmp_path / "v2.pt")
+    back = MovementPrimitive.load(p)
+    assert torch.equal(back.demonstrations, prim.demonstrations)
+    # a format-1 file (written with the old layout by this code) still loads, without demonstrations
+    old = tmp_path / "v1.pt"
+    torch.save(prim._payload(format_version=1), old)
+    assert torch.load(old, weights_only=True)["format_version"] == 1
+    p1 = MovementPrimitive.load(old)
+    assert p1.demonstrations is None
+    assert torch.equal(p1.log_likelihood(prim.demonstrations[:2]), prim.log_likelihood(prim.demonstrations[:2]))
+    with pytest.raises(IncompatibleError, match="demonstrations"):
+        p1.retarget("humanoid2")
+
+
+def test_retarget_to_a_bundled_arm_and_rotation_invariance(prim, human):
+    h3 = tm.robots.load("humanoid3")
+    r = prim.retarget(h3)
+    assert r.joint_names == list(h3.joint_names) and r.demonstrator is h3
+    assert r.info["retarget"]["hand_error_median"] < 0.02
+    assert torch.equal(r.training_log_likelihood, prim.training_log_likelihood)
+    # the HMM in a rotated frame scores the rotated features identically
+    from torchmove.primitive import _rotated_hmm
+
+    R = rt.base_rotation(forward="x", left="-z", up="y")
+    hm = _rotated_hmm(prim.hmm, R)
+    f = human.task_features(prim.demonstrations[:3], prim.duration)
+    Rb = torch.block_diag(R, R)
+    f_robot = f @ Rb            # x_robot = R^T x_source
+    assert torch.allclose(hm.log_prob(f_robot), prim.hmm.log_prob(f), atol=1e-8)
+
+
+@needs_robots
+def test_retarget_human_model_generates(prim):
+    robot, R = real_robot("human")
+    r = prim.retarget(robot, base_rotation=R)
+    q = r.demonstrations
+    assert q.shape == (20, 100, 6) and bool((q[..., 4:] == 0).all())     # wrists held
+    lim = robot.joint_limits
+    assert bool(((q >= lim[:, 0] - 1e-12) & (q <= lim[:, 1] + 1e-12)).all())
+    assert float(q.diff(dim=1).abs().max()) < 0.5                        # continuous
+    err = rt.hand_error(q, robot, prim.demonstrations, prim.demonstrator, base_rotation=R)
+    assert float(err.median()) < 1e-3
+    res = tm.generate(r, robot, q[:10, 0], q[:10, -1])
+    assert float(res.feasible.double().mean()) >= 0.9
+    lo, hi = float(prim.training_log_likelihood.min()), float(prim.training_log_likelihood.max())
+    med = float(res.log_likelihood.median())
+    assert lo <= med <= hi + 0.5 * (hi - lo)
+
+
+@needs_robots
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["g1", "icub", "romeo"])
+def test_retarget_real_arm_hand_path_near_its_floor(prim, name):
+    robot, R = real_robot(name)
+    q_src = prim.demonstrations[:8]
+    q = rt.retarget_trajectories(q_src, prim.demonstrator, robot, base_rotation=R)
+    err = rt.hand_error(q, robot, q_src, prim.demonstrator, base_rotation=R)
+    floor = rt.hand_floor(q_src, prim.demonstrator, robot, base_rotation=R, start=q)
+    assert bool((floor <= err + 1e-9).all())
+    assert float((err - floor).median()) <= 0.02, (float(err.median()), float(floor.median()))
+    held = [i for i, n in enumerate(robot.joint_names) if n not in rt.arm_joints(robot)]
+    assert bool((q[..., held] == q[:1, :1, held]).all())
+    m = tm.match_boundary(q_src[:, 0], prim.demonstrator, robot, base_rotation=R)
+    f0 = rt.hand_floor(q_src[:, 0], prim.demonstrator, robot, base_rotation=R, start=m.q)
+    assert float((m.residual - f0).max()) < 0.02
