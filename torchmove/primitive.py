@@ -14,6 +14,21 @@ File format (``save`` / ``load``): one ``torch.save`` file holding only a dict o
 shape and bytes>}``. It is read with ``torch.load(weights_only=True)``, which never executes code; a
 foreign file, a file from a newer format version, or a file whose checksum does not match (modified or
 corrupted) raises :class:`torchmove.errors.DataFormatError`. Round trips are bit-exact.
+
+Format versions: 1 (torchmove 0.1); 2 adds the tensor ``demonstrations`` (N, M, J), the training
+demonstrations resampled to M (radians), which :meth:`MovementPrimitive.retarget` needs. Version-1 files
+load (``demonstrations`` is then None).
+
+Untrusted files: ``load`` checks every size the metadata states against the shape of a tensor the file
+holds *before* building anything from it (a file cannot make it allocate more than it holds), and refuses
+internally inconsistent files with the field named: NaN/inf parameters, transition rows or start
+probabilities that do not sum to 1, covariances that are not symmetric positive definite, non-finite or
+negative weight bounds (``projection_max_``), demonstrations of the wrong shape. The checksum is an
+*unkeyed* SHA-256: it detects accidental corruption (truncation, bit flips, a partial copy), but anyone
+who edits a file can recompute it, so it is no authentication: it does not tell who wrote a file nor that
+it was not tampered with. ``torch.load(weights_only=True)`` keeps a file from running code; a malicious
+file can still hold a wrong (but consistent) model. Share primitive files over channels you trust, or
+sign them separately.
 """
 from __future__ import annotations
 
@@ -156,6 +171,114 @@ def _fit_basis_at_least(q: torch.Tensor, variance: float, min_components: int, d
         st["metadata"] = {**st["metadata"], "variance": float(variance), "min_components": int(min_components)}
         basis = PCABasis.from_dict(st)
     return basis
+
+
+def _bad(where: str, field: str, what: str) -> DataFormatError:
+    return DataFormatError(f"{where!r}: field {field} {what}; refusing to load the primitive file")
+
+
+def _int_field(md: dict, key: str, where: str, field: str, lo: int = 1) -> int:
+    v = md.get(key) if isinstance(md, dict) else None
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise _bad(where, field, f"is {v!r}; expected an integer >= {lo}")
+    return v
+
+
+def _validate_payload(md: Any, tensors: dict[str, torch.Tensor], where: str) -> None:
+    """Check a primitive file's metadata against its tensors, and the tensors' own consistency, before
+    anything is built (allocated) from the metadata: every size the metadata states must be the shape of a
+    tensor the file holds, so no size is larger than what the file holds."""
+    if not isinstance(md, dict):
+        raise _bad(where, "metadata", f"is {type(md).__name__}; expected a JSON object")
+    names = md.get("joint_names")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names) \
+            or len(set(names)) != len(names):
+        raise _bad(where, "metadata.joint_names", "is not a non-empty list of distinct joint names")
+    J = len(names)
+    M = _int_field(md, "M", where, "metadata.M", 2)
+    dur = md.get("duration")
+    if isinstance(dur, bool) or not isinstance(dur, (int, float)) or not math.isfinite(dur) or dur <= 0:
+        raise _bad(where, "metadata.duration", f"is {dur!r}; expected a positive finite number of seconds")
+    hc = md.get("hmm")
+    if not isinstance(hc, dict):
+        raise _bad(where, "metadata.hmm", "is missing; expected the HMM's configuration")
+    K = _int_field(hc, "n_states", where, "metadata.hmm.n_states")
+    D = _int_field(hc, "n_features", where, "metadata.hmm.n_features")
+    Mx = _int_field(hc, "n_mix", where, "metadata.hmm.n_mix") if "n_mix" in hc else 1
+    ctype = hc.get("covariance_type", "full")
+    if ctype not in ("full", "diag"):
+        raise _bad(where, "metadata.hmm.covariance_type", f"is {ctype!r}; expected 'full' or 'diag'")
+    lead = (K,) if Mx == 1 else (K, Mx)
+    expect = {"hmm.log_startprob": (K,), "hmm.log_transmat": (K, K), "hmm.means": lead + (D,),
+              "hmm.covars": lead + ((D, D) if ctype == "full" else (D,)), "hmm.log_weights": (K, Mx),
+              "hmm.transmat_mask": (K, K), "hmm.startprob_mask": (K,), "basis.mean_": (M, J),
+              "mean_log_likelihood": ()}
+    if isinstance(hc.get("topology"), dict):
+        expect["hmm_topology"] = (K, K)
+    for k, shape in expect.items():
+        if k not in tensors:
+            raise _bad(where, f"tensors.{k}", "is missing")
+        if tuple(tensors[k].shape) != shape:
+            raise _bad(where, f"tensors.{k}", f"has shape {tuple(tensors[k].shape)}; the metadata "
+                                               f"(n_states={K}, n_features={D}, n_mix={Mx}, M={M}, J={J}) "
+                                               f"expects {shape}")
+    if "demonstrations" in tensors:
+        t = tensors["demonstrations"]
+        if t.dim() != 3 or tuple(t.shape[1:]) != (M, J) or t.shape[0] < 1:
+            raise _bad(where, "tensors.demonstrations", f"has shape {tuple(t.shape)}; expected (N, {M}, {J}) "
+                                                        f"from the metadata")
+    bmd = (md.get("basis") or {}).get("metadata") if isinstance(md.get("basis"), dict) else None
+    if not isinstance(bmd, dict):
+        raise _bad(where, "metadata.basis", "is missing; expected the PCA basis description")
+    for key, want in (("n_joints", J), ("M", M)):
+        if bmd.get(key) != want:
+            raise _bad(where, f"metadata.basis.metadata.{key}", f"is {bmd.get(key)!r}; expected {want}")
+    tl = tensors.get("training_log_likelihood")
+    if tl is None or tl.dim() != 1:
+        raise _bad(where, "tensors.training_log_likelihood", "is missing or not 1-D")
+    for k, t in tensors.items():
+        if k in ("hmm.transmat_mask", "hmm.startprob_mask", "basis.component_mask", "hmm_topology",
+                 "basis.n_components_per_joint_"):
+            continue
+        if not t.is_floating_point():
+            raise _bad(where, f"tensors.{k}", f"has dtype {t.dtype}; expected floating point")
+        if k in ("hmm.log_startprob", "hmm.log_transmat", "hmm.log_weights"):
+            if bool(torch.isnan(t).any()) or bool((t == float("inf")).any()):
+                raise _bad(where, f"tensors.{k}", "holds NaN or +inf; expected log-probabilities")
+        elif k == "mean_log_likelihood":
+            if bool(torch.isinf(t).any()):
+                raise _bad(where, f"tensors.{k}", "is infinite")
+        elif not bool(torch.isfinite(t).all()):
+            raise _bad(where, f"tensors.{k}", "holds NaN or inf; expected finite values")
+    for k in ("hmm.transmat_mask", "hmm.startprob_mask"):
+        if tensors[k].dtype != torch.bool:
+            raise _bad(where, f"tensors.{k}", f"has dtype {tensors[k].dtype}; expected bool")
+    tol = 1e-6
+    A = tensors["hmm.log_transmat"].to(torch.float64).exp() * tensors["hmm.transmat_mask"]
+    if bool(((A.sum(-1) - 1).abs() > tol).any()):
+        raise _bad(where, "tensors.hmm.log_transmat", f"has rows summing to "
+                                                      f"{[round(float(x), 6) for x in A.sum(-1)]}; expected "
+                                                      f"a stochastic matrix (rows sum to 1)")
+    p0 = tensors["hmm.log_startprob"].to(torch.float64).exp() * tensors["hmm.startprob_mask"]
+    if abs(float(p0.sum()) - 1) > tol:
+        raise _bad(where, "tensors.hmm.log_startprob", f"sums to {float(p0.sum()):.6g}; expected 1")
+    w = tensors["hmm.log_weights"].to(torch.float64).exp()
+    if bool(((w.sum(-1) - 1).abs() > tol).any()):
+        raise _bad(where, "tensors.hmm.log_weights", "rows do not sum to 1; expected mixture weights")
+    C = tensors["hmm.covars"].to(torch.float64)
+    if ctype == "full":
+        Cf = C.reshape(-1, D, D)
+        if float((Cf - Cf.transpose(-1, -2)).abs().max()) > 1e-8 * max(float(Cf.abs().max()), 1e-300):
+            raise _bad(where, "tensors.hmm.covars", "are not symmetric; expected covariance matrices")
+        _, info = torch.linalg.cholesky_ex(Cf)
+        if bool((info != 0).any()):
+            raise _bad(where, "tensors.hmm.covars", f"component {int((info != 0).nonzero()[0, 0])} is not "
+                                                    f"positive definite; expected covariance matrices")
+    elif bool((C <= 0).any()):
+        raise _bad(where, "tensors.hmm.covars", "hold a non-positive variance")
+    pm = tensors.get("basis.projection_max_")
+    if pm is not None and bool((pm < 0).any()):
+        raise _bad(where, "tensors.basis.projection_max_", "is negative; expected weight bounds >= 0")
 
 
 def _rotated_hmm(hmm: nn.Module, R: torch.Tensor) -> nn.Module:
@@ -552,8 +675,22 @@ class MovementPrimitive(nn.Module):
 
     def save(self, path: str | Path) -> Path:
         """Write the primitive to one file (see the module docstring for the format); returns the path."""
+        import os
+
         path = Path(path)
-        torch.save(self._payload(), path)
+        parent = path.parent if str(path.parent) else Path(".")
+        if path.is_dir():
+            raise ParameterError(f"path {str(path)!r} is a folder; expected a file name such as "
+                                 f"{str(path / 'primitive.pt')!r}")
+        if not parent.is_dir():
+            raise ParameterError(f"path {str(path)!r}: the folder {str(parent)!r} does not exist; create it first")
+        if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+            raise ParameterError(f"path {str(path)!r} is not writable (permissions of {str(parent)!r})")
+        payload = self._payload()
+        try:
+            torch.save(payload, path)
+        except OSError as exc:
+            raise ParameterError(f"path {str(path)!r} could not be written: {exc}") from exc
         return path
 
     @classmethod
@@ -564,6 +701,18 @@ class MovementPrimitive(nn.Module):
             DataFormatError: missing / truncated / foreign file, newer format version, checksum mismatch.
         """
         path = Path(path)
+        if map_location is not None:
+            try:
+                dev = torch.device(map_location) if isinstance(map_location, (str, torch.device)) else None
+            except RuntimeError as exc:
+                raise ParameterError(f"map_location is {map_location!r}; expected a device such as 'cpu' or "
+                                     f"'cuda' ({exc})") from exc
+            if dev is None:
+                raise ParameterError(f"map_location is {type(map_location).__name__}; expected a device name "
+                                     f"or torch.device")
+            if dev.type == "cuda" and not torch.cuda.is_available():
+                raise IncompatibleError(f"map_location={map_location!r}, but this torch build has no usable CUDA "
+                                        f"device; load with map_location='cpu' (the default)")
         if not path.is_file():
             raise DataFormatError(f"primitive file {str(path)!r} does not exist; expected a file written by "
                                   f"MovementPrimitive.save")
@@ -601,6 +750,10 @@ class MovementPrimitive(nn.Module):
                                   f"it was saved; refusing to load it")
         try:
             md = json.loads(text)
+        except (ValueError, RecursionError) as exc:
+            raise _bad(where, "metadata", f"is not valid JSON ({exc})") from exc
+        _validate_payload(md, tensors, where)
+        try:
             basis_md = md["basis"]
             basis = PCABasis.from_dict({
                 "format": basis_md.get("format", BASIS_FORMAT),
