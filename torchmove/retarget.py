@@ -285,7 +285,7 @@ def _posture_solve(arm: _Arm, targets, base: torch.Tensor, x0: torch.Tensor, *, 
 
 
 def _multistart(arm: _Arm, targets, base: torch.Tensor, *, w_dir: float, n_starts: int, iters: int,
-                extra: torch.Tensor | None = None):
+                extra: torch.Tensor | None = None, keep_all: bool = False):
     """Best of several starts per instant (B instants): the zero pose moved into the limits, the middle of
     the limits, ``extra`` (B, n) and uniform draws. Returns (x (B, n), cost (B,))."""
     B = base.shape[0]
@@ -302,6 +302,8 @@ def _multistart(arm: _Arm, targets, base: torch.Tensor, *, w_dir: float, n_start
     x, cost = _posture_solve(arm, rep, base.repeat_interleave(K, 0), x0, w_dir=w_dir, x_ref=None, lam=0.0,
                              iters=iters)
     cost = cost.reshape(B, K)
+    if keep_all:
+        return x.reshape(B, K, -1), cost
     best = cost.argmin(-1)
     x = x.reshape(B, K, -1)[torch.arange(B), best]
     return x, cost[torch.arange(B), best]
@@ -447,7 +449,7 @@ def match_boundary(q: Any, from_robot: Any, to_robot: Any, *, match: str = "auto
 
 def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, correspondence: Any = None,
                           wrist_posture: Mapping[str, float] | None = None, base_rotation: Any = None,
-                          direction_weight: float = 0.1, continuity: float = 1e-3, n_starts: int = 24,
+                          direction_weight: float = 0.1, continuity: float = 1e-3, n_starts: int = 16,
                           iterations: int = 30) -> torch.Tensor:
     """Carry joint trajectories q (N, M, J_from) of ``from_robot`` into ``to_robot``'s joint space.
 
@@ -491,15 +493,27 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
     with torch.no_grad():
         h_t, u_t, f_t = arm_s.points(q)                       # (N, M, 3) each
         base = held.expand(N, dst.dof).clone()
+
+        # the first instant's local minima from several starts, each tracked through the whole movement (a
+        # few iterations per instant from the previous one keep its branch: continuity); per demonstration
+        # the branch that fits best over the movement (one that fits the first instant best can run into a
+        # limit later)
+        K = n_starts
         x, _ = _multistart(arm_d, (h_t[:, 0], u_t[:, 0], f_t[:, 0]), base, w_dir=direction_weight,
-                           n_starts=n_starts, iters=2 * iterations)
-        # tracking: a few iterations per instant from the previous one keep the branch (continuity) ...
-        xs = [x]
+                           n_starts=n_starts, iters=2 * iterations, keep_all=True)   # (N, K, n)
+        K = x.shape[1]
+        x = x.reshape(N * K, -1)
+        baseK = base.repeat_interleave(K, 0)
+        tk = [t.repeat_interleave(K, 0) for t in (h_t, u_t, f_t)]
+        xs, total = [x], torch.zeros(N * K, dtype=_F64)
         for t in range(1, M):
-            x, _ = _posture_solve(arm_d, (h_t[:, t], u_t[:, t], f_t[:, t]), base, x, w_dir=direction_weight,
-                                  x_ref=x, lam=continuity, iters=3)
+            x, c = _posture_solve(arm_d, (tk[0][:, t], tk[1][:, t], tk[2][:, t]), baseK, x,
+                                  w_dir=direction_weight, x_ref=x, lam=continuity, iters=3)
             xs.append(x)
-        X = torch.stack(xs, 1)                                # (N, M, n)
+            total = total + c
+        XK = torch.stack(xs, 1).reshape(N, K, M, -1)
+        best = total.reshape(N, K).argmin(-1)
+        X = XK[torch.arange(N), best]                                 # (N, M, n)
         # ... then every instant converged at once, from (and weakly pulled towards) the tracked values
         flat = [t.reshape(N * M, 3) for t in (h_t, u_t, f_t)]
         Xf = X.reshape(N * M, -1)
