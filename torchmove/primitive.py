@@ -14,6 +14,21 @@ File format (``save`` / ``load``): one ``torch.save`` file holding only a dict o
 shape and bytes>}``. It is read with ``torch.load(weights_only=True)``, which never executes code; a
 foreign file, a file from a newer format version, or a file whose checksum does not match (modified or
 corrupted) raises :class:`torchmove.errors.DataFormatError`. Round trips are bit-exact.
+
+Format versions: 1 (torchmove 0.1); 2 adds the tensor ``demonstrations`` (N, M, J), the training
+demonstrations resampled to M (radians), which :meth:`MovementPrimitive.retarget` needs. Version-1 files
+load (``demonstrations`` is then None).
+
+Untrusted files: ``load`` checks every size the metadata states against the shape of a tensor the file
+holds *before* building anything from it (a file cannot make it allocate more than it holds), and refuses
+internally inconsistent files with the field named: NaN/inf parameters, transition rows or start
+probabilities that do not sum to 1, covariances that are not symmetric positive definite, non-finite or
+negative weight bounds (``projection_max_``), demonstrations of the wrong shape. The checksum is an
+*unkeyed* SHA-256: it detects accidental corruption (truncation, bit flips, a partial copy), but anyone
+who edits a file can recompute it, so it is no authentication: it does not tell who wrote a file nor that
+it was not tampered with. ``torch.load(weights_only=True)`` keeps a file from running code; a malicious
+file can still hold a wrong (but consistent) model. Share primitive files over channels you trust, or
+sign them separately.
 """
 from __future__ import annotations
 
@@ -31,13 +46,14 @@ from torch import nn
 
 from .basis import FORMAT as BASIS_FORMAT
 from .basis import FORMAT_VERSION as BASIS_FORMAT_VERSION
+from . import defaults
 from .basis import PCABasis
 from .errors import (DataFormatError, IncompatibleError, ParameterError, ShapeError, require_finite)
 
 __all__ = ["MovementPrimitive", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "torchmove.MovementPrimitive"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 def _load_robot(robot: Any):
@@ -123,6 +139,170 @@ def _split_hmm_kwargs(hmm_cls, hmm_kwargs: dict[str, Any] | None) -> tuple[dict,
     return c, f
 
 
+def _fit_basis_at_least(q: torch.Tensor, variance: float, min_components: int, degree: Any,
+                        fit_tol: float) -> PCABasis:
+    """PCABasis of q (N, M, J) keeping per joint ``max(min_components, p_j(variance))`` components.
+
+    PCABasis.fit keeps either a variance-selected count per joint or one fixed count for all; this takes
+    the per-joint counts of the first (degree 0: the counts do not depend on the degree), fits with the
+    largest needed count, and masks each joint's slots beyond its own need (masked slots are zero and
+    bounded to [0, 0], PCABasis's convention for unused slots).
+    """
+    n, m, _ = q.shape
+    p_var = PCABasis.fit(q, variance=variance, degree=0).n_components_per_joint_
+    cap = min(n - 1, m)
+    need = torch.clamp(p_var.clamp_min(min_components), max=cap)
+    need = torch.where(p_var == 0, torch.zeros_like(need), need)   # constant joints keep none
+    p = max(int(need.max()), 1)
+    basis = PCABasis.fit(q, n_components=p, degree=degree, fit_tol=fit_tol)
+    keep = torch.arange(p, device=need.device)[None, :] < need[:, None]          # (J, p)
+    if bool((basis.component_mask & ~keep).any()):
+        st = basis.to_dict()
+        t = st["tensors"]
+        mask = t["component_mask"] & keep.to(t["component_mask"].device)
+        mf = mask.to(t["component_coef_"].dtype)
+        t["component_mask"] = mask
+        t["component_coef_"] = t["component_coef_"] * mf
+        t["eigenvectors_"] = t["eigenvectors_"] * mf[:, None, :]
+        t["explained_variance_ratio_"] = t["explained_variance_ratio_"] * mf
+        t["projection_max_"] = t["projection_max_"] * mf
+        t["fit_error_"] = torch.cat([t["fit_error_"][:, :1], t["fit_error_"][:, 1:] * mf], -1)
+        t["n_components_per_joint_"] = mask.sum(-1).to(torch.int64)
+        st["metadata"] = {**st["metadata"], "variance": float(variance), "min_components": int(min_components)}
+        basis = PCABasis.from_dict(st)
+    return basis
+
+
+def _bad(where: str, field: str, what: str) -> DataFormatError:
+    return DataFormatError(f"{where!r}: field {field} {what}; refusing to load the primitive file")
+
+
+def _int_field(md: dict, key: str, where: str, field: str, lo: int = 1) -> int:
+    v = md.get(key) if isinstance(md, dict) else None
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise _bad(where, field, f"is {v!r}; expected an integer >= {lo}")
+    return v
+
+
+def _validate_payload(md: Any, tensors: dict[str, torch.Tensor], where: str) -> None:
+    """Check a primitive file's metadata against its tensors, and the tensors' own consistency, before
+    anything is built (allocated) from the metadata: every size the metadata states must be the shape of a
+    tensor the file holds, so no size is larger than what the file holds."""
+    if not isinstance(md, dict):
+        raise _bad(where, "metadata", f"is {type(md).__name__}; expected a JSON object")
+    names = md.get("joint_names")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names) \
+            or len(set(names)) != len(names):
+        raise _bad(where, "metadata.joint_names", "is not a non-empty list of distinct joint names")
+    J = len(names)
+    M = _int_field(md, "M", where, "metadata.M", 2)
+    dur = md.get("duration")
+    if isinstance(dur, bool) or not isinstance(dur, (int, float)) or not math.isfinite(dur) or dur <= 0:
+        raise _bad(where, "metadata.duration", f"is {dur!r}; expected a positive finite number of seconds")
+    hc = md.get("hmm")
+    if not isinstance(hc, dict):
+        raise _bad(where, "metadata.hmm", "is missing; expected the HMM's configuration")
+    K = _int_field(hc, "n_states", where, "metadata.hmm.n_states")
+    D = _int_field(hc, "n_features", where, "metadata.hmm.n_features")
+    Mx = _int_field(hc, "n_mix", where, "metadata.hmm.n_mix") if "n_mix" in hc else 1
+    ctype = hc.get("covariance_type", "full")
+    if ctype not in ("full", "diag"):
+        raise _bad(where, "metadata.hmm.covariance_type", f"is {ctype!r}; expected 'full' or 'diag'")
+    lead = (K,) if Mx == 1 else (K, Mx)
+    expect = {"hmm.log_startprob": (K,), "hmm.log_transmat": (K, K), "hmm.means": lead + (D,),
+              "hmm.covars": lead + ((D, D) if ctype == "full" else (D,)), "hmm.log_weights": (K, Mx),
+              "hmm.transmat_mask": (K, K), "hmm.startprob_mask": (K,), "basis.mean_": (M, J),
+              "mean_log_likelihood": ()}
+    if isinstance(hc.get("topology"), dict):
+        expect["hmm_topology"] = (K, K)
+    for k, shape in expect.items():
+        if k not in tensors:
+            raise _bad(where, f"tensors.{k}", "is missing")
+        if tuple(tensors[k].shape) != shape:
+            raise _bad(where, f"tensors.{k}", f"has shape {tuple(tensors[k].shape)}; the metadata "
+                                               f"(n_states={K}, n_features={D}, n_mix={Mx}, M={M}, J={J}) "
+                                               f"expects {shape}")
+    if "demonstrations" in tensors:
+        t = tensors["demonstrations"]
+        if t.dim() != 3 or tuple(t.shape[1:]) != (M, J) or t.shape[0] < 1:
+            raise _bad(where, "tensors.demonstrations", f"has shape {tuple(t.shape)}; expected (N, {M}, {J}) "
+                                                        f"from the metadata")
+    bmd = (md.get("basis") or {}).get("metadata") if isinstance(md.get("basis"), dict) else None
+    if not isinstance(bmd, dict):
+        raise _bad(where, "metadata.basis", "is missing; expected the PCA basis description")
+    for key, want in (("n_joints", J), ("M", M)):
+        if bmd.get(key) != want:
+            raise _bad(where, f"metadata.basis.metadata.{key}", f"is {bmd.get(key)!r}; expected {want}")
+    tl = tensors.get("training_log_likelihood")
+    if tl is None or tl.dim() != 1:
+        raise _bad(where, "tensors.training_log_likelihood", "is missing or not 1-D")
+    for k, t in tensors.items():
+        if k in ("hmm.transmat_mask", "hmm.startprob_mask", "basis.component_mask", "hmm_topology",
+                 "basis.n_components_per_joint_"):
+            continue
+        if not t.is_floating_point():
+            raise _bad(where, f"tensors.{k}", f"has dtype {t.dtype}; expected floating point")
+        if k in ("hmm.log_startprob", "hmm.log_transmat", "hmm.log_weights"):
+            if bool(torch.isnan(t).any()) or bool((t == float("inf")).any()):
+                raise _bad(where, f"tensors.{k}", "holds NaN or +inf; expected log-probabilities")
+        elif k == "mean_log_likelihood":
+            if bool(torch.isinf(t).any()):
+                raise _bad(where, f"tensors.{k}", "is infinite")
+        elif not bool(torch.isfinite(t).all()):
+            raise _bad(where, f"tensors.{k}", "holds NaN or inf; expected finite values")
+    for k in ("hmm.transmat_mask", "hmm.startprob_mask"):
+        if tensors[k].dtype != torch.bool:
+            raise _bad(where, f"tensors.{k}", f"has dtype {tensors[k].dtype}; expected bool")
+    tol = 1e-6
+    A = tensors["hmm.log_transmat"].to(torch.float64).exp() * tensors["hmm.transmat_mask"]
+    if bool(((A.sum(-1) - 1).abs() > tol).any()):
+        raise _bad(where, "tensors.hmm.log_transmat", f"has rows summing to "
+                                                      f"{[round(float(x), 6) for x in A.sum(-1)]}; expected "
+                                                      f"a stochastic matrix (rows sum to 1)")
+    p0 = tensors["hmm.log_startprob"].to(torch.float64).exp() * tensors["hmm.startprob_mask"]
+    if abs(float(p0.sum()) - 1) > tol:
+        raise _bad(where, "tensors.hmm.log_startprob", f"sums to {float(p0.sum()):.6g}; expected 1")
+    w = tensors["hmm.log_weights"].to(torch.float64).exp()
+    if bool(((w.sum(-1) - 1).abs() > tol).any()):
+        raise _bad(where, "tensors.hmm.log_weights", "rows do not sum to 1; expected mixture weights")
+    C = tensors["hmm.covars"].to(torch.float64)
+    if ctype == "full":
+        Cf = C.reshape(-1, D, D)
+        if float((Cf - Cf.transpose(-1, -2)).abs().max()) > 1e-8 * max(float(Cf.abs().max()), 1e-300):
+            raise _bad(where, "tensors.hmm.covars", "are not symmetric; expected covariance matrices")
+        _, info = torch.linalg.cholesky_ex(Cf)
+        if bool((info != 0).any()):
+            raise _bad(where, "tensors.hmm.covars", f"component {int((info != 0).nonzero()[0, 0])} is not "
+                                                    f"positive definite; expected covariance matrices")
+    elif bool((C <= 0).any()):
+        raise _bad(where, "tensors.hmm.covars", "hold a non-positive variance")
+    pm = tensors.get("basis.projection_max_")
+    if pm is not None and bool((pm < 0).any()):
+        raise _bad(where, "tensors.basis.projection_max_", "is negative; expected weight bounds >= 0")
+
+
+def _rotated_hmm(hmm: nn.Module, R: torch.Tensor) -> nn.Module:
+    """A copy of ``hmm`` scoring features of a frame rotated by R (x_source = R x_robot, per 3-vector block):
+    means ``R^T mu``, covariances ``R^T S R`` (block-diagonal R over position and velocity). A Gaussian's
+    density is invariant under the rotation (det R = 1), so every likelihood is unchanged."""
+    import copy
+
+    new = copy.deepcopy(hmm)
+    if bool((R == torch.eye(3, dtype=R.dtype)).all()):
+        return new
+    D = hmm.n_features
+    if D % 3:
+        raise IncompatibleError(f"the HMM has {D} features; a frame rotation needs 3-vector blocks")
+    Rb = torch.block_diag(*([R] * (D // 3))).to(hmm.dtype)
+    if getattr(hmm, "covariance_type", "full") == "diag" and bool(((Rb != 0).sum(0) > 1).any()):
+        raise ParameterError("base_rotation is not an axis permutation, so a 'diag' covariance HMM cannot be "
+                             "expressed in the robot's frame; use covariance_type='full'")
+    new.means_ = hmm.means_ @ Rb
+    new.covars_ = Rb.T @ hmm.covars_ @ Rb
+    new.requires_grad_(False)
+    return new
+
+
 class MovementPrimitive(nn.Module):
     """A learned movement class: joint-space :class:`PCABasis` + task-space :class:`GaussianHMM`.
 
@@ -144,7 +324,7 @@ class MovementPrimitive(nn.Module):
                  *, training_log_likelihood: torch.Tensor | None = None,
                  mean_log_likelihood: torch.Tensor | None = None, demonstrator: Any = None,
                  demonstrator_record: dict[str, Any] | None = None, info: dict[str, Any] | None = None,
-                 hmm_config: dict[str, Any] | None = None):
+                 hmm_config: dict[str, Any] | None = None, demonstrations: torch.Tensor | None = None):
         super().__init__()
         self.basis = basis
         self.hmm = hmm
@@ -160,6 +340,12 @@ class MovementPrimitive(nn.Module):
                              if training_log_likelihood is None else training_log_likelihood)
         self.register_buffer("mean_log_likelihood", torch.tensor(float("nan"), dtype=dt, device=dev)
                              if mean_log_likelihood is None else mean_log_likelihood)
+        if demonstrations is not None:
+            if not isinstance(demonstrations, torch.Tensor) or demonstrations.dim() != 3 or tuple(
+                    demonstrations.shape[1:]) != (self.M, len(self.joint_names)) or demonstrations.shape[0] < 1:
+                raise ShapeError(f"demonstrations have shape {tuple(getattr(demonstrations, 'shape', ()))}; "
+                                 f"expected (N, M={self.M}, J={len(self.joint_names)})")
+        self.register_buffer("demonstrations", demonstrations)
         self.demonstrator = demonstrator
         self.demonstrator_record = dict(demonstrator_record or {})
         self.info = dict(info or {})
@@ -167,24 +353,41 @@ class MovementPrimitive(nn.Module):
 
     # ------------------------------------------------------------------ learning
     @classmethod
-    def learn(cls, demos: Any, demonstrator: Any, n_states: int = 5, topology: Any = "left-right",
-              variance: float = 0.8, M: int = 100, hmm_kwargs: dict[str, Any] | None = None, *,
-              n_components: int | None = None, degree: int | str = "auto", fit_tol: float = 1e-3,
-              duration: float | None = None, progress: bool = False) -> "MovementPrimitive":
+    def learn(cls, demos: Any, demonstrator: Any, n_states: int | None = None, topology: Any = "left-right",
+              variance: float | None = None, M: int | None = None, hmm_kwargs: dict[str, Any] | None = None, *,
+              n_components: int | None = None, min_components: int | None = None, degree: int | str = "auto",
+              fit_tol: float = 1e-3, duration: float | None = None,
+              progress: bool = False) -> "MovementPrimitive":
         """Learn a primitive from demonstrations (paper Sec. II and III-A).
+
+        The defaults are :mod:`torchmove.defaults` (the paper's, shared with the CLI and the demo): with no
+        component count every joint keeps ``max(min_components, p_j)`` components, ``min_components =
+        defaults.N_COMPONENTS = 4`` and ``p_j`` the smallest count whose eigenvalues explain ``variance``
+        (eq. 2, ``defaults.VARIANCE = 0.8``) of joint j's variance. The paper's case studies keep four
+        components per joint; the 1-2 that the 80 % threshold alone keeps on smooth data give a weight box
+        that rarely reaches new boundary values (generation then ends away from the requested goal).
+        Counts are capped by what the data support (N - 1 demonstrations, M samples, the joint's rank;
+        a constant joint keeps none).
 
         Args:
             demos: :class:`torchmove.data.Demonstrations`, or an (N, M_i, J) tensor/array or a list of
                 (M_i, J) executions (joint names are then the demonstrator's, duration ``duration`` or 1 s).
             demonstrator: the :class:`torchmove.Robot` that performed the demonstrations (or a bundled
                 robot's name); its forward kinematics gives the HMM's task-space features.
-            n_states: HMM states (5 for hand raising, 7 for the figure "3" in the paper).
+            n_states: HMM states; None = ``defaults.N_STATES_BY_MOVEMENT`` for a movement whose
+                ``demos.metadata["kind"]`` it names (5 for hand raising, 7 for the figure "3", the paper's
+                choices), else ``defaults.N_STATES`` (5).
             topology: HMM topology ("left-right", "ergodic", ... as GaussianHMM accepts).
-            variance: PCA threshold of eq. (2) in (0, 1] (ignored when ``n_components`` is given).
-            M: number of time samples the demonstrations are resampled to (>= 3).
+            variance: PCA threshold of eq. (2) in (0, 1]; None = ``defaults.VARIANCE`` (ignored when
+                ``n_components`` is given).
+            M: number of time samples the demonstrations are resampled to (>= 3); None = ``defaults.M``.
             hmm_kwargs: GaussianHMM constructor arguments (covariance_type, n_mix, min_covar, ...) and/or
                 fit arguments (n_iter, tol, init, n_init, ...), told apart by name.
-            n_components, degree, fit_tol: passed to :meth:`PCABasis.fit`.
+            n_components: a fixed number of components for every joint (then ``variance`` and
+                ``min_components`` are not used), passed to :meth:`PCABasis.fit`.
+            min_components: the least number of components per joint when ``n_components`` is None
+                (default ``defaults.N_COMPONENTS``); 1 keeps exactly what the variance threshold asks.
+            degree, fit_tol: passed to :meth:`PCABasis.fit`.
             duration: seconds per movement when ``demos`` is not a Demonstrations (default 1.0); for a
                 Demonstrations it must be None or equal to ``demos.duration``.
             progress: show EM progress.
@@ -198,6 +401,19 @@ class MovementPrimitive(nn.Module):
         from .hmm import GaussianHMM
 
         robot = _load_robot(demonstrator)
+        if M is None:
+            M = defaults.M
+        if n_states is None:
+            kind = getattr(demos, "metadata", None) or {}
+            kind = kind.get("kind") if isinstance(kind, dict) else None
+            n_states = defaults.N_STATES_BY_MOVEMENT.get(kind, defaults.N_STATES) if isinstance(kind, str) \
+                else defaults.N_STATES
+        if variance is None:
+            variance = defaults.VARIANCE
+        if min_components is None:
+            min_components = defaults.N_COMPONENTS
+        if isinstance(min_components, bool) or not isinstance(min_components, Integral) or min_components < 1:
+            raise ParameterError(f"min_components is {min_components!r}; expected an integer >= 1")
         if isinstance(M, bool) or not isinstance(M, Integral) or M < 3:
             raise ParameterError(f"M is {M!r}; expected an integer >= 3 (time samples per demonstration)")
         M = int(M)
@@ -224,7 +440,10 @@ class MovementPrimitive(nn.Module):
         if demos.is_ragged or demos.M != M:
             demos = demos.resample(M)
         q = demos.to_tensor(torch.float64)
-        basis = PCABasis.fit(q, variance=variance, n_components=n_components, degree=degree, fit_tol=fit_tol)
+        if n_components is None:
+            basis = _fit_basis_at_least(q, variance, int(min_components), degree, fit_tol)
+        else:
+            basis = PCABasis.fit(q, variance=variance, n_components=n_components, degree=degree, fit_tol=fit_tol)
         dur = float(demos.duration)
         feats = robot.task_features(q, dur).to(torch.float64)
         require_finite(feats, "task features of the demonstrations")
@@ -243,6 +462,7 @@ class MovementPrimitive(nn.Module):
             mean_obs_ll = float(hmm.log_prob(feats.mean(0)))
         info = {
             "n_demonstrations": int(q.shape[0]), "variance": variance, "n_components": n_components,
+            "min_components": None if n_components is not None else int(min_components),
             "degree": degree, "fit_tol": float(fit_tol), "n_states": int(n_states),
             "mean_observation_log_likelihood": mean_obs_ll,
             "hmm_kwargs": {k: v for k, v in (hmm_kwargs or {}).items()
@@ -252,7 +472,8 @@ class MovementPrimitive(nn.Module):
                       **{k: v for k, v in ctor.items()}}
         prim = cls(basis, hmm, list(robot.joint_names), M, dur, training_log_likelihood=train_ll.detach(),
                    mean_log_likelihood=mean_ll.detach(), demonstrator=robot,
-                   demonstrator_record=_robot_record(robot), info=info, hmm_config=hmm_config)
+                   demonstrator_record=_robot_record(robot), info=info, hmm_config=hmm_config,
+                   demonstrations=q.detach().clone())
         if isinstance(topology, torch.Tensor):
             prim._topology_tensor = topology.detach().clone()
         return prim
@@ -345,8 +566,84 @@ class MovementPrimitive(nn.Module):
                 return t.dtype
         return self.dtype
 
+    # ------------------------------------------------------------------ retargeting
+    def retarget(self, robot: Any, correspondence: Any = None, wrist_posture: dict[str, float] | None = None, *,
+                 base_rotation: Any = None, direction_weight: float = 0.1,
+                 continuity: float = 1e-3) -> "MovementPrimitive":
+        """A primitive for ``robot``'s own joints (any arm: other joint order, conventions, limits, wrists).
+
+        The training demonstrations (kept in the primitive) are carried into ``robot``'s joint space by
+        :func:`torchmove.retarget.retarget_trajectories` (posture matching: the same normalised hand path as
+        far as the robot's limits allow, and the same upper-arm and forearm directions; continuous in time;
+        the joints that do not move the wrist centre held at ``wrist_posture``), or by an explicit
+        ``correspondence`` ``{demonstrator joint: (robot joint, sign, offset)}``; the joint-space basis is
+        learned from them with the component rule this primitive was learned with; the task-space HMM is
+        this one, unchanged (expressed in the robot's base frame when ``base_rotation`` (3, 3), robot base ->
+        demonstrator base, is not the identity: rotated means and covariances, the same likelihoods).
+
+        Returns a new primitive whose ``demonstrator`` is ``robot``, whose ``demonstrations`` are the
+        retargeted ones, whose ``training_log_likelihood`` is this primitive's (the HMM's training range)
+        and whose ``info["retarget"]`` records the source, settings, the hand-path error (fraction of the
+        reach) and the retargeted demonstrations' own log-likelihoods ("replay").
+
+        Raises:
+            IncompatibleError: the primitive keeps no demonstrations (a format-1 file) or no demonstrator.
+            ParameterError / IncompatibleError: bad correspondence, wrist posture or rotation.
+        """
+        from . import retarget as rt
+
+        dst = _load_robot(robot)
+        if self.demonstrations is None:
+            raise IncompatibleError("this primitive keeps no training demonstrations (a file of format "
+                                    "version 1); learn it again with this torchmove to retarget it")
+        if self.demonstrator is None:
+            raise IncompatibleError("this primitive has no demonstrator robot to carry its demonstrations from")
+        R = rt._check_rotation(base_rotation)
+        q_src = self.demonstrations.to(torch.float64)
+        q = rt.retarget_trajectories(q_src, self.demonstrator.to(torch.float64), dst, correspondence=correspondence,
+                                     wrist_posture=wrist_posture, base_rotation=R,
+                                     direction_weight=direction_weight, continuity=continuity)
+        info = dict(self.info)
+        if info.get("n_components") is not None:
+            basis = PCABasis.fit(q, n_components=min(int(info["n_components"]), q.shape[0] - 1),
+                                 degree=info.get("degree", "auto"), fit_tol=info.get("fit_tol", 1e-3))
+        else:
+            basis = _fit_basis_at_least(q, float(info.get("variance") or defaults.VARIANCE),
+                                        int(info.get("min_components") or defaults.N_COMPONENTS),
+                                        info.get("degree", "auto"), float(info.get("fit_tol", 1e-3)))
+        basis = basis.to(self.dtype)
+        hmm = _rotated_hmm(self.hmm, R)
+        hdt = self.hmm_dtype
+        with torch.no_grad():
+            feats = dst.task_features(q, self.duration).to(hdt)
+            replay = hmm.log_prob(feats)
+            mean_ll = hmm.log_prob(dst.task_features(basis.mean_.to(torch.float64), self.duration).to(hdt))
+            err = rt.hand_error(q, dst, q_src, self.demonstrator.to(torch.float64), base_rotation=R)
+        corr = None
+        if correspondence is not None:
+            corr = [[q_src_name, dn, s_, o_] for q_src_name, (dn, s_, o_) in
+                    ((self.joint_names[a], (dst.joint_names[b], sg, of))
+                     for a, b, sg, of in rt._parse_correspondence(correspondence, self.demonstrator, dst))]
+        info["retarget"] = {
+            "from": self.demonstrator_name, "from_joints": list(self.joint_names), "to": getattr(dst, "name", None),
+            "base_rotation": R.tolist(), "correspondence": corr,
+            "wrist_posture": {k: float(v) for k, v in (wrist_posture or {}).items()},
+            "direction_weight": float(direction_weight), "continuity": float(continuity),
+            "hand_error_median": float(err.median()), "hand_error_max": float(err.max()),
+            "replay_log_likelihood": [float(v) for v in replay],
+        }
+        prim = type(self)(basis, hmm, list(dst.joint_names), self.M, self.duration,
+                          training_log_likelihood=self.training_log_likelihood.detach().clone(),
+                          mean_log_likelihood=mean_ll.detach().to(self.dtype), demonstrator=dst,
+                          demonstrator_record=_robot_record(dst), info=info, hmm_config=dict(self.hmm_config),
+                          demonstrations=q.to(self.dtype))
+        topo = getattr(self, "_topology_tensor", None)
+        if topo is not None:
+            prim._topology_tensor = topo.clone()
+        return prim
+
     # ------------------------------------------------------------------ persistence
-    def _payload(self) -> dict[str, Any]:
+    def _payload(self, format_version: int = FORMAT_VERSION) -> dict[str, Any]:
         tensors: dict[str, torch.Tensor] = {}
         bd = self.basis.to_dict()
         for k, v in bd["tensors"].items():
@@ -362,6 +659,8 @@ class MovementPrimitive(nn.Module):
             tensors["hmm_topology"] = topo.detach().cpu().clone()
         tensors["training_log_likelihood"] = self.training_log_likelihood.detach().cpu().clone()
         tensors["mean_log_likelihood"] = self.mean_log_likelihood.detach().cpu().clone()
+        if format_version >= 2 and self.demonstrations is not None:
+            tensors["demonstrations"] = self.demonstrations.detach().cpu().clone()
         import torchmove
         metadata = {"joint_names": self.joint_names, "M": self.M, "duration": self.duration,
                     "basis": {"format": bd["format"], "format_version": bd["format_version"],
@@ -372,13 +671,27 @@ class MovementPrimitive(nn.Module):
             text = json.dumps(metadata, sort_keys=True)
         except TypeError as exc:
             raise ParameterError(f"primitive metadata is not JSON-serialisable ({exc})") from exc
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "metadata": text, "tensors": tensors,
+        return {"format": FORMAT, "format_version": int(format_version), "metadata": text, "tensors": tensors,
                 "checksum": _checksum(text, tensors)}
 
     def save(self, path: str | Path) -> Path:
         """Write the primitive to one file (see the module docstring for the format); returns the path."""
+        import os
+
         path = Path(path)
-        torch.save(self._payload(), path)
+        parent = path.parent if str(path.parent) else Path(".")
+        if path.is_dir():
+            raise ParameterError(f"path {str(path)!r} is a folder; expected a file name such as "
+                                 f"{str(path / 'primitive.pt')!r}")
+        if not parent.is_dir():
+            raise ParameterError(f"path {str(path)!r}: the folder {str(parent)!r} does not exist; create it first")
+        if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+            raise ParameterError(f"path {str(path)!r} is not writable (permissions of {str(parent)!r})")
+        payload = self._payload()
+        try:
+            torch.save(payload, path)
+        except OSError as exc:
+            raise ParameterError(f"path {str(path)!r} could not be written: {exc}") from exc
         return path
 
     @classmethod
@@ -389,6 +702,18 @@ class MovementPrimitive(nn.Module):
             DataFormatError: missing / truncated / foreign file, newer format version, checksum mismatch.
         """
         path = Path(path)
+        if map_location is not None:
+            try:
+                dev = torch.device(map_location) if isinstance(map_location, (str, torch.device)) else None
+            except RuntimeError as exc:
+                raise ParameterError(f"map_location is {map_location!r}; expected a device such as 'cpu' or "
+                                     f"'cuda' ({exc})") from exc
+            if dev is None:
+                raise ParameterError(f"map_location is {type(map_location).__name__}; expected a device name "
+                                     f"or torch.device")
+            if dev.type == "cuda" and not torch.cuda.is_available():
+                raise IncompatibleError(f"map_location={map_location!r}, but this torch build has no usable CUDA "
+                                        f"device; load with map_location='cpu' (the default)")
         if not path.is_file():
             raise DataFormatError(f"primitive file {str(path)!r} does not exist; expected a file written by "
                                   f"MovementPrimitive.save")
@@ -426,6 +751,10 @@ class MovementPrimitive(nn.Module):
                                   f"it was saved; refusing to load it")
         try:
             md = json.loads(text)
+        except (ValueError, RecursionError) as exc:
+            raise _bad(where, "metadata", f"is not valid JSON ({exc})") from exc
+        _validate_payload(md, tensors, where)
+        try:
             basis_md = md["basis"]
             basis = PCABasis.from_dict({
                 "format": basis_md.get("format", BASIS_FORMAT),
@@ -446,7 +775,7 @@ class MovementPrimitive(nn.Module):
                        mean_log_likelihood=tensors["mean_log_likelihood"],
                        demonstrator=_robot_from_record(md.get("demonstrator")),
                        demonstrator_record=md.get("demonstrator"), info=md.get("info"),
-                       hmm_config=md["hmm"])
+                       hmm_config=md["hmm"], demonstrations=tensors.get("demonstrations"))
             if "hmm_topology" in tensors:
                 prim._topology_tensor = tensors["hmm_topology"]
         except DataFormatError:
