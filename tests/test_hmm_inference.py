@@ -208,11 +208,18 @@ def test_chunked_emission_paths_agree(monkeypatch):
     m = random_model(3, 2, "ergodic", "full", seed=9)
     x, L = _batch(m, 40, 25, seed=9)
     a = m.log_prob(x, L)
+    with torch.no_grad():
+        c = m.log_prob(x, L)
     monkeypatch.setattr(emissions, "_CHUNK_ELEMS", 8)
     b = m.log_prob(x, L)
     torch.testing.assert_close(a, b, rtol=1e-13, atol=0)
+    # the inference-only stepper: column chunks, time blocks and copy blocks that do not divide the data
+    monkeypatch.setattr(emissions, "_STEP_CHUNK_BYTES", 8)
+    monkeypatch.setattr(emissions, "_TIME_BLOCK", 4)
+    monkeypatch.setattr(emissions, "_COPY_ROWS", 7)
     with torch.no_grad():
         torch.testing.assert_close(m.log_prob(x, L), a.detach(), rtol=1e-13, atol=0)
+        torch.testing.assert_close(m.log_prob(x, L), c, rtol=1e-13, atol=0)
 
 
 def test_log_prob_exact_for_observations_far_from_every_state():

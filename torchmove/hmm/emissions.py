@@ -24,7 +24,7 @@ __all__ = [
     "precision_cholesky",
     "gaussian_log_density",
     "gaussian_log_density_rows",
-    "gaussian_log_density_stepper",
+    "gaussian_log_density_stepper_natural",
     "gaussian_statistics",
     "gaussian_mstep",
     "floor_covariance",
@@ -177,29 +177,57 @@ def gaussian_log_density(x: torch.Tensor, means: torch.Tensor, U: torch.Tensor,
     return _GaussLogDensity.apply(x.contiguous(), Wt.contiguous(), b.contiguous(), log_const)
 
 
-def gaussian_log_density_stepper(x: torch.Tensor, means: torch.Tensor, U: torch.Tensor,
-                                 log_const: torch.Tensor):
-    """No-grad, per-step evaluation for fused inference: returns ``step(t, out)`` that writes the
-    (C, n) log-densities of the frames x[t] (x: (B, D, n)) into ``out``; same numbers as
-    :func:`gaussian_log_density`."""
-    C, D = means.shape
+_TIME_BLOCK = 10             # steps transposed at once by the natural-layout stepper
+_STEP_CHUNK_BYTES = 1 << 19  # bytes of its (C*D + 1, columns) working block
+_COPY_ROWS = 512             # sequences per transposing copy
+
+
+def gaussian_log_density_stepper_natural(x: torch.Tensor, means: torch.Tensor, U: torch.Tensor,
+                                         log_const: torch.Tensor):
+    """No-grad, per-step evaluation straight from the user layout x (N, T, D) (contiguous): returns
+    ``step(t, out)`` that writes the (C, N) log-densities of the frames x[:, t] into ``out``; same
+    numbers as :func:`gaussian_log_density` to rounding.
+
+    Steps are transposed a block at a time into a reused (block, D + 1, N) buffer whose last row is 1,
+    so that one product with [U^T | -U^T mu] gives (x - mu) U for all components, and a second product
+    with a fixed 0/1 matrix (the constants in its last column) sums the squares: three operations per
+    column chunk and no (N, T, D)-sized copy of the data."""
+    N, T, D = x.shape
+    C = means.shape[0]
+    CD = C * D
+    dt, dev = x.dtype, x.device
     h = math.sqrt(0.5)
-    Wt = (h * U).permute(2, 0, 1).reshape(D * C, D).contiguous()
-    bcol = (h * torch.einsum("cd,cde->ec", means, U)).reshape(D * C, 1).contiguous()
-    cc = log_const.unsqueeze(-1)
-    B, _, n = x.shape
-    cols = max(256, _CHUNK_ELEMS // max(C * D, 1))
-    ybuf = torch.empty(C * D, min(n, cols), dtype=x.dtype, device=x.device)
+    Wa = torch.zeros(CD + 1, D + 1, dtype=dt, device=dev)
+    Wa[:CD, :D] = (h * U).permute(2, 0, 1).reshape(CD, D)
+    Wa[:CD, D] = -(h * torch.einsum("cd,cde->ec", means, U)).reshape(CD)
+    Wa[CD, D] = 1.0                                  # a row of ones survives the squaring
+    S = torch.zeros(C, CD + 1, dtype=dt, device=dev)
+    S[:, :CD] = -torch.eye(C, dtype=dt, device=dev).repeat(1, D)     # row e*C + c -> state c
+    S[:, CD] = log_const
+    tb = max(1, min(T, _TIME_BLOCK))
+    buf = torch.empty(tb, D + 1, N, dtype=dt, device=dev)
+    buf[:, D] = 1.0
+    xf = x.reshape(N, T * D)
+    cols = max(16, _STEP_CHUNK_BYTES // (x.element_size() * (CD + 1)))
+    ybuf = torch.empty(CD + 1, min(N, cols), dtype=dt, device=dev)
+    state = {"t0": -tb}
+    rb = _COPY_ROWS
 
     def step(t, out):
-        for c0 in range(0, n, cols):
-            c1 = min(n, c0 + cols)
+        t0 = state["t0"]
+        if not (t0 <= t < t0 + tb):
+            t0 = state["t0"] = t
+            n = min(tb, T - t)
+            dst = buf[:n, :D]
+            for s in range(0, N, rb):
+                dst[:, :, s:s + rb].copy_(xf[s:s + rb, t * D:(t + n) * D].T.view(n, D, -1))
+        xa = buf[t - t0]
+        for c0 in range(0, N, cols):
+            c1 = min(N, c0 + cols)
             y = ybuf[:, : c1 - c0]
-            torch.mm(Wt, x[t, :, c0:c1], out=y)
-            y.sub_(bcol).square_()
-            o = out[:, c0:c1]
-            torch.sum(y.view(D, C, -1), 0, out=o)
-            torch.sub(cc, o, out=o)
+            torch.mm(Wa, xa[:, c0:c1], out=y)
+            y.square_()
+            torch.mm(S, y, out=out[:, c0:c1])
         return out
     return step
 

@@ -10,13 +10,21 @@ Shapes (K states, T time steps, ``...`` any batch shape):
 
 The recursions are independent of the emission model. The forward pass is the per-step *scaled*
 recursion in probability space (one small matmul with the transition matrix per step, emissions shifted
-by their per-step maximum before ``exp``, log of the scale accumulated); any sequence whose scale
+by their per-step maximum and the previous scale before ``exp``, log of the scale accumulated; see
+:func:`_scaled_forward`); any sequence whose scale
 underflows (observations that no reachable state explains, e.g. far outside every state) is redone by an
 exact log-space (logsumexp) recursion, so results are always finite and exact.
 
 :func:`forward` is differentiable: its backward is the beta recursion (gradient w.r.t. the per-step
 log-likelihoods = state posteriors, w.r.t. ``log_transmat`` = expected transition counts, w.r.t.
 ``log_startprob`` = initial posteriors). Entries at ``-inf`` never produce NaN gradients.
+
+Internal layout entry points (used by :class:`~torchmove.hmm.GaussianHMM` and the generation objective;
+log-likelihoods (T, K, N) = time, state, sequence, lengths (N,) long): :func:`forward_time_major`
+(differentiable), :func:`log_normalizer_stepped` (no grad, emissions computed step by step),
+:func:`posteriors_time_major`, :func:`viterbi_time_major`; :func:`transpose_to_internal` /
+:func:`transpose_from_internal` convert (N, T, F) <-> (T, F, N); :func:`check_lengths`,
+:func:`valid_mask`.
 """
 from __future__ import annotations
 
@@ -30,7 +38,9 @@ import torch
 from ..errors import ShapeError
 from ._fp import no_denormals
 
-__all__ = ["forward", "backward", "posteriors", "viterbi", "Posteriors"]
+__all__ = ["forward", "backward", "posteriors", "viterbi", "Posteriors", "forward_time_major",
+           "log_normalizer_stepped", "posteriors_time_major", "viterbi_time_major",
+           "transpose_to_internal", "transpose_from_internal", "check_lengths", "valid_mask"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -38,7 +48,6 @@ __all__ = ["forward", "backward", "posteriors", "viterbi", "Posteriors"]
 # ----------------------------------------------------------------------------------------------
 
 _BLOCK = 512
-_WHOLE_ELEMS = 1 << 18
 
 
 def blocked_transpose(x: torch.Tensor) -> torch.Tensor:
@@ -86,7 +95,7 @@ def _time_major(log_likelihoods: torch.Tensor, lengths: Optional[torch.Tensor]):
     T, K = log_likelihoods.shape[-2:]
     flat = log_likelihoods.reshape(-1, T, K)
     N = flat.shape[0]
-    lengths = _check_lengths(lengths, batch_shape, T, flat.device)
+    lengths = check_lengths(lengths, batch_shape, T, flat.device)
     return transpose_to_internal(flat), lengths.reshape(N), batch_shape
 
 
@@ -96,10 +105,17 @@ def _from_internal(x: torch.Tensor, batch_shape) -> torch.Tensor:
     return transpose_from_internal(x).reshape(*batch_shape, T, K)
 
 
-def _check_lengths(lengths, batch_shape, T, device) -> torch.Tensor:
+def check_lengths(lengths, batch_shape, T, device) -> torch.Tensor:
+    """Validated lengths (batch_shape) long on ``device`` (all T when ``lengths`` is None)."""
     if lengths is None:
         return torch.full(batch_shape, T, dtype=torch.long, device=device)
-    lengths = torch.as_tensor(lengths, device=device)
+    try:
+        lengths = torch.as_tensor(lengths, device=device)
+    except (TypeError, ValueError, RuntimeError):
+        raise ShapeError(f"lengths must be integers (a tensor, array or list); got "
+                         f"{type(lengths).__name__}") from None
+    if lengths.dtype == torch.bool or lengths.is_complex():
+        raise ShapeError(f"lengths must be integers; got dtype {lengths.dtype}")
     if lengths.is_floating_point():
         if bool((lengths != lengths.round()).any()):
             raise ShapeError(f"lengths must be integers; got {lengths}")
@@ -114,7 +130,7 @@ def _check_lengths(lengths, batch_shape, T, device) -> torch.Tensor:
     return lengths
 
 
-def _valid_mask(lengths: torch.Tensor, T: int) -> torch.Tensor:
+def valid_mask(lengths: torch.Tensor, T: int) -> torch.Tensor:
     """(T, N) bool: step t is inside sequence n."""
     return torch.arange(T, device=lengths.device)[:, None] < lengths[None, :]
 
@@ -141,164 +157,105 @@ def _underflow_threshold(dtype) -> float:
 
 def _exp_floor(dtype) -> float:
     """Shifted log-likelihoods are clamped here before exp (an exp whose result underflows takes a slow
-    path: 5-7x slower) and the clamped entries are then set to exactly 0 (:func:`_exp_shifted`), so an
-    emission more than 700 (float64) / 85 (float32) nats below the step's best state contributes nothing.
-    An earlier version kept exp(floor) (floor -500 / -80) as the emission: that spurious forward mass could
-    be amplified by later steps, and on a sequence far from the model the log normaliser came out 135
-    nats too high without the scales ever reaching the underflow threshold."""
+    path, even with subnormals flushed) and exp(floor) is then subtracted, so that the clamped entries
+    are exactly 0: an emission more than 700 (float64) / 85 (float32) nats below the step's shift
+    contributes nothing. Keeping exp(floor) as the emission instead adds spurious forward mass that later
+    steps can amplify (on a sequence far from the model the log normaliser once came out 135 nats too
+    high without the scales reaching the underflow threshold)."""
     return -85.0 if dtype in (torch.float32, torch.float16, torch.bfloat16) else -700.0
-
-
-def _exp_shifted(x: torch.Tensor, floor: float) -> torch.Tensor:
-    """In place: ``x <- exp(x)``, 0 where x < floor (x: shifted log-likelihoods, <= 0). exp(floor) is
-    subtracted from every entry, which is exact at 0 and 1 and changes entries within a few nats of the
-    floor (weights ~e^-700 of the step's best) negligibly."""
-    return x.clamp_min_(floor).exp_().sub_(math.exp(floor)).clamp_min_(0.0)
 
 
 # ----------------------------------------------------------------------------------------------
 # scaled (probability-space) kernels. Internal layout: (T, K, N) = time, state, sequence, so that
 # every per-step operation works on a contiguous (K, N) block.
+#
+# The forward pass keeps the *unnormalised* a_t = (A^T a_{t-1} / c_{t-1}) * exp(logB_t - m_t) with
+# c_t = sum_k a_t and m_t = max_k logB_t; the division by c_{t-1} is folded into the emission shift
+# (exp(logB_t - m_t - log c_{t-1})), so a step is one shift, one exp, one small matmul, one product and
+# one sum. log P = sum_t (m_t + log c_t). The backward pass uses b_t = beta_t / c_t (beta_t the usual
+# scaled beta), which obeys b_t = A (E_{t+1} * b_{t+1}) with the stored shifted emissions E and needs
+# no per-step rescaling; gamma_t = a_t * b_t and xi_t = a_t (E_{t+1} b_{t+1})^T * A.
 # ----------------------------------------------------------------------------------------------
 
-def _scaled_forward_stepped(startprob, transmat, step, T, K, N, dtype, device):
-    """No-grad scaled forward that pulls each step's log-likelihoods (K, N) from
-    ``step(t, out)`` (fused with the emission model: nothing of size T x K x N is stored).
-    Returns (c (T, N), m (T, N))."""
-    c = torch.empty(T, N, dtype=dtype, device=device)
-    m = torch.empty(T, N, dtype=dtype, device=device)
-    lb = torch.empty(K, N, dtype=dtype, device=device)
-    a = [torch.empty(K, N, dtype=dtype, device=device) for _ in range(2)]
-    tmp = torch.empty(K, N, dtype=dtype, device=device)
-    r = torch.empty(N, dtype=dtype, device=device)
-    At = transmat.T.contiguous()
-    sp = startprob.unsqueeze(-1)
-    floor = _exp_floor(dtype)
-    cs, ms = c.unbind(0), m.unbind(0)
-    for t in range(T):
-        step(t, lb)
-        torch.amax(lb, 0, out=ms[t])
-        _exp_shifted(lb.sub_(ms[t]), floor)
-        if t == 0:
-            torch.mul(lb, sp, out=tmp)
-        else:
-            torch.mm(At, a[(t - 1) & 1], out=tmp)
-            tmp.mul_(lb)
-        torch.sum(tmp, 0, out=cs[t])
-        torch.reciprocal(cs[t], out=r)
-        torch.mul(tmp, r, out=a[t & 1])
-    return c, m
+def _scaled_forward(startprob, transmat, logB, T, K, N, store: bool, valid=None):
+    """Scaled forward recursion.
 
-
-@no_denormals
-def log_normalizer_stepped(log_startprob, log_transmat, step, T, K, lengths, full_loglik):
-    """log P(x) (N,) without gradients, with the emission model fused into the recursion.
-
-    ``step(t, out)`` writes the (K, N) log-likelihoods of step t; ``full_loglik(idx)`` returns
-    the (T, K, len(idx)) log-likelihoods of a subset of sequences (used only for the exact
-    log-space redo of sequences whose scale underflowed)."""
-    N = lengths.shape[0]
-    dt, dev = log_transmat.dtype, log_transmat.device
-    valid = _valid_mask(lengths, T)
-    ragged = bool((lengths < T).any())
-    if ragged:
-        inner = step
-
-        def step(t, out):  # noqa: F811  (padding: log-likelihood 0)
-            inner(t, out)
-            return out.masked_fill_(~valid[t], 0.0)
-    c, m = _scaled_forward_stepped(log_startprob.exp(), log_transmat.exp(), step, T, K, N, dt,
-                                   dev)
-    if ragged:
-        c.masked_fill_(~valid, 1.0)
-    # NaN scales propagate into log_norm; a scale below the threshold marks underflow
-    log_norm = c.log().add_(m).sum(0)
-    bad = (c.amin(0) < _underflow_threshold(dt)) | ~torch.isfinite(log_norm)
-    if bool(bad.any()):
-        idx = bad.nonzero().squeeze(-1)
-        f64 = torch.float64
-        lB = full_loglik(idx).to(f64)
-        lB = lB.masked_fill(~valid[:, idx].unsqueeze(1), 0.0)
-        la = _log_forward(log_startprob.to(f64), log_transmat.to(f64), lB)
-        last = la[lengths[idx] - 1, :, torch.arange(idx.numel(), device=la.device)]
-        log_norm = log_norm.index_copy(0, idx, _logsumexp(last, -1).to(log_norm.dtype))
-    return log_norm
-
-
-def _scaled_forward(startprob, transmat, logB, store: bool = True):
-    """Scaled forward recursion on log-likelihoods logB (T, K, N).
-
-    Per step: m_t = max_k logB_t, E_t = exp(logB_t - m_t), a = (A^T alpha_{t-1}) * E_t,
-    c_t = sum_k a, alpha_t = a / c_t; log P = sum_t (m_t + log c_t). Returns
-    (alpha (T, K, N) or None, E (T, K, N) or None, c (T, N), m (T, N)); with ``store=False`` only
-    two (K, N) work buffers are used (inference without gradients).
+    ``logB`` is either the (T, K, N) log-likelihoods or a function ``step(t, out)`` that writes the
+    (K, N) log-likelihoods of step t into ``out`` (the emission model fused into the recursion: nothing
+    of size T x K x N is stored unless ``store``). ``valid`` (T, N) bool or None: steps outside a
+    sequence are treated as log-likelihood 0. Returns (a (T, K, N) or None, E (T, K, N) or None,
+    c (T, N), m (T, N)); without ``store`` only (K, N) work buffers are used.
     """
-    T, K, N = logB.shape
-    dev, dt = logB.device, logB.dtype
+    dt, dev = transmat.dtype, transmat.device
     c = torch.empty(T, N, dtype=dt, device=dev)
     m = torch.empty(T, N, dtype=dt, device=dev)
     if store:
-        alpha = torch.empty_like(logB)
-        E = torch.empty_like(logB)
+        alpha = torch.empty(T, K, N, dtype=dt, device=dev)
+        E = torch.empty(T, K, N, dtype=dt, device=dev)
+        als, Es = alpha.unbind(0), E.unbind(0)
     else:
-        alpha = torch.empty(2, K, N, dtype=dt, device=dev)
-        E = torch.empty(1, K, N, dtype=dt, device=dev)
-    r = torch.empty(N, dtype=dt, device=dev)
-    tmp = torch.empty(K, N, dtype=dt, device=dev)
+        buf = torch.empty(3, K, N, dtype=dt, device=dev)
+        als, Es = (buf[0], buf[1]) * ((T + 1) // 2), (buf[2],) * T
+    s = torch.empty(N, dtype=dt, device=dev)
     At = transmat.T.contiguous()
     sp = startprob.unsqueeze(-1)
     floor = _exp_floor(dt)
-    # small problems: shift + exp for all steps at once (fewer, larger ops); large ones: per step,
-    # while the step's block is in cache
-    whole = store and T * K * N <= _WHOLE_ELEMS
-    if whole:
-        torch.amax(logB, 1, out=m)
-        torch.sub(logB, m.unsqueeze(1), out=E)
-        _exp_shifted(E, floor)
-    Es = E.unbind(0) if store else [E[0]] * T
-    als = alpha.unbind(0) if store else [alpha[t & 1] for t in range(2)] * ((T + 1) // 2)
-    cs, ms, lbs = c.unbind(0), m.unbind(0), logB.unbind(0)
+    efloor = math.exp(floor)
+    stepped = callable(logB)
+    lbs = None if stepped else logB.unbind(0)
+    pad = None if valid is None else (~valid).unbind(0)
+    cs, ms = c.unbind(0), m.unbind(0)
     for t in range(T):
         e = Es[t]
-        if not whole:
-            lb = lbs[t]
-            torch.amax(lb, 0, out=ms[t])
-            torch.sub(lb, ms[t], out=e)
-            _exp_shifted(e, floor)
-        if t == 0:
-            torch.mul(e, sp, out=tmp)
+        if stepped:
+            logB(t, e)
+            if pad is not None:
+                e.masked_fill_(pad[t], 0.0)
+            torch.amax(e, 0, out=ms[t])
         else:
-            torch.mm(At, als[t - 1], out=tmp)
-            tmp.mul_(e)
-        torch.sum(tmp, 0, out=cs[t])
-        torch.reciprocal(cs[t], out=r)
-        torch.mul(tmp, r, out=als[t])
+            torch.amax(lbs[t], 0, out=ms[t])
+        if t == 0:
+            s.copy_(ms[0])
+        else:
+            torch.log(cs[t - 1], out=s).add_(ms[t])
+        if stepped:
+            e.sub_(s)
+        else:
+            torch.sub(lbs[t], s, out=e)
+        # clamp before exp (an exp whose result underflows takes a slow path); the clamped entries
+        # become exactly 0 (see _exp_floor)
+        e.clamp_min_(floor).exp_().sub_(efloor)
+        a = als[t]
+        if t == 0:
+            torch.mul(e, sp, out=a)
+        else:
+            torch.mm(At, als[t - 1], out=a)
+            a.mul_(e)
+        torch.sum(a, 0, out=cs[t])
     return (alpha if store else None), (E if store else None), c, m
 
 
-def _scaled_backward(transmat, E, c, valid_next):
-    """Scaled beta (T, K, N) and W_t = E_{t+1} beta_{t+1} / c_{t+1} (T-1, K, N), 0 past the end.
-
-    valid_next (T-1, N): step t+1 is inside the sequence.
-    """
+def _scaled_backward(transmat, E, c, lengths, valid):
+    """b_t = beta_t / c_t (T, K, N) and W_t = E_{t+1} * b_{t+1} (T-1, K, N), 0 past each end (where
+    b = 1 / c_{len-1})."""
     T, K, N = E.shape
     beta = torch.empty_like(E)
-    beta[T - 1] = 1.0
     W = torch.empty(max(T - 1, 0), K, N, dtype=E.dtype, device=E.device)
+    ragged = valid is not None
+    c_end = c.gather(0, (lengths - 1).unsqueeze(0))[0] if ragged else c[T - 1]
+    b_end = c_end.reciprocal()
+    beta[T - 1] = b_end
     if T > 1:
-        inv_c = torch.where(valid_next, c[1:], torch.ones_like(c[1:])).reciprocal_()
-        inv_c.masked_fill_(~valid_next, 0.0)        # W = 0 past the end
-        ragged = not bool(valid_next.all())
-        ended = (~valid_next).unbind(0)
-        Ws, Es, bs, ics = W.unbind(0), E.unbind(0), beta.unbind(0), inv_c.unbind(0)
+        ended = (~valid[1:]).unbind(0) if ragged else None
+        Ws, Es, bs = W.unbind(0), E.unbind(0), beta.unbind(0)
         for t in range(T - 2, -1, -1):
             w = Ws[t]
             torch.mul(Es[t + 1], bs[t + 1], out=w)
-            w.mul_(ics[t])
+            if ragged:
+                w.masked_fill_(ended[t], 0.0)
             torch.mm(transmat, w, out=bs[t])
             if ragged:
-                # past the end (t >= len - 1): beta = 1
-                bs[t].masked_fill_(ended[t], 1.0)
+                torch.where(ended[t], b_end, bs[t], out=bs[t])
     return beta, W
 
 
@@ -326,19 +283,48 @@ def _log_backward(log_transmat, logB, valid_next):
     return lb
 
 
+def _log_space_log_norm(log_startprob, log_transmat, logB, lengths):
+    """Exact log P (n,) in float64 for log-likelihoods logB (T, K, n) already masked past the ends."""
+    f64 = torch.float64
+    la = _log_forward(log_startprob.to(f64), log_transmat.to(f64), logB.to(f64))
+    last = la[lengths - 1, :, torch.arange(lengths.numel(), device=la.device)]      # (n, K)
+    return _logsumexp(last, -1)
+
+
+def _log_space_posteriors(log_startprob, log_transmat, logB, valid, need_xi):
+    """Exact gamma (T, K, n) and xi (K, K, n) (or None) in float64 for masked logB (T, K, n).
+
+    In exact arithmetic every step's normaliser is log Z; normalising per step keeps the rounding of a
+    huge |log Z| out of the posteriors."""
+    f64 = torch.float64
+    lA = log_transmat.to(f64)
+    lB = logB.to(f64)
+    valid_next = valid[1:]
+    la = _log_forward(log_startprob.to(f64), lA, lB)
+    lb = _log_backward(lA, lB, valid_next)
+    lg = la + lb
+    gamma = (lg - _logsumexp(lg, 1).unsqueeze(1)).exp().masked_fill(~valid.unsqueeze(1), 0.0)
+    xi = None
+    if need_xi and logB.shape[0] > 1:
+        lx = la[:-1].unsqueeze(2) + lA.unsqueeze(-1) + (lB[1:] + lb[1:]).unsqueeze(1)  # (T-1,i,j,n)
+        lx = lx - _logsumexp(lx.flatten(1, 2), 1)[:, None, None, :]
+        xi = lx.exp().masked_fill(~valid_next[:, None, None, :], 0.0).sum(0)          # (K, K, n)
+    return gamma, xi
+
+
 # ----------------------------------------------------------------------------------------------
-# the full forward-backward on internal-layout data
+# the lattice: forward quantities shared by the log normaliser and the posteriors
 # ----------------------------------------------------------------------------------------------
 
 @dataclass
 class _Lattice:
-    """Saved forward quantities (layout (T, K, N)) for the backward pass."""
-    log_norm: torch.Tensor      # (N,)
-    alpha: torch.Tensor         # (T, K, N) scaled alpha (rows of good sequences)
-    E: torch.Tensor             # (T, K, N) shifted emissions
-    c: torch.Tensor             # (T, N) scales
-    bad: torch.Tensor           # (N,) bool: done in log space
-    valid: torch.Tensor         # (T, N) bool
+    """Forward quantities (layout (T, K, N)) for the backward pass."""
+    log_norm: torch.Tensor              # (N,)
+    alpha: Optional[torch.Tensor]       # (T, K, N) unnormalised scaled alpha (None without store)
+    E: Optional[torch.Tensor]           # (T, K, N) shifted emissions
+    c: torch.Tensor                     # (T, N) scales (1 past each end)
+    bad: torch.Tensor                   # (N,) bool: done exactly in log space
+    valid: torch.Tensor                 # (T, N) bool
     ragged: bool
 
 
@@ -347,95 +333,97 @@ def _mask_padding(logB, valid, ragged):
 
 
 @no_denormals
-def _forward_tm(log_startprob, log_transmat, logB, lengths, store: bool = True) -> _Lattice:
-    """Forward pass on logB (T, K, N); returns a lattice with log normalisers (N,)."""
-    T, K, N = logB.shape
-    valid = _valid_mask(lengths, T)
+def _forward_lattice(log_startprob, log_transmat, logB, T, K, lengths, loglik_of, store):
+    """The scaled forward pass and the exact log-space redo of the sequences whose scales underflowed.
+
+    ``logB``: (T, K, N) log-likelihoods, or ``step(t, out)`` (see :func:`_scaled_forward`);
+    ``loglik_of(idx)``: the (T, K, len(idx)) log-likelihoods of a subset of sequences (for the redo).
+    """
+    N = lengths.shape[0]
+    valid = valid_mask(lengths, T)
     ragged = bool((lengths < T).any())
-    logB = _mask_padding(logB, valid, ragged)
-    startprob = log_startprob.exp()
-    transmat = log_transmat.exp()
-    alpha, E, c, m = _scaled_forward(startprob, transmat, logB, store)
+    stepped = callable(logB)
+    if not stepped:
+        logB = _mask_padding(logB, valid, ragged)
+    alpha, E, c, m = _scaled_forward(log_startprob.exp(), log_transmat.exp(), logB, T, K, N, store,
+                                     valid if (ragged and stepped) else None)
     if ragged:
-        c.masked_fill_(~valid, 1.0)       # padding: logB = 0 there, so m = 0 and log c = 0
+        c.masked_fill_(~valid, 1.0)
+        m.masked_fill_(~valid, 0.0)
     cmin = c.amin(0)
+    # NaN scales propagate into log_norm; a scale below the threshold marks underflow
     log_norm = (c.log() if store else c.log_()).add_(m).sum(0)
     bad = (cmin < _underflow_threshold(c.dtype)) | ~torch.isfinite(log_norm)
     if bool(bad.any()):
         idx = bad.nonzero().squeeze(-1)
-        f64 = torch.float64
-        la = _log_forward(log_startprob.to(f64), log_transmat.to(f64), logB[:, :, idx].to(f64))
-        last = la[lengths[idx] - 1, :, torch.arange(idx.numel(), device=la.device)]  # (n, K)
-        log_norm = log_norm.index_copy(0, idx, _logsumexp(last, -1).to(log_norm.dtype))
+        lB = loglik_of(idx) if stepped else logB[:, :, idx]
+        lB = _mask_padding(lB, valid[:, idx], ragged)
+        exact = _log_space_log_norm(log_startprob, log_transmat, lB, lengths[idx])
+        log_norm = log_norm.index_copy(0, idx, exact.to(log_norm.dtype))
     return _Lattice(log_norm, alpha, E, c, bad, valid, ragged)
 
 
 @no_denormals
-def _backward_tm(log_startprob, log_transmat, logB, lengths, lat: _Lattice, weights=None,
-                 need_xi=True, need_xi_per_seq=False):
-    """Posteriors from a lattice.
-
-    Returns gamma (T, K, N) (0 past each end) and xi (K, K) = sum_n weights_n xi_n (or (N, K, K)
-    per sequence when ``need_xi_per_seq``; None when not ``need_xi``). ``weights`` (N,) default 1.
-    """
+def _posteriors_from_lattice(log_startprob, log_transmat, logB, lengths, lat: _Lattice,
+                             xi: Optional[str] = "sum", weights=None, consume: bool = False):
+    """gamma (T, K, N) (0 past each end) and xi: (K, K) = sum_n weights_n xi_n (``xi="sum"``,
+    weights default 1), (N, K, K) per sequence (``"per_sequence"``) or None. ``consume``: gamma
+    overwrites the lattice's alpha (a lattice can then not be used again)."""
     T, K, N = logB.shape
     valid = lat.valid
-    valid_next = valid[1:]
     transmat = log_transmat.exp()
-    beta, W = _scaled_backward(transmat, lat.E, lat.c, valid_next)
+    beta, W = _scaled_backward(transmat, lat.E, lat.c, lengths, valid if lat.ragged else None)
     # the scaled betas of a state with a tiny forward mass can overflow although the forward scales did
-    # not underflow (seen with observations far from every state: c ~ 1e-145, beta -> inf, inf * 0 = NaN
-    # in the posteriors); such sequences are redone exactly in log space like the underflowed ones
+    # not underflow (seen with observations far from every state); such sequences are redone exactly
     overflow = ~torch.isfinite(beta.sum((0, 1)))
     if T > 1:
         overflow |= ~torch.isfinite(W.sum((0, 1)))
     bad = lat.bad | overflow
     any_bad = bool(bad.any())
+    alpha = lat.alpha
     if any_bad:
         idx = bad.nonzero().squeeze(-1)
-        lat.alpha[:, :, idx] = 0.0
+        alpha[:, :, idx] = 0.0
         W[:, :, idx] = 0.0
         beta[:, :, idx] = 0.0
-    gamma = lat.alpha * beta
+    out_xi = None
+    if xi is not None:
+        per_seq = xi == "per_sequence"
+        if T > 1:
+            if per_seq:
+                out_xi = torch.einsum("tin,tjn->nij", alpha[:-1], W) * transmat
+            else:
+                Wt = W if weights is None else W.mul_(weights)
+                out_xi = torch.bmm(alpha[:-1], Wt.transpose(1, 2)).sum(0) * transmat
+        else:
+            out_xi = torch.zeros((N, K, K) if per_seq else (K, K), dtype=logB.dtype,
+                                 device=logB.device)
+    if consume:
+        gamma = alpha.mul_(beta)
+        lat.alpha = None
+    else:
+        gamma = beta.mul_(alpha)
     if lat.ragged:
         gamma.masked_fill_(~valid.unsqueeze(1), 0.0)
-    xi = None
-    if need_xi or need_xi_per_seq:
-        if T > 1:
-            if need_xi_per_seq:
-                xi = torch.einsum("tin,tjn->nij", lat.alpha[:-1], W) * transmat
-            else:
-                Wt = W if weights is None else W * weights
-                xi = torch.bmm(lat.alpha[:-1], Wt.transpose(1, 2)).sum(0) * transmat
-        else:
-            xi = torch.zeros((N, K, K) if need_xi_per_seq else (K, K), dtype=logB.dtype,
-                             device=logB.device)
     if any_bad:
-        # exact log-space recursion in float64, normalised per step (in exact arithmetic every
-        # step's normaliser is log Z; per-step normalisation keeps rounding of huge |log Z| out)
-        vb = valid[:, idx]
-        f64 = torch.float64
-        lA64 = log_transmat.to(f64)
-        lB = logB[:, :, idx].to(f64).masked_fill(~vb.unsqueeze(1), 0.0)
-        la = _log_forward(log_startprob.to(f64), lA64, lB)
-        lb = _log_backward(lA64, lB, valid_next[:, idx])
-        lg = la + lb
-        g = (lg - _logsumexp(lg, 1).unsqueeze(1)).exp().masked_fill(~vb.unsqueeze(1), 0.0)
+        lB = _mask_padding(logB[:, :, idx], valid[:, idx], lat.ragged)
+        g, x = _log_space_posteriors(log_startprob, log_transmat, lB, valid[:, idx],
+                                     need_xi=out_xi is not None)
         gamma[:, :, idx] = g.to(gamma.dtype)
-        if xi is not None and T > 1:
-            # (T-1, i, j, n)
-            lx = (la[:-1].unsqueeze(2) + lA64.unsqueeze(-1) + (lB[1:] + lb[1:]).unsqueeze(1))
-            lx = lx - _logsumexp(lx.flatten(1, 2), 1)[:, None, None, :]
-            x = lx.exp().masked_fill(~valid_next[:, idx][:, None, None, :], 0.0).sum(0)  # (K,K,n)
-            x = x.to(xi.dtype)
-            if need_xi_per_seq:
-                xi[idx] = x.permute(2, 0, 1)
+        if x is not None:
+            x = x.to(out_xi.dtype)
+            if xi == "per_sequence":
+                out_xi[idx] = x.permute(2, 0, 1)
             else:
                 if weights is not None:
                     x = x * weights[idx]
-                xi = xi + x.sum(-1)
-    return gamma, xi
+                out_xi = out_xi + x.sum(-1)
+    return gamma, out_xi
 
+
+# ----------------------------------------------------------------------------------------------
+# documented internal entry points (internal layout (T, K, N), lengths (N,) long)
+# ----------------------------------------------------------------------------------------------
 
 class _LogNormalizer(torch.autograd.Function):
     """log P(x_{1:T}) from time-major log-likelihoods, with the beta recursion as its backward."""
@@ -443,33 +431,87 @@ class _LogNormalizer(torch.autograd.Function):
     @staticmethod
     def forward(ctx, log_startprob, log_transmat, logB, lengths):
         store = any(ctx.needs_input_grad)
-        lat = _forward_tm(log_startprob, log_transmat, logB, lengths, store=store)
+        T, K, N = logB.shape
+        lat = _forward_lattice(log_startprob, log_transmat, logB, T, K, lengths, None, store)
         ctx.save_for_backward(log_startprob, log_transmat, logB, lengths)
         ctx.lat = lat
         return lat.log_norm
 
     @staticmethod
-    @no_denormals
     def backward(ctx, grad):
         log_startprob, log_transmat, logB, lengths = ctx.saved_tensors
-        lat = ctx.lat
         need_pi, need_A, need_B, _ = ctx.needs_input_grad
-        gamma, xi = _backward_tm(log_startprob, log_transmat, logB, lengths, lat,
-                                 weights=grad if need_A else None, need_xi=need_A)
+        gamma, xi = _posteriors_from_lattice(log_startprob, log_transmat, logB, lengths, ctx.lat,
+                                             xi="sum" if need_A else None,
+                                             weights=grad if need_A else None)
         g_pi = (gamma[0] * grad).sum(-1) if need_pi else None
-        g_A = xi if need_A else None
         g_B = gamma.mul_(grad) if need_B else None
-        return g_pi, g_A, g_B, None
+        return g_pi, xi, g_B, None
 
 
 def forward_time_major(log_startprob, log_transmat, logB_tm, lengths):
     """Differentiable log normaliser (N,) of emission log-likelihoods ``logB_tm`` in the internal layout
-    (T, K, N) (time, states, sequences), ``lengths`` (N,) long. Its backward is the beta recursion."""
+    (T, K, N) (time, states, sequences), ``lengths`` (N,) long. Its backward is the beta recursion
+    (gradient w.r.t. logB_tm = state posteriors, w.r.t. log_transmat = expected transition counts)."""
     return _LogNormalizer.apply(log_startprob, log_transmat, logB_tm, lengths)
 
 
+def log_normalizer_stepped(log_startprob, log_transmat, step, T, K, lengths, full_loglik):
+    """log P(x) (N,) without gradients, with the emission model fused into the recursion.
+
+    ``step(t, out)`` writes the (K, N) log-likelihoods of step t; ``full_loglik(idx)`` returns the
+    (T, K, len(idx)) log-likelihoods of a subset of sequences (used only for the exact log-space redo
+    of sequences whose scale underflowed)."""
+    with torch.no_grad():
+        return _forward_lattice(log_startprob, log_transmat, step, T, K, lengths, full_loglik,
+                                store=False).log_norm
+
+
+def posteriors_time_major(log_startprob, log_transmat, logB_tm, lengths, xi: Optional[str] = "sum",
+                          weights=None):
+    """Forward-backward on the internal layout, no gradients.
+
+    Returns ``(gamma (T, K, N), xi, log_norm (N,))``: gamma 0 past each end; xi (K, K) summed over
+    the sequences (``xi="sum"``, each weighted by ``weights`` (N,) if given), (N, K, K) per sequence
+    (``"per_sequence"``) or None."""
+    if xi not in ("sum", "per_sequence", None):
+        raise ValueError(f"xi must be 'sum', 'per_sequence' or None; got {xi!r}")
+    with torch.no_grad():
+        T, K, N = logB_tm.shape
+        lat = _forward_lattice(log_startprob, log_transmat, logB_tm, T, K, lengths, None, True)
+        log_norm = lat.log_norm
+        gamma, x = _posteriors_from_lattice(log_startprob, log_transmat, logB_tm, lengths, lat, xi,
+                                            weights, consume=True)
+        return gamma, x, log_norm
+
+
+def viterbi_time_major(log_startprob, log_transmat, logB_tm, lengths):
+    """Viterbi on the internal layout: paths (T, N) long (-1 past each end) and log P(x, path) (N,).
+    Ties break towards the lower state index."""
+    with torch.no_grad():
+        T, K, N = logB_tm.shape
+        valid = valid_mask(lengths, T)
+        logB = logB_tm.masked_fill(~valid.unsqueeze(1), 0.0)
+        ptr = torch.empty(T, K, N, dtype=torch.long, device=logB.device)
+        ident = torch.arange(K, device=logB.device)[:, None].expand(K, N)
+        ptr[0] = ident
+        delta = log_startprob.unsqueeze(-1) + logB[0]
+        lA = log_transmat.unsqueeze(-1)
+        for t in range(1, T):
+            best, arg = (delta.unsqueeze(1) + lA).max(0)    # over the previous state i
+            v = valid[t]
+            delta = torch.where(v, best + logB[t], delta)
+            ptr[t] = torch.where(v, arg, ident)
+        logp, state = delta.max(0)
+        paths = torch.empty(T, N, dtype=torch.long, device=logB.device)
+        for t in range(T - 1, -1, -1):
+            paths[t] = state
+            state = ptr[t].gather(0, state.unsqueeze(0)).squeeze(0)
+        return paths.masked_fill(~valid, -1), logp
+
+
 # ----------------------------------------------------------------------------------------------
-# public functions
+# public functions (user layout (..., T, K))
 # ----------------------------------------------------------------------------------------------
 
 def _check_params(log_startprob, log_transmat, log_likelihoods):
@@ -497,7 +539,7 @@ def backward(log_startprob, log_transmat, log_likelihoods, lengths=None) -> torc
     with torch.no_grad():
         logB, lengths, batch_shape = _time_major(log_likelihoods, lengths)
         T = logB.shape[0]
-        valid = _valid_mask(lengths, T)
+        valid = valid_mask(lengths, T)
         lB = logB.masked_fill(~valid.unsqueeze(1), 0.0)
         lb = _log_backward(log_transmat, lB, valid[1:])
         return _from_internal(lb, batch_shape)
@@ -524,14 +566,13 @@ def posteriors(log_startprob, log_transmat, log_likelihoods, lengths=None,
     log_startprob, log_transmat = _check_params(log_startprob, log_transmat, log_likelihoods)
     with torch.no_grad():
         logB, lengths, batch_shape = _time_major(log_likelihoods, lengths)
-        lat = _forward_tm(log_startprob, log_transmat, logB, lengths)
-        gamma, xi = _backward_tm(log_startprob, log_transmat, logB, lengths, lat,
-                                 need_xi_per_seq=per_sequence_xi)
+        gamma, xi, log_norm = posteriors_time_major(
+            log_startprob, log_transmat, logB, lengths,
+            xi="per_sequence" if per_sequence_xi else "sum")
         T, K, N = logB.shape
         if per_sequence_xi:
             xi = xi.reshape(*batch_shape, K, K)
-        return Posteriors(_from_internal(gamma, batch_shape), xi,
-                          lat.log_norm.reshape(batch_shape))
+        return Posteriors(_from_internal(gamma, batch_shape), xi, log_norm.reshape(batch_shape))
 
 
 def viterbi(log_startprob, log_transmat, log_likelihoods, lengths=None):
@@ -543,29 +584,6 @@ def viterbi(log_startprob, log_transmat, log_likelihoods, lengths=None):
     log_startprob, log_transmat = _check_params(log_startprob, log_transmat, log_likelihoods)
     with torch.no_grad():
         logB, lengths, batch_shape = _time_major(log_likelihoods, lengths)
-        paths, logp = _viterbi_tm(log_startprob, log_transmat, logB, lengths)
+        paths, logp = viterbi_time_major(log_startprob, log_transmat, logB, lengths)
         T = logB.shape[0]
         return paths.T.reshape(*batch_shape, T), logp.reshape(batch_shape)
-
-
-def _viterbi_tm(log_startprob, log_transmat, logB, lengths):
-    """Viterbi on logB (T, K, N): paths (T, N) (-1 past the end), log P(x, path) (N,)."""
-    T, K, N = logB.shape
-    valid = _valid_mask(lengths, T)
-    logB = logB.masked_fill(~valid.unsqueeze(1), 0.0)
-    ptr = torch.empty(T, K, N, dtype=torch.long, device=logB.device)
-    ident = torch.arange(K, device=logB.device)[:, None].expand(K, N)
-    ptr[0] = ident
-    delta = log_startprob.unsqueeze(-1) + logB[0]
-    lA = log_transmat.unsqueeze(-1)
-    for t in range(1, T):
-        best, arg = (delta.unsqueeze(1) + lA).max(0)    # over the previous state i
-        v = valid[t]
-        delta = torch.where(v, best + logB[t], delta)
-        ptr[t] = torch.where(v, arg, ident)
-    logp, state = delta.max(0)
-    paths = torch.empty(T, N, dtype=torch.long, device=logB.device)
-    for t in range(T - 1, -1, -1):
-        paths[t] = state
-        state = ptr[t].gather(0, state.unsqueeze(0)).squeeze(0)
-    return paths.masked_fill(~valid, -1), logp

@@ -22,7 +22,7 @@ from torch import nn
 from ..errors import (IncompatibleError, ModelFormatError, NonFiniteError, ParameterError,
                       ShapeError, require_finite)
 from . import inference as inf
-from .emissions import (gaussian_log_density, gaussian_log_density_stepper, gaussian_mstep,
+from .emissions import (gaussian_log_density, gaussian_log_density_stepper_natural, gaussian_mstep,
                         gaussian_statistics, precision_cholesky)
 from .init import gaussians_from_labels, global_covariance, kmeans, uniform_segmentation
 from .topology import count_free, is_left_to_right, topology_masks
@@ -30,22 +30,57 @@ from .topology import count_free, is_left_to_right, topology_masks
 __all__ = ["GaussianHMM", "ConvergenceMonitor"]
 
 _NEG_INF = float("-inf")
+_MAX_PARAMETERS = 1 << 27      # ~1 GB in float64: far above any movement model, below exhausting memory
 
 
 @dataclass
 class ConvergenceMonitor:
     """EM progress: ``history[i]`` = total log-likelihood of the training data under the parameters
-    *before* the i-th M-step (hmmlearn's convention)."""
+    *before* the i-th M-step (hmmlearn's convention). EM stops after ``n_iter`` iterations or when the
+    mean log-likelihood per frame gains less than ``tol`` (nats per frame) in one iteration."""
     tol: float
     n_iter: int
     history: List[float] = field(default_factory=list)
     iter: int = 0
     reseeded: List[int] = field(default_factory=list)
+    n_frames: int = 1
+
+    @property
+    def gain_per_frame(self) -> float:
+        """Last iteration's gain of the mean log-likelihood per frame (nan before two iterations)."""
+        if len(self.history) < 2:
+            return float("nan")
+        return (self.history[-1] - self.history[-2]) / max(self.n_frames, 1)
 
     @property
     def converged(self) -> bool:
+        """True when the last gain per frame fell below ``tol`` (or ``n_iter`` was reached)."""
         return (self.iter == self.n_iter or
-                (len(self.history) >= 2 and self.history[-1] - self.history[-2] < self.tol))
+                (len(self.history) >= 2 and self.gain_per_frame < self.tol))
+
+    @property
+    def converged_by_tol(self) -> bool:
+        """True when EM stopped because the gain per frame fell below ``tol``, not at ``n_iter``."""
+        return len(self.history) >= 2 and self.gain_per_frame < self.tol
+
+
+def _has_attr(obj, name) -> bool:
+    try:
+        getattr(obj, name)
+    except Exception:
+        return False
+    return True
+
+
+def _as_lengths(lengths):
+    """lengths as a long tensor, or None when they are not integers (left to the usual checks)."""
+    try:
+        L = torch.as_tensor(np.asarray(lengths)) if not torch.is_tensor(lengths) else lengths
+    except (TypeError, ValueError):
+        return None
+    if L.is_floating_point() or L.dtype == torch.bool or L.is_complex():
+        return None
+    return L.long()
 
 
 def _as_tensor(x, dtype, device, name):
@@ -83,9 +118,17 @@ class GaussianHMM(nn.Module):
             raise ParameterError(f"covariance_type {covariance_type!r}; expected 'full' or 'diag'")
         if not (isinstance(min_covar, (int, float)) and math.isfinite(min_covar) and min_covar > 0):
             raise ParameterError(f"min_covar must be a finite number > 0; got {min_covar!r}")
-        if dtype not in (torch.float32, torch.float64, torch.float16, torch.bfloat16):
-            raise ParameterError(f"dtype must be a floating point dtype; got {dtype}")
+        if dtype in (torch.float16, torch.bfloat16):
+            raise ParameterError(f"dtype {dtype} is not supported (its range and precision are too small "
+                                 f"for HMM inference); expected torch.float32 or torch.float64")
+        if dtype not in (torch.float32, torch.float64):
+            raise ParameterError(f"dtype must be torch.float32 or torch.float64; got {dtype!r}")
         K, D, Mx = int(n_states), int(n_features), int(n_mix)
+        size = K * K + K * Mx * D * (D if covariance_type == "full" else 1)
+        if size > _MAX_PARAMETERS:
+            raise ParameterError(
+                f"n_states={K}, n_features={D}, n_mix={Mx} need {size:,} parameters (transition matrix "
+                f"and covariances); expected at most {_MAX_PARAMETERS:,}")
         self._K, self._D, self._M = K, D, Mx
         self.covariance_type = covariance_type
         self.min_covar = float(min_covar)
@@ -305,9 +348,11 @@ class GaussianHMM(nn.Module):
     # ------------------------------------------------------------------------------------------
     # input handling
     # ------------------------------------------------------------------------------------------
-    def _prepare(self, obs, lengths, name="obs"):
-        """-> zero-padded x in the internal layout (T, D, N), lengths (N,), valid (T, N), batch
+    def _prepare_natural(self, obs, lengths, name="obs"):
+        """-> x (N, T, D) in the model's dtype (contiguous; padding untouched), lengths (N,), batch
         shape."""
+        if not isinstance(obs, (list, tuple)):
+            obs, lengths = self._split_concatenated(obs, lengths)
         if isinstance(obs, (list, tuple)):
             obs, lengths = self._pad_list(obs, lengths)
         x = _as_tensor(obs, self.dtype, self.device, name)
@@ -320,13 +365,40 @@ class GaussianHMM(nn.Module):
         if T < 1:
             raise ShapeError(f"{name} has no time steps (T = 0); expected T >= 1")
         batch = x.shape[:-2]
-        lengths = inf._check_lengths(lengths, batch, T, x.device).reshape(-1)
-        xf = x.reshape(-1, T, self._D)
-        valid = inf._valid_mask(lengths, T)
+        lengths = inf.check_lengths(lengths, batch, T, x.device).reshape(-1)
+        N = int(np.prod(batch)) if len(batch) else 1
+        return x.reshape(N, T, self._D).contiguous(), lengths, batch
+
+    def _prepare(self, obs, lengths, name="obs"):
+        """-> zero-padded x in the internal layout (T, D, N), lengths (N,), valid (T, N), batch
+        shape."""
+        xf, lengths, batch = self._prepare_natural(obs, lengths, name)
+        T = xf.shape[1]
+        valid = inf.valid_mask(lengths, T)
         xt = inf.transpose_to_internal(xf)
         if bool((lengths < T).any()):
             xt = xt.masked_fill(~valid.unsqueeze(1), 0.0)
         return xt.contiguous(), lengths, valid, batch
+
+    def _split_concatenated(self, obs, lengths):
+        """hmmlearn's form: obs (sum T_i, D) with lengths (T_1, ...) summing to its rows -> a list of
+        sequences (and lengths None). Any other input is returned unchanged."""
+        if lengths is None or not hasattr(obs, "shape") or len(obs.shape) != 2:
+            return obs, lengths
+        Lc = _as_lengths(lengths)
+        if Lc is None or Lc.dim() != 1:
+            return obs, lengths
+        n = int(obs.shape[0])
+        if int(Lc.sum()) != n:
+            if Lc.numel() == 1:
+                return obs, lengths          # one padded (T, D) sequence with its true length
+            raise ShapeError(f"lengths sum to {int(Lc.sum())} but obs has {n} rows; for "
+                             f"concatenated sequences (hmmlearn's form) expected lengths that sum to "
+                             f"the number of rows of obs")
+        if bool((Lc < 1).any()):
+            raise ShapeError(f"lengths must be >= 1; got {Lc.tolist()}")
+        x = obs if torch.is_tensor(obs) else _as_tensor(obs, self.dtype, self.device, "obs")
+        return list(torch.split(x, Lc.tolist(), 0)), None
 
     def _pad_list(self, seqs, lengths):
         if lengths is not None:
@@ -350,11 +422,41 @@ class GaussianHMM(nn.Module):
             out[i, :s.shape[0]] = s
         return out, L
 
+    def _check_parameters(self):
+        """Refuse parameters that were tampered with (NaN/inf where numbers are needed), naming the
+        field: the setters validate, but the ``nn.Parameter``s can be written directly."""
+        with torch.no_grad():
+            for name, p, mask in (("log_startprob (startprob_)", self.log_startprob, self.startprob_mask),
+                                  ("log_transmat (transmat_)", self.log_transmat, self.transmat_mask)):
+                v = p.masked_fill(~mask, 0.0)
+                if bool(torch.isnan(v).any()) or bool((v == float("inf")).any()):
+                    raise ParameterError(f"{name} contains NaN or +inf at allowed entries; expected "
+                                         f"log-probabilities (finite or -inf)")
+                rows = v.masked_fill(~mask, _NEG_INF).amax(-1)
+                if bool((rows == _NEG_INF).any()):
+                    raise ParameterError(f"{name} gives zero probability to every allowed entry of a "
+                                         f"row; expected each row to have some mass")
+            for name, p in (("means (means_)", self.means), ("covars (covars_)", self.covars),
+                            ("log_weights (weights_)", self.log_weights)):
+                if name.startswith("log_weights") and self._M == 1:
+                    continue
+                if not bool(torch.isfinite(p).all()):
+                    raise ParameterError(f"{name} contains NaN or inf; expected finite numbers")
+
     def _check_result(self, res, xt, name="obs"):
-        if not bool(torch.isfinite(res).all()):
-            require_finite(xt.permute(2, 0, 1), name)  # report the index in the (N, T, D) layout
-            raise NonFiniteError("the log-likelihood is not finite although the observations are; "
-                                 "check the parameters (covariances too close to singular?)")
+        """Explain a non-finite result: bad parameters, bad observations, or observations so far from
+        every state that their log-densities overflow."""
+        if bool(torch.isfinite(res).all()):
+            return
+        self._check_parameters()
+        require_finite(xt.permute(2, 0, 1), name)  # report the index in the (N, T, D) layout
+        big = float(xt.detach().abs().amax()) if xt.numel() else 0.0
+        scale = float(self.means.detach().abs().amax()) + float(self.covars_.diagonal(
+            dim1=-2, dim2=-1).max().sqrt())
+        raise NonFiniteError(
+            f"{name}: the log-likelihood overflows: observations are too large / too far from every "
+            f"state (max |{name}| = {big:.3g}; the model's means and standard deviations are within "
+            f"{scale:.3g}); expected observations on the scale of the training data")
 
     # ------------------------------------------------------------------------------------------
     # inference
@@ -366,32 +468,44 @@ class GaussianHMM(nn.Module):
         lengths: (...,) integer true lengths, or None. Returns (...,) (nats). Differentiable w.r.t.
         obs and every parameter; the backward pass is the beta recursion.
         """
-        xt, lengths, valid, batch = self._prepare(obs, lengths)
+        self._check_parameters()
         needs_grad = torch.is_grad_enabled() and (
-            xt.requires_grad or any(p.requires_grad for p in self.parameters()))
+            (torch.is_tensor(obs) and obs.requires_grad)
+            or any(p.requires_grad for p in self.parameters()))
         if not needs_grad and self._M == 1:
-            res = self._log_prob_fused(xt, lengths)
-        else:
-            logB = self.emission_log_likelihood(xt)
-            lp, lA = self.log_params()
-            res = inf.forward_time_major(lp, lA, logB, lengths)
+            xf, lengths, batch = self._prepare_natural(obs, lengths)
+            if xf.shape[0] == 0:                   # an empty batch: an empty result
+                return torch.zeros(batch, dtype=self.dtype, device=self.device)
+            res = self._log_prob_fused(xf, lengths)
+            if not bool(torch.isfinite(res).all()):
+                xt, _, _, _ = self._prepare(xf, lengths)
+                self._check_result(res, xt)
+            return res.reshape(batch)
+        xt, lengths, valid, batch = self._prepare(obs, lengths)
+        if xt.shape[-1] == 0:
+            zero = self.means.sum() * 0.0 + (xt.sum() * 0.0 if xt.requires_grad else 0.0)
+            return zero.expand(batch).to(self.dtype)
+        logB = self.emission_log_likelihood(xt)
+        lp, lA = self.log_params()
+        res = inf.forward_time_major(lp, lA, logB, lengths)
         self._check_result(res.detach(), xt)
         return res.reshape(batch)
 
     @torch.no_grad()
-    def _log_prob_fused(self, xt, lengths):
-        """Inference-only log_prob: emissions computed step by step inside the recursion."""
+    def _log_prob_fused(self, xf, lengths):
+        """Inference-only log_prob of x (N, T, D): emissions computed step by step inside the
+        recursion, straight from the user layout."""
         D = self._D
         covars = self.covars.reshape(-1, D, D) if self.covariance_type == "full" \
             else self.covars.reshape(-1, D)
         U, const = precision_cholesky(covars, self.covariance_type)
         means = self.means.reshape(-1, D)
-        step = gaussian_log_density_stepper(xt, means, U, const)
+        step = gaussian_log_density_stepper_natural(xf, means, U, const)
         lp, lA = self.log_params()
 
         def full(idx):
-            return gaussian_log_density(xt[:, :, idx], means, U, const)
-        return inf.log_normalizer_stepped(lp, lA, step, xt.shape[0], self._K, lengths, full)
+            return gaussian_log_density(inf.transpose_to_internal(xf[idx]), means, U, const)
+        return inf.log_normalizer_stepped(lp, lA, step, xf.shape[1], self._K, lengths, full)
 
     def forward(self, obs, lengths=None) -> torch.Tensor:
         return self.log_prob(obs, lengths)
@@ -401,29 +515,35 @@ class GaussianHMM(nn.Module):
         return self.log_prob(obs, lengths).sum()
 
     def _loglik_tm(self, obs, lengths):
+        self._check_parameters()
         with torch.no_grad():
             xt, lengths, valid, batch = self._prepare(obs, lengths)
+            if xt.shape[-1] == 0:
+                return xt.new_zeros(xt.shape[0], self._K, 0), lengths, valid, batch
             logB = self.emission_log_likelihood(xt)
             if not bool(torch.isfinite(logB).all()):
-                require_finite(xt.permute(2, 0, 1), "obs")
+                self._check_result(logB, xt)
         return logB, lengths, valid, batch
 
     def posteriors(self, obs, lengths=None) -> torch.Tensor:
         """State marginals P(z_t = k | obs): (..., T, K), zero past each sequence's end."""
         logB, lengths, valid, batch = self._loglik_tm(obs, lengths)
+        if logB.shape[-1] == 0:
+            return torch.zeros(*batch, logB.shape[0], self._K, dtype=self.dtype, device=self.device)
         lp, lA = (t.detach() for t in self.log_params())
-        with torch.no_grad():
-            lat = inf._forward_tm(lp, lA, logB, lengths)
-            gamma, _ = inf._backward_tm(lp, lA, logB, lengths, lat)
-        return inf._from_internal(gamma, batch)
+        gamma, _, _ = inf.posteriors_time_major(lp, lA, logB, lengths, xi=None)
+        return inf.transpose_from_internal(gamma).reshape(*batch, *gamma.shape[:2])
 
     def viterbi(self, obs, lengths=None):
         """Most probable state paths: ``(paths (..., T) long, -1 past each end; log P(obs, path)
         (...,))``."""
         logB, lengths, valid, batch = self._loglik_tm(obs, lengths)
-        lp, lA = (t.detach() for t in self.log_params())
-        paths, logp = inf._viterbi_tm(lp, lA, logB, lengths)
         T = logB.shape[0]
+        if logB.shape[-1] == 0:
+            return (torch.zeros(*batch, T, dtype=torch.long, device=self.device),
+                    torch.zeros(batch, dtype=self.dtype, device=self.device))
+        lp, lA = (t.detach() for t in self.log_params())
+        paths, logp = inf.viterbi_time_major(lp, lA, logB, lengths)
         return paths.T.reshape(*batch, T), logp.reshape(batch)
 
     def predict(self, obs, lengths=None):
@@ -484,39 +604,53 @@ class GaussianHMM(nn.Module):
         return int(np.prod(s[:-1]))
 
     def bic(self, obs, lengths=None) -> float:
-        """-2 log L + p log(number of frames), p = free parameters only."""
+        """-2 log L + p log(number of frames), p = free parameters only. Needs at least one frame."""
         ll = float(self.score(obs, lengths).detach())
-        return -2 * ll + self.n_free_parameters() * math.log(self._n_frames(obs, lengths))
+        n = self._n_frames(obs, lengths)
+        if n < 1:
+            raise ShapeError("obs holds no frames; bic needs at least one sequence of length >= 1")
+        return -2 * ll + self.n_free_parameters() * math.log(n)
 
     def aic(self, obs, lengths=None) -> float:
-        """-2 log L + 2 p, p = free parameters only."""
+        """-2 log L + 2 p, p = free parameters only. Needs at least one frame."""
         ll = float(self.score(obs, lengths).detach())
+        if self._n_frames(obs, lengths) < 1:
+            raise ShapeError("obs holds no frames; aic needs at least one sequence of length >= 1")
         return -2 * ll + 2 * self.n_free_parameters()
 
     # ------------------------------------------------------------------------------------------
     # EM
     # ------------------------------------------------------------------------------------------
-    def fit(self, obs, lengths=None, n_iter: int = 100, tol: float = 1e-6, init="auto",
+    def fit(self, obs, lengths=None, n_iter: int = 100, tol: float = 1e-5, init="auto",
             n_init: int = 1, progress: bool = False) -> "GaussianHMM":
         """Baum-Welch EM (statistics in float64).
 
-        obs: (N, T, D) padded with ``lengths`` (N,), a single (T, D) sequence, or a list of (T_i, D).
-        n_iter: maximum EM iterations; tol: stop when the total log-likelihood gains less than tol.
-        init: "auto" (uniform time segmentation + segmental k-means for left-to-right topologies,
-        k-means for the others) or None (continue from the current parameters).
+        obs: (N, T, D) padded with ``lengths`` (N,), a single (T, D) sequence, a list of (T_i, D), or
+        hmmlearn's form: the sequences concatenated (sum T_i, D) with ``lengths`` (T_1, T_2, ...).
+        n_iter: maximum EM iterations. tol: stop when the mean log-likelihood per frame gains less than
+        tol nats in one iteration (the total gain divided by the number of frames; hmmlearn's ``tol`` is
+        on the total: pass ``hmmlearn_tol / n_frames`` for the same stopping rule; ``-inf`` runs all
+        n_iter). init: "auto" (uniform time segmentation + segmental k-means for left-to-right
+        topologies, k-means for the others) or None (continue from the current parameters).
         n_init: restarts from different initialisations (init="auto" only; seeds 0..n_init-1);
         the one with the best final log-likelihood is kept. progress: show a tqdm bar.
-        ``monitor_.history`` holds the log-likelihood before each M-step (hmmlearn convention).
+        ``monitor_.history`` holds the log-likelihood before each M-step (hmmlearn convention),
+        ``n_iter_`` the iterations run, ``converged_`` whether the tolerance (not n_iter) stopped EM.
         """
-        if not isinstance(n_iter, (int, np.integer)) or n_iter < 0:
+        if isinstance(n_iter, bool) or not isinstance(n_iter, (int, np.integer)) or n_iter < 0:
             raise ParameterError(f"n_iter must be an integer >= 0; got {n_iter!r}")
-        if not isinstance(n_init, (int, np.integer)) or n_init < 1:
+        if isinstance(n_init, bool) or not isinstance(n_init, (int, np.integer)) or n_init < 1:
             raise ParameterError(f"n_init must be an integer >= 1; got {n_init!r}")
-        if init not in ("auto", None):
+        if not (init is None or (isinstance(init, str) and init == "auto")):
             raise ParameterError(f"init must be 'auto' or None; got {init!r}")
-        tol = float(tol)
+        try:
+            tol = float(tol)
+        except (TypeError, ValueError):
+            raise ParameterError(f"tol must be a number (nats per frame); got {tol!r}") from None
         if math.isnan(tol):
-            raise ParameterError("tol must be a number; got NaN")
+            raise ParameterError("tol must be a number (nats per frame); got NaN")
+        if not isinstance(obs, (list, tuple)):
+            obs, lengths = self._split_concatenated(obs, lengths)
         if isinstance(obs, (list, tuple)):
             obs, lengths = self._pad_list(obs, lengths)
         obs = _as_tensor(obs, self.dtype, self.device, "obs")
@@ -553,10 +687,12 @@ class GaussianHMM(nn.Module):
             for name, p in self.named_parameters():
                 p.copy_(dict(cand.named_parameters())[name].to(p.dtype))
         self.monitor_ = mon
+        self.n_iter_ = mon.iter
+        self.converged_ = mon.converged_by_tol
         return self
 
     def _em(self, xt, L, valid, n_iter, tol, progress):
-        mon = ConvergenceMonitor(tol=tol, n_iter=n_iter)
+        mon = ConvergenceMonitor(tol=tol, n_iter=n_iter, n_frames=int(L.sum()))
         bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -591,11 +727,10 @@ class GaussianHMM(nn.Module):
         else:
             logB = lc
         lp, lA = self.log_params()
-        lat = inf._forward_tm(lp, lA, logB, L)
-        ll = lat.log_norm.sum()
         if not stats:
-            return ll
-        gamma, xi = inf._backward_tm(lp, lA, logB, L, lat)
+            return inf.forward_time_major(lp, lA, logB, L).sum()
+        gamma, xi, log_norm = inf.posteriors_time_major(lp, lA, logB, L, xi="sum")
+        ll = log_norm.sum()
         if Mx > 1:
             resp = ((lcw - logB.unsqueeze(2)).exp() * gamma.unsqueeze(2)).reshape(T, K * Mx, N)
         else:
@@ -697,8 +832,8 @@ class GaussianHMM(nn.Module):
                 means, covars, lab = self._segmental_kmeans(xt, x, L, valid, lab0, G)
                 U, c = precision_cholesky(covars, ctype)      # one Gaussian per state
                 lp, lA = self.log_params()
-                ll = float(inf._forward_tm(lp, lA, gaussian_log_density(xt, means, U, c), L,
-                                           store=False).log_norm.sum())
+                ll = float(inf.forward_time_major(lp, lA, gaussian_log_density(xt, means, U, c),
+                                                  L).sum())
                 if best is None or ll > best[0]:
                     best = (ll, means, covars, lab)
             _, means, covars, lab = best
@@ -739,7 +874,7 @@ class GaussianHMM(nn.Module):
             U, c = precision_cholesky(pooled.expand_as(covars).contiguous(), ctype)
             logB = gaussian_log_density(xt, means, U, c)            # (T, K, N)
             lp, lA = self.log_params()
-            newlab, _ = inf._viterbi_tm(lp, lA, logB, L)            # (T, N)
+            newlab, _ = inf.viterbi_time_major(lp, lA, logB, L)          # (T, N)
             if bool((torch.bincount(newlab[valid], minlength=K) == 0).any()):
                 break
             lab = newlab
@@ -788,6 +923,14 @@ class GaussianHMM(nn.Module):
         """Copy an hmmlearn ``GaussianHMM`` / ``GMMHMM`` ("full" or "diag"). The topology mask is
         the support of its ``transmat_``; allowed initial states are the support of ``startprob_``
         plus the states without incoming transitions."""
+        if not all(hasattr(model, a) for a in ("n_components", "covariance_type")):
+            raise IncompatibleError(f"from_hmmlearn expects an hmmlearn GaussianHMM or GMMHMM; got "
+                                    f"{type(model).__name__}")
+        missing = [a for a in ("startprob_", "transmat_", "means_", "covars_")
+                   if not _has_attr(model, a)]
+        if missing:
+            raise IncompatibleError(f"model: the hmmlearn model has no fitted parameters ({', '.join(missing)} "
+                                    f"missing); expected a fitted model (call its fit, or set them)")
         ctype = getattr(model, "covariance_type", None)
         if ctype not in ("full", "diag"):
             raise IncompatibleError(f"hmmlearn covariance_type {ctype!r} is not supported; expected "
