@@ -492,7 +492,7 @@ def report(results, meta) -> str:
              "values (model 2/3 IK-matched starts, elbow limits). With four components the basis explains "
              + ", ".join(f"{r['kind']}: " + "/".join(f"{100 * v:.1f}" for v in r["explained4"]) + " %"
                          for r in results) + " of the variance per joint.\n")
-    L.append("Robots (`torchmove/robots/README.md`): model 1 = `humanoid1` (0.28 / 0.29 m, the demonstrator's "
+    L.append("Robots (`robots/README.md`): model 1 = `humanoid1` (0.28 / 0.29 m, the demonstrator's "
              "proportions), model 2 = `humanoid2` (0.34 / 0.22 m, long upper arm), model 3 = `humanoid3` "
              "(0.22 / 0.36 m, long forearm), `kibo` (0.12 / 0.12 m, elbow <= 110 deg). The paper's Table I "
              "values are not available; these proportions are ours.\n")

@@ -29,7 +29,8 @@ N_STATES = defaults.N_STATES_BY_MOVEMENT
 N_COMPONENTS = defaults.N_COMPONENTS
 TIGHT_ELBOW = 0.35  # rad: an elbow limit that binds for the synthetic raises (their elbow peaks near 0.75 rad)
 VIA_TIME = 0.5      # normalised time of the demo's via-point request
-VIA_OFFSET = 0.15   # rad added to the mean demonstration's shoulder flexion at VIA_TIME
+VIA_DEMO = 1        # the via-point: shoulder flexion at VIA_TIME of this training demonstration (a value a
+                    # person did pass through, away from the mean)
 
 
 @dataclass
@@ -177,12 +178,13 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
         report.robots.append(_row(name, how, rep, interp, res))
 
     if _supports(generate, "via"):
-        # the mean demonstration's shoulder flexion at mid-movement, raised by VIA_OFFSET; other joints free
+        # one demonstration's shoulder flexion at mid-movement; other joints free
         s, g, how = boundary(model1)
         j = 1 if q.shape[-1] > 1 else 0
-        mid = prim.basis.mean_[int(round(VIA_TIME * (prim.M - 1)))].to(q.dtype)
+        k = int(round(VIA_TIME * (prim.M - 1)))
+        mid = prim.basis.mean_[k].to(q.dtype)
         via_q = torch.full_like(mid, float("nan"))
-        via_q[j] = mid[j] + VIA_OFFSET
+        via_q[j] = q[VIA_DEMO % q.shape[0], k, j]
         res = generate(prim, model1, s, g, via=[(VIA_TIME, via_q)], generator=torch.Generator().manual_seed(seed))
         name = f"humanoid1 via t={VIA_TIME:g}"
         optimised[name] = (model1, res, [(VIA_TIME, via_q)])
