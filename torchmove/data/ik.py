@@ -1,6 +1,6 @@
 """Closed-form inverse kinematics of the 4-DOF arm from shoulder / elbow / hand marker positions.
 
-The arm convention (see the project contract; base frame x forward, y left, z up, RIGHT arm, zero pose =
+The arm convention (the bundled robots' convention, robots/README.md: base frame x forward, y left, z up, RIGHT arm, zero pose =
 arm hanging straight down):
 
 * ``R1 = rot(-x, a)`` shoulder_abduction, ``R2 = rot(-y, f)`` shoulder_flexion, ``R3 = rot(z, r)``
@@ -115,7 +115,7 @@ def _rz(t: np.ndarray) -> np.ndarray:
 
 
 def arm_fk(q: Any, upper_arm: float = 0.28, forearm: float = 0.29) -> tuple[torch.Tensor, torch.Tensor]:
-    """Closed-form FK of the contract's 4-DOF arm (torch, differentiable, any batch shape).
+    """Closed-form FK of the 4-DOF arm of that convention (torch, differentiable, any batch shape).
 
     Args:
         q: (..., 4) joint angles (abduction, flexion, rotation, elbow), rad.

@@ -1,7 +1,7 @@
 """The synthetic demonstrator: humanlike repetitions of a gesture on the ``human_arm`` (4 DOF).
 
 ``synthetic(kind, n=50, seed=0, M=100)`` returns :class:`~torchmove.data.Demonstrations` with the joints
-``["shoulder_abduction", "shoulder_flexion", "shoulder_rotation", "elbow_flexion"]`` (rad; contract arm
+``["shoulder_abduction", "shoulder_flexion", "shoulder_rotation", "elbow_flexion"]`` (rad; the bundled robots' arm
 convention: x forward, y left, z up, right arm, zero pose hanging straight down; upper arm 0.28 m,
 forearm 0.29 m). It is the embedded default of ``torchmove demo`` and of tests that need many
 executions. Deterministic for a given ``seed`` (numpy ``default_rng``), and fast (a few ms).
