@@ -575,7 +575,8 @@ def _target_robot(args, prim):
             robot = robot.with_limits({elbow: (lo, args.elbow_limit)})
     if list(robot.joint_names) != list(prim.joint_names):
         raise _bad("--robot", f"{args.robot!r} has the joints {list(robot.joint_names)}",
-                   f"a robot with the primitive's joints {list(prim.joint_names)}")
+                   f"a robot with the primitive's joints {list(prim.joint_names)} (for another arm, retarget "
+                   f"the primitive first: MovementPrimitive.retarget(robot) in Python)")
     return robot
 
 
