@@ -61,8 +61,9 @@ from ..errors import GenerationWarning, IncompatibleError, ParameterError, Shape
 from .objective import fused_objective, gauss_newton_curvature, log_likelihood, log_likelihood_objective
 from .optim.adam import DEFAULT_LR, DEFAULT_STEPS as DEFAULT_ADAM_STEPS, optimise
 from .optim.quasi_newton import DEFAULT_STEPS as DEFAULT_QN_STEPS, FIRST_STEP, optimise_qn
-from .problem import build_problem, minimal_box_scale
-from .requests import check_options, parse_via, prepare
+from .optim.hand import HandPenalty
+from .problem import build_problem, feasibility_tol, minimal_box_scale
+from .requests import check_options, parse_via, parse_via_hand, prepare
 from .result import GenerationResult, assess, explain, merge_histories
 
 __all__ = ["generate", "solve", "METHODS", "DEFAULT_METHOD"]
@@ -73,7 +74,8 @@ DEFAULT_METHOD = "quasi-newton"
 
 def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
              init="interpolate", tol=1e-6, generator=None, progress=False, method=None,
-             fused: Optional[bool] = None, via=None, strict_box: bool = False) -> GenerationResult:
+             fused: Optional[bool] = None, via=None, strict_box: bool = False,
+             via_hand=None) -> GenerationResult:
     """Natural movements for B requests: the most likely basis combination under the constraints.
 
     Args:
@@ -106,12 +108,18 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             via-points), that request's box is widened by the smallest factor that can (``box_scale``,
             status "box_widened"); True: the box is never widened and such a request comes back infeasible
             ("goal_unreachable").
+        via_hand: task-space via-points ``[(t, xyz, tol), ...]``: t a normalised time in (0, 1), xyz (3,) or
+            (B, 3) the hand position (m) relative to the shoulder in the robot's base frame (as
+            :meth:`Robot.fk` returns it), tol > 0 (m). An augmented-Lagrangian term
+            (:class:`~torchmove.generation.optim.hand.HandPenalty`) drives the hand within tol of xyz at t;
+            a request where it ends farther comes back ``feasible=False``, status "via_unreachable"
+            (``via_hand_error``: the largest distance, m).
 
     Returns:
         :class:`GenerationResult` with q (B, M, J), weights (B, J, p + 1), log_likelihood (B,),
         boundary_error (B,), limit_violation (B,), feasible (B,), converged (B,), steps, history,
-        via_error (B,), status and reason (lists of B strings; :data:`~torchmove.generation.result.STATUSES`),
-        box_scale (B,). A :class:`~torchmove.errors.GenerationWarning` is issued once per call when some
+        via_error (B,), via_hand_error (B,), status and reason (lists of B strings;
+        :data:`~torchmove.generation.result.STATUSES`), box_scale (B,). A :class:`~torchmove.errors.GenerationWarning` is issued once per call when some
         request's status is not "ok".
 
     Infeasible requests (a boundary value outside the limits, a goal the weight box cannot reach, limits
@@ -120,13 +128,13 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
     """
     return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps, lr=lr,
                  init=init, tol=tol, generator=generator, progress=progress, method=method, fused=fused, via=via,
-                 strict_box=strict_box)
+                 strict_box=strict_box, via_hand=via_hand)
 
 
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
           history="log_likelihood", method=None, fused: Optional[bool] = None, via=None,
-          strict_box: bool = False) -> GenerationResult:
+          strict_box: bool = False, via_hand=None) -> GenerationResult:
     """:func:`generate` with a pluggable objective.
 
     ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx (A,)) -> (A,)`` (minimised);
@@ -155,6 +163,7 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     B, J = qs.shape
     dtype, device = qs.dtype, qs.device
     via_t, via_q = parse_via(via, B, J, dtype, device)
+    hand_t, hand_x, hand_tol = parse_via_hand(via_hand, B, dtype, device)
     M = int(primitive.M)
     p = int(basis.n_components)
     duration = float(getattr(primitive, "duration", 1.0))
@@ -169,6 +178,7 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                request_steps=torch.zeros(B, dtype=torch.long, device=device),
                objective=torch.zeros(B, dtype=dtype, device=device),
                via_error=torch.zeros(B, dtype=dtype, device=device),
+               via_hand_error=torch.zeros(B, dtype=dtype, device=device),
                box_scale=torch.ones(B, dtype=dtype, device=device))
     status, reason = [""] * B, [""] * B
     histories, n_steps = [], 0
@@ -194,9 +204,11 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
         u0 = _initial(prob, basis, init_g, generator, gi.numel())
         objective = factory(primitive, rb)
         hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
+        hand = None if hand_t is None else HandPenalty(prob, basis, rb, hand_t, hand_x[gi], hand_tol,
+                                                       feasibility_tol(dtype))
         if method == "adam":
             res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                           history_fn=hist_fn)
+                           history_fn=hist_fn, hand=hand)
         else:
             paper = objective_factory is None
             fast = fused_objective(primitive, rb) if paper and fused is not False else None
@@ -207,7 +219,7 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                                         "fused=None or False")
             curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
             res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                              history_fn=hist_fn, curvature=curv, fused=fast)
+                              history_fn=hist_fn, curvature=curv, fused=fast, hand=hand)
         with torch.no_grad():
             wts = prob.weights(res.u)
             q = basis.trajectory(wts).to(dtype)
@@ -215,9 +227,15 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
             checks = assess(log_likelihood(primitive.hmm, rb, q, duration), q, prob.q_start, prob.q_goal,
                             lim[gi, :, 0], lim[gi, :, 1], res.empty, q_via,
                             None if via_q is None else via_q[gi])
+            if hand_t is not None:   # the raw hand distances at the via-point times
+                q_hand = basis.trajectory(wts, t=hand_t).to(dtype)
+                dist = (rb.fk(q_hand) - hand_x[gi]).norm(dim=-1)                 # (A, V)
+                checks["via_hand_error"] = dist.amax(-1)
+                checks["feasible"] = checks["feasible"] & (dist <= hand_tol).all(-1)
             bs = torch.ones_like(checks["boundary_error"]) if prob.box_scale is None else prob.box_scale
             st_g, re_g = explain(list(primitive.joint_names), q, prob.q_start, prob.q_goal, lim[gi, :, 0],
-                                 lim[gi, :, 1], checks, bs, via_t, None if via_q is None else via_q[gi], q_via)
+                                 lim[gi, :, 1], checks, bs, via_t, None if via_q is None else via_q[gi], q_via,
+                                 hand_t, None if hand_t is None else dist, hand_tol)
         for i_, b_ in enumerate(gi.tolist()):
             status[b_], reason[b_] = st_g[i_], re_g[i_]
         out["box_scale"][gi] = bs

@@ -10,7 +10,7 @@ import torch
 
 from ..errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError, require_finite
 
-__all__ = ["prepare", "check_options", "parse_via", "MAX_DELTA"]
+__all__ = ["prepare", "check_options", "parse_via", "parse_via_hand", "MAX_DELTA"]
 
 MAX_DELTA = 1e3   # largest weight-box margin accepted
 
@@ -124,6 +124,48 @@ def parse_via(via, B: int, J: int, dtype, device):
         times.append(float(t))
         values.append(qt.expand(B, J))
     return (torch.tensor(times, dtype=dtype, device=device), torch.stack(values, 1).contiguous())
+
+
+def parse_via_hand(via_hand, B: int, dtype, device):
+    """Task-space via-points ``[(t, xyz, tol), ...]`` -> times (V,), targets (B, V, 3) and tolerances (V,),
+    or (None, None, None) for None / an empty list. t: a number in (0, 1) (normalised time); xyz: (3,) or
+    (B, 3) hand position (m) relative to the shoulder in the robot's base frame (as ``Robot.fk`` returns
+    it); tol: a finite number > 0 (m)."""
+    if via_hand is None:
+        return None, None, None
+    if isinstance(via_hand, (str, bytes)) or not hasattr(via_hand, "__iter__"):
+        raise ParameterError(f"via_hand is {type(via_hand).__name__}; expected a list of (t, xyz, tol) triples "
+                             f"with t in (0, 1), xyz of shape (3,) or ({B}, 3) (m) and tol > 0 (m)")
+    via_hand = list(via_hand)
+    if not via_hand:
+        return None, None, None
+    times, targets, tols = [], [], []
+    for i, item in enumerate(via_hand):
+        if not isinstance(item, (tuple, list)) or len(item) != 3:
+            raise ParameterError(f"via_hand[{i}] is {item!r}; expected a triple (t, xyz, tol)")
+        t, xyz, tol = item
+        if torch.is_tensor(t) and t.numel() == 1:
+            t = float(t)
+        if isinstance(t, bool) or not isinstance(t, Real) or not math.isfinite(float(t)) or not 0 < float(t) < 1:
+            raise ParameterError(f"via_hand[{i}] has time {t!r}; expected a normalised time strictly between 0 "
+                                 f"and 1")
+        if torch.is_tensor(tol) and tol.numel() == 1:
+            tol = float(tol)
+        if isinstance(tol, bool) or not isinstance(tol, Real) or not math.isfinite(float(tol)) or not float(tol) > 0:
+            raise ParameterError(f"via_hand[{i}] has tolerance {tol!r}; expected a finite distance > 0 (m)")
+        x = _as_tensor(xyz, f"via_hand[{i}] position", dtype, device)
+        if x.dim() == 1:
+            x = x[None]
+        if x.dim() != 2 or x.shape[-1] != 3 or x.shape[0] not in (1, B):
+            raise ShapeError(f"via_hand[{i}] position has shape {tuple(x.shape)}; expected (3,) or ({B}, 3) "
+                             f"hand positions (m) relative to the shoulder, base frame")
+        if not bool(torch.isfinite(x).all()):
+            raise NonFiniteError(f"via_hand[{i}] position contains NaN or inf; expected finite coordinates (m)")
+        times.append(float(t))
+        targets.append(x.expand(B, 3))
+        tols.append(float(tol))
+    return (torch.tensor(times, dtype=dtype, device=device), torch.stack(targets, 1).contiguous(),
+            torch.tensor(tols, dtype=dtype, device=device))
 
 
 def check_options(method, steps, lr, tol, init, generator, methods) -> None:

@@ -20,7 +20,8 @@ STATUSES = {
                        "(1e-4 rad in float64) somewhere",
     "start_outside_limits": "a start value lies outside its joint limits (the movement starts there anyway)",
     "goal_outside_limits": "a goal value lies outside its joint limits (the movement ends there anyway)",
-    "via_unreachable": "a via-point cannot be met by any weights (that joint was left free at that time)",
+    "via_unreachable": "a via-point cannot be met by any weights (that joint was left free at that time), or "
+                       "the hand ends farther than tol from a task-space via-point (via_hand)",
     "goal_unreachable": "strict_box=True and the goal cannot be reached inside the weight box",
     "not_finite": "the movement or its log-likelihood is not finite",
 }
@@ -46,6 +47,8 @@ class GenerationResult:
         request_steps: (B,) iterations each request ran before it was frozen.
         objective: (B,) final objective value (−log_likelihood / M for :func:`generate`).
         via_error: (B,) max |q(t_v) − q_v| over the joint-space via-points (rad; 0 without via-points).
+        via_hand_error: (B,) max over the task-space via-points of the distance ‖fk(q(t)) − xyz‖ (m; 0
+            without them). A request whose distance exceeds a via-point's tol is infeasible.
         status: list of B strings from :data:`STATUSES` (the first that applies, in that order of
             severity: "not_finite", "start_outside_limits", "goal_outside_limits", "via_unreachable",
             "goal_unreachable", "limits_violated", "box_widened", "ok").
@@ -68,6 +71,7 @@ class GenerationResult:
     status: Optional[list] = None
     reason: Optional[list] = None
     box_scale: Optional[torch.Tensor] = None
+    via_hand_error: Optional[torch.Tensor] = None
 
     def __len__(self) -> int:
         return int(self.q.shape[0])
@@ -118,9 +122,11 @@ def merge_histories(histories: list, n_steps: int) -> list:
 
 def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale: torch.Tensor,
             via_t: Optional[torch.Tensor] = None, via_q: Optional[torch.Tensor] = None,
-            q_via: Optional[torch.Tensor] = None) -> tuple:
+            q_via: Optional[torch.Tensor] = None, hand_t: Optional[torch.Tensor] = None,
+            hand_dist: Optional[torch.Tensor] = None, hand_tol: Optional[torch.Tensor] = None) -> tuple:
     """Per-request (status, reason) lists for B requests (see :data:`STATUSES`), from the trajectories q
-    (B, M, J), the requests (B, J), the checks of :func:`assess` and the box factors (B,)."""
+    (B, M, J), the requests (B, J), the checks of :func:`assess` and the box factors (B,); for task-space
+    via-points their times hand_t (V,), the distances hand_dist (B, V) and tolerances hand_tol (V,) (m)."""
     dtype = q.dtype
     B = q.shape[0]
     finite = torch.isfinite(q).flatten(1).all(-1) & torch.isfinite(checks["log_likelihood"])
@@ -131,6 +137,8 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
     goal_bad = checks["boundary_error"] > btol
     lim_bad = checks["limit_violation"] > feasibility_tol(dtype)
     widened = box_scale > 1
+    hand_bad = (torch.zeros(B, dtype=torch.bool, device=q.device) if hand_t is None
+                else (hand_dist > hand_tol).any(-1))
     status, reason = [], []
     for b in range(B):
         if not bool(finite[b]):
@@ -149,6 +157,13 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
             why = (f"via-point at t = {float(via_t[v_]):.4g}: joint {joint_names[j]!r} should be "
                    f"{float(via_q[b, v_, j]):.4g} rad but no weights reach it (it ends at "
                    f"{float(q_via[b, v_, j]):.4g} rad)")
+        elif bool(hand_bad[b]):
+            over = hand_dist[b] - hand_tol
+            v_ = int(over.argmax())
+            st = "via_unreachable"
+            why = (f"task-space via-point via_hand[{v_}] at t = {float(hand_t[v_]):.4g}: the hand ends "
+                   f"{float(hand_dist[b, v_]):.4g} m from its target, more than the tolerance "
+                   f"{float(hand_tol[v_]):.4g} m")
         elif bool(goal_bad[b]):
             e_ = (q[b, -1] - q_goal[b]).abs()
             j = int(e_.argmax())

@@ -39,7 +39,8 @@ POLISH_LR_END = 1e-5        # (x lr0) polish ends when the step is this small
 
 def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
              u0: torch.Tensor, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, tol: float = 1e-6,
-             feas_tol: Optional[float] = None, progress: bool = False, history_fn=None) -> OptimiseOutput:
+             feas_tol: Optional[float] = None, progress: bool = False, history_fn=None,
+             hand=None) -> OptimiseOutput:
     """Projected Adam (tangent coordinates) with an augmented-Lagrangian joint-limit term, per request.
 
     Args:
@@ -51,6 +52,8 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
         tol: relative improvement below which a step counts as "no progress" (for the lr decay).
         feas_tol: joint-limit tolerance (rad); default 1e-4 (float64) / 1e-3 (float32).
         history_fn: maps the (B,) current objective to the value logged per step (default: its mean).
+        hand: a :class:`~torchmove.generation.optim.hand.HandPenalty` (task-space via-points) or None: its
+            term shares the limit penalty's weight and plateau updates.
     """
     B = u0.shape[0]
     dtype, device = u0.dtype, u0.device
@@ -96,6 +99,11 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             gcon = problem.constraint(q.detach(), idx)
             viol = gcon.clamp(min=0).amax((-3, -2, -1))
             grad_u = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
+            if hand is not None:   # task-space via-points: closed-form term, same weight and update points
+                hv, hg, hviol = hand.evaluate(ua.detach(), idx, wa)
+                total = total + hv
+                grad_u = grad_u + hg.reshape(grad_u.shape)
+                viol = torch.maximum(viol, hviol)
             N = problem.tangent(idx)
             grad = (N * grad_u[..., None]).sum(-2)                        # tangent coordinates
             best.update(idx, ua.detach(), obj, viol)
@@ -137,6 +145,9 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             upd = event & infeas
             # PHR multiplier update at every plateau (also shrinks the multipliers of inactive limits)
             nu[idx] = torch.where(event[:, None, None, None], pen.updated_multipliers(gcon, wa, nua), nua)
+            if hand is not None and bool(event.any()):
+                ev = event.nonzero().flatten()
+                hand.update_multipliers(ua.detach()[ev], idx[ev], wa[ev])
             grow = upd & (viol > 0.25 * last_viol[idx]) & (wa < PENALTY_MAX)
             w[idx] = pen.grown(wa, grow)
             last_viol[idx] = torch.where(upd, viol, last_viol[idx])

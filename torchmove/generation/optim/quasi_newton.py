@@ -117,7 +117,7 @@ class _State:
 def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], u0: torch.Tensor,
                 steps: int = DEFAULT_STEPS, lr: float = FIRST_STEP, tol: float = 1e-6,
                 feas_tol: Optional[float] = None, progress: bool = False, history_fn=None, curvature=None,
-                fused=None) -> OptimiseOutput:
+                fused=None, hand=None) -> OptimiseOutput:
     """Projected BFGS with the augmented-Lagrangian joint-limit term, per request (see the module doc).
 
     Same arguments and result as :func:`torchmove.generation.optim.adam.optimise`; ``steps`` caps the
@@ -127,6 +127,9 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     :func:`~torchmove.generation.objective.gauss_newton_curvature`), None for a multiple of the identity.
     ``fused``: a :class:`~torchmove.generation.objective.FusedObjective` computing the same objective in
     the batch-last layout (then ``objective`` is not called).
+    ``hand``: a :class:`~torchmove.generation.optim.hand.HandPenalty` (task-space via-points) or None; its
+    term shares the limit penalty's weight and multiplier-update points, and its violation (scaled to the
+    feasibility tolerance) counts with the limits' one.
     """
     B, J, p = u0.shape
     n = J * p
@@ -157,7 +160,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
         A = idx.numel()
         ut = st.u_try[idx]
         wa = pen.w[idx]
-        obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa)
+        obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa, hand)
         with torch.no_grad():
             finite = torch.isfinite(total)
             req_steps[idx] += 1
@@ -218,6 +221,8 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 nu_h = pen.nu[idx[hr]]
                 Ht = Hk.clone()
                 Ht[hr] = Hk[hr] + pen.hessian(gcon_h, wa[hr], nu_h)
+            if hand is not None:   # its Gauss-Newton Hessian at the current point
+                Ht = Ht + hand.evaluate(u_new, idx, wa, hessian=True)[3]
             dn = newton_step(problem, u_new, g_new, Ht, act, idx)
             # --- step radius: shrinks to the length of a step accepted after backtracking, grows after a
             # full step that the radius had cut (no repeated long rejected trials in a bad model)
@@ -244,6 +249,9 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 nu_r = pen.updated_multipliers(gcon_h[sel], wa[hr[sel]], nu_h[sel])
                 pen.nu[ri] = nu_r
                 pen.nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
+                if hand is not None:
+                    hi_ = al_upd.nonzero().flatten()
+                    hand.update_multipliers(u_new[hi_], idx[hi_], wa[hi_])
             w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * pen.last_viol[idx]))
             pen.last_viol[idx] = torch.where(al_upd, viol_cur, pen.last_viol[idx])
             finish = inner & ~al_upd
@@ -268,9 +276,14 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 g_new = g_new.clone()
                 f_new[ai] = fo_new[ai] + pv
                 g_new[ai] = go_new[ai] + problem.grad_u(gpq).reshape(-1, n)
+                Ht_a = Hk[ai] + pen.hessian(problem.constraint(qa, ri), w_a, nu_a)
+                if hand is not None:
+                    hv, hg, _, hH = hand.evaluate(ua_, ri, w_a, hessian=True)
+                    f_new[ai] = f_new[ai] + hv
+                    g_new[ai] = g_new[ai] + hg
+                    Ht_a = Ht_a + hH
                 ga = g_new[ai]
                 act_a = active_set(problem, ua_, ga.reshape(-1, J, p), ri, eps[ai])
-                Ht_a = Hk[ai] + pen.hessian(problem.constraint(qa, ri), w_a, nu_a)
                 ra = rad[ai]
                 dn_a = _cap(newton_step(problem, ua_, ga, Ht_a, act_a, ri), ra)
                 one = torch.ones_like(ra)
@@ -319,7 +332,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                           converged=converged, steps=k, request_steps=req_steps, history=hist)
 
 
-def _evaluate(problem, objective, fused, pen, ut, idx, wa):
+def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
     """Objective, penalised objective and their gradients (A, n) at the trial points ut (A, J, p), and
     the joint-limit violation (A,). The penalty is exactly 0 (value, gradient, Hessian) while no limit is
     violated and ν = 0, so it is only computed on the other rows."""
@@ -361,6 +374,11 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa):
             total[pr] = obj[pr] + pv
             gt = gobj.clone()
             gt[pr] = problem.grad_u(gq_pr + gpq).reshape(-1, n)
+    if hand is not None:   # the hand via-point term on every row (gobj stays the objective's: BFGS models it)
+        hv, hg, hviol = hand.evaluate(ut, idx, wa)
+        total = total + hv
+        gt = gt + hg
+        viol = torch.maximum(viol, hviol)
     return obj, gobj, total, gt, viol
 
 
