@@ -83,7 +83,8 @@ def test_met_via_point_inside_tolerance_changes_little(setup):
     res = generate(prim, robot, qs, qg, joint_limits=lim, via_hand=[(T_VIA, near, 0.05)])
     assert res.feasible.all()
     torch.testing.assert_close(res.q, free.q, atol=1e-5, rtol=0)
-    torch.testing.assert_close(res.log_likelihood, free.log_likelihood, atol=1e-6, rtol=0)
+    # relative to the optimiser's own stopping tolerance (1e-6 relative improvement): the same optimum
+    torch.testing.assert_close(res.log_likelihood, free.log_likelihood, atol=0, rtol=1e-7)
 
 
 def test_unreachable_hand_via_point_is_reported_and_others_unaffected(setup):
