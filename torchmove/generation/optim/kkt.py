@@ -95,19 +95,8 @@ def kkt_step(H, g, free, bind_s, a, gs):
     R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
     R[:, jj, :, 1 + jj] = v.transpose(0, 1)
     R[:, jj, :, 1 + J + jj] = w.transpose(0, 1)
-    R = R.view(A, n, 1 + 2 * J)
-    C = R[..., 1:]
-    X = torch.cholesky_solve(R, L)
-    Xg, XC = X[..., :1], X[..., 1:]
-    S = C.transpose(1, 2) @ XC                         # (A, 2J, 2J)
     unused = torch.cat([(v * v).sum(-1) == 0, (w * w).sum(-1) == 0], -1)
-    S.diagonal(dim1=-2, dim2=-1).add_(unused.to(dt))
-    LS, info_s = torch.linalg.cholesky_ex(S)
-    bad = bad | (info_s != 0)
-    mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
-    d = -(Xg + XC @ mu)[..., 0]
-    ok = ~bad & torch.isfinite(d).all(-1)
-    return torch.where(ok[:, None], d, -pg.reshape(A, n))
+    return _schur_step(R.view(A, n, 1 + 2 * J), L, unused, bad, pg.reshape(A, n))
 
 
 def newton_step(problem, u, g, H, act, idx):
@@ -197,16 +186,23 @@ def _kkt_step_rows(H, g, free, bind_s, E, gs):
     R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
     for i in range(k1):
         R[:, jj, :, 1 + i * J + jj] = Q[:, :, i, :].transpose(0, 1)
-    R = R.view(A, n, 1 + k1 * J)
+    unused = ((Q * Q).sum(-1) == 0).transpose(1, 2).reshape(A, k1 * J)
+    return _schur_step(R.view(A, n, 1 + k1 * J), L, unused, bad, pg.reshape(A, n))
+
+
+def _schur_step(R: torch.Tensor, L: torch.Tensor, unused: torch.Tensor, bad: torch.Tensor,
+                pg: torch.Tensor) -> torch.Tensor:
+    """The KKT step from the Cholesky factor L (A, n, n) of the free block and R = [g | C] (A, n, 1 + m)
+    (gradient, constraint columns): Schur complement S = C^T H^-1 C (unused rows get a unit diagonal),
+    multipliers, step; rows whose factorisations failed or whose step is not finite take -pg (A, n)."""
     C = R[..., 1:]
     X = torch.cholesky_solve(R, L)
     Xg, XC = X[..., :1], X[..., 1:]
-    S = C.transpose(1, 2) @ XC
-    unused = ((Q * Q).sum(-1) == 0).transpose(1, 2).reshape(A, k1 * J)
-    S.diagonal(dim1=-2, dim2=-1).add_(unused.to(dt))
+    S = C.transpose(1, 2) @ XC                         # (A, m, m)
+    S.diagonal(dim1=-2, dim2=-1).add_(unused.to(S.dtype))
     LS, info_s = torch.linalg.cholesky_ex(S)
     bad = bad | (info_s != 0)
     mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
     d = -(Xg + XC @ mu)[..., 0]
     ok = ~bad & torch.isfinite(d).all(-1)
-    return torch.where(ok[:, None], d, -pg.reshape(A, n))
+    return torch.where(ok[:, None], d, -pg)
