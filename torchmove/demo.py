@@ -7,7 +7,11 @@
    movement (paper Sec. III-B) for the mean demonstration's start/goal -- carried to each robot by
    matching the normalised hand position (the paper's request for models 2 and 3) when this build has
    ``torchmove.match_boundary``, else the same joint values -- and, when ``generate`` takes ``via=``, one
-   request with a joint-space via-point;
+   request with a joint-space via-point: one training demonstration's own start, goal and the shoulder
+   flexion it passed through at mid-movement (a via-point belongs with the boundary values of the movement
+   it was taken from: in the figure "3" the mid-movement shoulder flexion is almost fixed by the start and
+   goal, so with the mean start/goal the weight box cannot reach one person's value; the report shows the
+   range it can reach);
 4. compare the optimised movement with the minimum hand/joint velocity/acceleration criteria (Sec. IV-D);
 5. solve a batch of random requests for all robots in one call and time it;
 6. save the primitive and a figure.
@@ -29,8 +33,9 @@ N_STATES = defaults.N_STATES_BY_MOVEMENT
 N_COMPONENTS = defaults.N_COMPONENTS
 TIGHT_ELBOW = 0.35  # rad: an elbow limit that binds for the synthetic raises (their elbow peaks near 0.75 rad)
 VIA_TIME = 0.5      # normalised time of the demo's via-point request
-VIA_DEMO = 1        # the via-point: shoulder flexion at VIA_TIME of this training demonstration (a value a
-                    # person did pass through, away from the mean)
+VIA_DEMO = 1        # the via-point request: this training demonstration's start, goal and its shoulder flexion
+                    # at VIA_TIME (a movement a person did make, away from the mean)
+VIA_JOINT = 1       # the via-point's joint (shoulder flexion on the bundled arms)
 
 
 @dataclass
@@ -49,6 +54,7 @@ class DemoReport:
     figure: str | None = None
     primitive_path: str | None = None
     notes: list = field(default_factory=list)       # what this build could not show (no via=, no matching)
+    via: dict = field(default_factory=dict)         # the via-point request: demo, joint, t, value, reachable ranges
 
     def render(self) -> str:
         t = self.training
@@ -68,6 +74,14 @@ class DemoReport:
                          f"{r['status']:<12}")
         lines += ["request: joint = the mean demonstration's start/goal joint values; hand-matched = carried to the "
                   "robot by matching the normalised hand position; via = with a joint-space via-point"]
+        if self.via:
+            v = self.via
+            lines.append(f"via: demonstration {v['demo']}'s own start/goal ({v['how']}) and the {v['joint']} it passed "
+                         f"through at t = {v['t']:g}, {v['value']:.4f} rad")
+            if "range" in v:
+                (a, b), (c, d) = v["range"], v["range_mean"]
+                lines.append(f"     the weight box reaches {v['joint']} in [{a:.4f}, {b:.4f}] rad at t = {v['t']:g} "
+                             f"with these boundary values, [{c:.4f}, {d:.4f}] rad with the mean start/goal")
         if self.criteria:
             lines += ["", "other criteria on humanoid1 (log-likelihood of the resulting hand path):",
                       "  " + "  ".join(f"{k} {v:.1f}" for k, v in self.criteria.items())]
@@ -153,12 +167,7 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
 
     def boundary(robot):
         """The request for ``robot``: the mean demonstration's start/goal, hand-matched when possible."""
-        if match is None or robot.name == DEMONSTRATOR:
-            return q_start, q_goal, "joint"
-        with torch.no_grad():
-            m = match(torch.stack([q_start, q_goal]), human, robot)
-            m = torch.as_tensor(getattr(m, "q", m), dtype=q.dtype)  # a Match(q, residual) or q
-        return m[0], m[1], "hand-matched"
+        return _boundary_of(match, human, robot, q_start, q_goal)
 
     targets = [(name, robots.load(name)) for name in ROBOTS]
     model1 = robots.load("humanoid1")
@@ -178,19 +187,21 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
         report.robots.append(_row(name, how, rep, interp, res))
 
     if _supports(generate, "via"):
-        # one demonstration's shoulder flexion at mid-movement; other joints free
-        s, g, how = boundary(model1)
-        j = 1 if q.shape[-1] > 1 else 0
-        k = int(round(VIA_TIME * (prim.M - 1)))
-        mid = prim.basis.mean_[k].to(q.dtype)
-        via_q = torch.full_like(mid, float("nan"))
-        via_q[j] = q[VIA_DEMO % q.shape[0], k, j]
+        # one demonstration's own start/goal and its shoulder flexion at mid-movement; other joints free
+        d_via = VIA_DEMO % q.shape[0]
+        j = VIA_JOINT if q.shape[-1] > VIA_JOINT else 0
+        s, g, how = _boundary_of(match, human, model1, q[d_via, 0], q[d_via, -1])
+        via_q = torch.full_like(q_start, float("nan"))
+        via_q[j] = _at_time(q[d_via, :, j], VIA_TIME)
         res = generate(prim, model1, s, g, via=[(VIA_TIME, via_q)], generator=torch.Generator().manual_seed(seed))
         name = f"humanoid1 via t={VIA_TIME:g}"
         optimised[name] = (model1, res, [(VIA_TIME, via_q)])
         rep = baselines.replay(prim, model1, q)
         interp = baselines.interpolate(prim, model1, s, g)
         report.robots.append(_row(name, "via", rep, interp, res))
+        report.via = {"demo": d_via, "joint": prim.joint_names[j], "t": VIA_TIME, "value": float(via_q[j]),
+                      "how": how}
+        report.via.update(_via_ranges(prim, model1, torch.stack([s, s1]), torch.stack([g, g1]), j))
     else:
         report.notes.append("this build's generate has no via= argument: the via-point request is not shown")
 
@@ -226,6 +237,40 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
     if plot:
         report.figure = str(_figure(prim, q, optimised, report, out / f"{kind}.png"))
     return report
+
+
+def _boundary_of(match, human, robot, q_s, q_g):
+    """(start, goal, how) of the demonstrator's joint values q_s, q_g carried to ``robot``."""
+    if match is None or robot.name == DEMONSTRATOR:
+        return q_s, q_g, "joint"
+    with torch.no_grad():
+        m = match(torch.stack([q_s, q_g]), human, robot)
+        m = torch.as_tensor(getattr(m, "q", m), dtype=q_s.dtype)
+    return m[0], m[1], "hand-matched"
+
+
+def _at_time(x: torch.Tensor, t: float) -> torch.Tensor:
+    """The value at normalised time t of a trajectory x (M,) sampled at t_k = k / (M - 1) (linear
+    interpolation)."""
+    pos = t * (x.shape[0] - 1)
+    k = min(int(math.floor(pos)), x.shape[0] - 2)
+    w = pos - k
+    return (1 - w) * x[k] + w * x[k + 1]
+
+
+def _via_ranges(prim, robot, q_s, q_g, j) -> dict:
+    """The values joint j can take at VIA_TIME inside the weight box for the boundary values q_s, q_g (2, J)
+    (the via request's and the mean's): {"range": (lo, hi), "range_mean": (lo, hi)} (rad); {} when this
+    build cannot compute them."""
+    try:
+        from .generation.feasible import reachable_range
+        from .generation.problem import build_problem
+    except ImportError:
+        return {}
+    lim = robot.joint_limits.to(q_s.dtype)
+    prob = build_problem(prim.basis, q_s, q_g, lim[:, 0].expand(2, -1), lim[:, 1].expand(2, -1), defaults.DELTA)
+    rr = reachable_range(prob, prim.basis, VIA_TIME)[:, j]
+    return {"range": tuple(rr[0].tolist()), "range_mean": tuple(rr[1].tolist())}
 
 
 def _row(name, how, rep, interp, res) -> dict:
