@@ -63,7 +63,12 @@ def main(argv=None):
     ap.add_argument("--quality-requests", type=int, default=200)
     ap.add_argument("--method", default=None, choices=["quasi-newton", "adam"],
                     help="generate()'s optimiser (default: generate's default, quasi-newton)")
+    ap.add_argument("--defaults", action="store_true", help="only the library-defaults measurement (issue 11): "
+                    "benchmarks/generate_defaults.py, 1,000 requests at 0.05 and 0.2 rad noise")
     args = ap.parse_args(argv)
+    if args.defaults:   # benchmarks/ is on sys.path when this file runs as a script
+        from generate_defaults import main as defaults_main
+        return defaults_main(["--quick"] if args.quick else [])
     print("command:", " ".join(["python"] + sys.argv), flush=True)
     print(f"torch {torch.__version__}, float64, CPU, method {args.method or 'default'}", flush=True)
     from torchmove.baselines import slsqp

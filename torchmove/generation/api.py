@@ -63,6 +63,7 @@ from .optim.adam import DEFAULT_LR, DEFAULT_STEPS as DEFAULT_ADAM_STEPS, optimis
 from .optim.quasi_newton import DEFAULT_STEPS as DEFAULT_QN_STEPS, FIRST_STEP, optimise_qn
 from .optim.hand import HandPenalty
 from .problem import build_problem, feasibility_tol, minimal_box_scale
+from .feasible import explain_limits
 from .requests import check_options, parse_via, parse_via_hand, prepare
 from .result import GenerationResult, assess, explain, merge_histories
 
@@ -236,6 +237,8 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
             st_g, re_g = explain(list(primitive.joint_names), q, prob.q_start, prob.q_goal, lim[gi, :, 0],
                                  lim[gi, :, 1], checks, bs, via_t, None if via_q is None else via_q[gi], q_via,
                                  hand_t, None if hand_t is None else dist, hand_tol)
+            # "limits_violated": does any movement in the box meet the limits (an LP per violated joint)?
+            re_g = explain_limits(prob, list(primitive.joint_names), q, st_g, re_g, feasibility_tol(dtype))
         for i_, b_ in enumerate(gi.tolist()):
             status[b_], reason[b_] = st_g[i_], re_g[i_]
         out["box_scale"][gi] = bs

@@ -25,7 +25,7 @@ from typing import Optional
 
 import torch
 
-__all__ = ["least_violation", "interior_point"]
+__all__ = ["least_violation", "interior_point", "reachable_range", "explain_limits"]
 
 
 def _joint_lp(problem, b: int, j: int, t_min: float):
@@ -89,6 +89,34 @@ def least_violation(problem, rows: Optional[torch.Tensor] = None) -> torch.Tenso
     for i, b in enumerate(rows.tolist()):
         for j in range(J):
             out[i, j] = _joint_lp(problem, b, j, 0.0)[0]
+    return out
+
+
+def explain_limits(problem, joint_names, q: torch.Tensor, status: list, reason: list, tol: float) -> list:
+    """The reasons of the "limits_violated" requests, completed by the LP of the module doc: either no
+    movement in the (widened) weight box meets the limits (the least violation any weights reach is more
+    than ``tol``), or one does and the optimiser missed it. Only the joints whose limits the result q
+    (B, M, J) violates by more than ``tol`` are checked (for the other joints q itself meets them: the
+    joints are independent in the constraints). Returns the new list of B reasons."""
+    out = list(reason)
+    bad = [b for b, st in enumerate(status) if st == "limits_violated"]
+    if not bad:
+        return out
+    over = torch.maximum(q - problem.high[:, None], problem.low[:, None] - q).amax(1)      # (B, J)
+    for b in bad:
+        joints = (over[b] > tol).nonzero().flatten().tolist()
+        lv = {j: _joint_lp(problem, b, j, 0.0)[0] for j in joints}
+        if not lv:
+            continue
+        j, v = max(lv.items(), key=lambda kv: kv[1])
+        box = ("the weight box" if problem.box_scale is None or float(problem.box_scale[b]) <= 1 else
+               f"the weight box (widened {float(problem.box_scale[b]):.4g}x for the boundary values)")
+        if v > tol:
+            out[b] = (f"{reason[b]}; no movement in {box} meets the limits of joint {joint_names[j]!r}: the least "
+                      f"violation any weights reach is {v:.3g} rad")
+        else:
+            out[b] = (f"{reason[b]}; a movement in {box} meets the limits (least violation {max(v, 0.0):.3g} rad) "
+                      f"but the optimiser did not find it")
     return out
 
 

@@ -17,7 +17,8 @@ STATUSES = {
     "box_widened": "as ok, but the weight box had to be widened (box_scale > 1) to meet the boundary values "
                    "or via-points",
     "limits_violated": "boundary values met, but the joint limits are violated by more than the tolerance "
-                       "(1e-4 rad in float64) somewhere",
+                       "(1e-4 rad in float64) somewhere; the reason says whether any movement in the weight box "
+                       "meets them (an exact LP per violated joint)",
     "start_outside_limits": "a start value lies outside its joint limits (the movement starts there anyway)",
     "goal_outside_limits": "a goal value lies outside its joint limits (the movement ends there anyway)",
     "via_unreachable": "a via-point cannot be met by any weights (that joint was left free at that time), or "
