@@ -118,7 +118,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     B = 100 if args.quick else args.requests
     prim, robot, lim, q = setup()
-    header = (f"command: python {' '.join(sys.argv)}\ntorch {torch.__version__}, {str(prim.dtype).replace('torch.', '')}, "
+    dtype = str(prim.dtype).replace("torch.", "")
+    header = (f"command: python {' '.join(sys.argv)}\ntorch {torch.__version__}, {dtype}, "
               f"1 thread; primitive: learn(synthetic hand_raise, human_arm) with no component count -> "
               f"{int(prim.basis.n_components)} components, {prim.hmm.n_states} states; humanoid2, elbow <= 2pi/3; "
               f"generate(..., joint_limits) with no delta")
