@@ -4,9 +4,13 @@
     python benchmarks/device_check.py --device cpu    # the same script on the CPU (smoke test)
 
 For a session that is lent a GPU: FK (float64/float32), HMM log_prob and its gradient, and generate()
-at B = 1,000 and 10,000 (float32 and float64) on the device, each compared with the CPU result and timed
-(CUDA-synchronised medians). Prints one table; exits non-zero if a device result disagrees with the CPU.
-Keep it under ~5 minutes so it fits a 15-minute device lease with room for a rerun.
+with both methods (quasi-Newton and Adam) at B = 1,000 / 10,000 / 100,000 (float32 and float64) on the
+device, timed (CUDA-synchronised), the smallest B also on the CPU and compared (median log-likelihood).
+Prints one table; exits non-zero if a device result disagrees with the CPU. A size whose time, projected
+from the previous size, would overrun ``--budget`` seconds is skipped (and says so), so that the run fits a
+15-minute device lease with room for a rerun.
+
+    python benchmarks/device_check.py --device cpu --sizes 20,50 --budget 120   # CPU smoke test (~2 min)
 """
 from __future__ import annotations
 
@@ -14,6 +18,7 @@ import argparse
 import os
 import sys
 import time
+import warnings
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -40,11 +45,25 @@ def timed(fn, device, reps=3):
     return out, sorted(ts)[len(ts) // 2]
 
 
+def timed_once(fn, device):
+    """One call, timed (no warm-up: generate() calls are warmed up once per dtype and method)."""
+    _sync(device)
+    t0 = time.perf_counter()
+    out = fn()
+    _sync(device)
+    return out, time.perf_counter() - t0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--quick", action="store_true", help="B = 1,000 only")
+    ap.add_argument("--sizes", default="1000,10000,100000", help="generate() batch sizes (comma-separated)")
+    ap.add_argument("--methods", default="quasi-newton,adam", help="generate() methods (comma-separated)")
+    ap.add_argument("--budget", type=float, default=240.0, help="seconds for the generate() part in all")
     args = ap.parse_args(argv)
+    sizes = [int(x) for x in args.sizes.split(",")][:1 if args.quick else None]
+    methods = args.methods.split(",")
     device = torch.device(args.device)
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, device {device}"
@@ -86,22 +105,44 @@ def main(argv=None) -> int:
         g_dev, t_dev = timed(lambda: grad(prim_d.hmm, feats.to(device)), device)
         check(f"hmm grad 1e4 {str(dtype)[6:]}", g_dev, g_cpu, rtol * float(g_cpu.abs().max()), t_dev, t_cpu)
 
-        for B in ((1000,) if args.quick else (1000, 10_000)):
-            g = torch.Generator().manual_seed(B)
-            idx = torch.randint(0, q.shape[0], (B,), generator=g)
-            qs, qg = q[idx, 0].to(dtype), q[idx, -1].to(dtype)
-            if B == 1000:
-                r_cpu, t_cpu = timed(lambda: tm.generate(prim_c, robot_c, qs, qg), torch.device("cpu"), reps=1)
-            else:
-                r_cpu, t_cpu = None, float("nan")
-            r_dev, t_dev = timed(lambda: tm.generate(prim_d, robot_d, qs.to(device), qg.to(device)), device, reps=1)
-            feas = float(r_dev.feasible.double().mean())
-            bnd = float(r_dev.boundary_error.max())
-            if r_cpu is not None:
-                check(f"generate B={B} {str(dtype)[6:]} (median LL)", r_dev.log_likelihood.median(),
-                      r_cpu.log_likelihood.median(), 0.5, t_dev, t_cpu)
-            rows.append((f"  generate B={B} {str(dtype)[6:]}: feasible {feas:.3f}, boundary {bnd:.1e}",
-                         float("nan"), float("nan"), t_dev, t_cpu, ""))
+    t_start = time.perf_counter()
+    for dtype in (torch.float64, torch.float32):
+        robot_c = tm.robots.load("humanoid2", dtype=dtype)
+        robot_d = robot_c.to(device=device)
+        prim_c = prim.to(dtype=dtype)
+        prim_d = prim_c.to(device)
+        for method in methods:
+            with warnings.catch_warnings():   # warm-up (CUDA context, kernels) outside the timings
+                warnings.simplefilter("ignore")
+                tm.generate(prim_d, robot_d, q[:4, 0].to(dtype).to(device), q[:4, -1].to(dtype).to(device),
+                            method=method, steps=5)
+            last = None                                   # (B, seconds) of the previous size
+            for B in sizes:
+                left = args.budget - (time.perf_counter() - t_start)
+                if last is not None and last[1] * B / last[0] > left / 2:
+                    rows.append((f"  generate {method} B={B} {str(dtype)[6:]}: skipped (budget)", float("nan"),
+                                 float("nan"), float("nan"), float("nan"), ""))
+                    continue
+                g = torch.Generator().manual_seed(B)
+                idx = torch.randint(0, q.shape[0], (B,), generator=g)
+                qs, qg = q[idx, 0].to(dtype), q[idx, -1].to(dtype)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    r_dev, t_dev = timed_once(lambda: tm.generate(prim_d, robot_d, qs.to(device), qg.to(device),
+                                                                  method=method), device)
+                    if B == sizes[0]:
+                        r_cpu, t_cpu = timed_once(lambda: tm.generate(prim_c, robot_c, qs, qg, method=method),
+                                                  torch.device("cpu"))
+                        check(f"generate {method} B={B} {str(dtype)[6:]} (median LL)", r_dev.log_likelihood.median(),
+                              r_cpu.log_likelihood.median(), 0.5, t_dev, t_cpu)
+                    else:
+                        t_cpu = float("nan")
+                last = (B, t_dev)
+                feas = float(r_dev.feasible.double().mean())
+                bnd = float(r_dev.boundary_error.max())
+                st = float(r_dev.request_steps.double().mean())
+                rows.append((f"  {method} B={B} {str(dtype)[6:]}: feas {feas:.3f}, steps {st:.0f}, bnd {bnd:.0e}",
+                             float("nan"), float("nan"), t_dev, t_cpu, f"{1e6 * t_dev / B:.0f} us/request"))
 
     print(f"{'check':<44} {'max |dev-cpu|':>14} {'tol':>9} {'device s':>9} {'cpu s':>9}")
     for name, err, tol, t_dev, t_cpu, flag in rows:

@@ -39,13 +39,7 @@ def _batch(seed, B):
     return qs, qg, lim
 
 
-@pytest.mark.parametrize("method", ["quasi-newton", pytest.param("adam", marks=pytest.mark.xfail(
-    run=False, reason="Adam's iterates still depend on the batch at the rounding level (2.3e-10 rad measured "
-                      "on the stand-in, seed=2786, B=4, pick=0): issue 12 Deliver 4 open for Adam"))])
-@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                HealthCheck.function_scoped_fixture])
-@given(seed=st.integers(0, 10**6), B=st.integers(2, 12), pick=st.integers(0, 11))
-def test_request_alone_equals_in_batch(method, seed, B, pick):
+def _alone_and_in_batch(method, seed, B, pick):
     prim, robot = FakePrimitive(), FakeRobot()
     qs, qg, lim = _batch(seed, B)
     b = pick % B
@@ -53,6 +47,39 @@ def test_request_alone_equals_in_batch(method, seed, B, pick):
         warnings.simplefilter("ignore")          # the infeasible requests warn; not the subject here
         big = generate(prim, robot, qs, qg, joint_limits=lim, method=method)
         one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim[b:b + 1], method=method)
+    return big, one, b
+
+
+@pytest.mark.parametrize("method", ["quasi-newton", "adam"])
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10**6), B=st.integers(2, 12), pick=st.integers(0, 11))
+def test_request_alone_equals_in_batch(method, seed, B, pick):
+    big, one, b = _alone_and_in_batch(method, seed, B, pick)
+    # not vacuous: the request was optimised (moved away from its start, several evaluations), and its
+    # batch mates are other requests
+    assert int(one.request_steps[0]) >= 5
+    assert float(one.weights[0, :, :-1].abs().max()) > 1e-3
+    assert big.q.shape[0] == B >= 2 and not torch.equal(big.q[(b + 1) % B], big.q[b])
     torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10, rtol=0)
     assert one.status[0] == big.status[b]
     assert bool(one.feasible[0]) == bool(big.feasible[b])
+    assert int(one.request_steps[0]) == int(big.request_steps[b])
+    if method == "adam":   # Adam's contractions are row-independent: the same iterates, bit for bit
+        assert torch.equal(one.weights[0], big.weights[b])
+
+
+def test_adam_batch_check_detects_rounding_level_dependence(monkeypatch):
+    """The bitwise comparison above has teeth: one ulp of batch-size-dependent rounding in the trajectories
+    (what a BLAS kernel chosen by the batch size gives) is caught."""
+    from torchmove.generation.optim import adam
+
+    exact = adam._trajectories
+
+    def batch_dependent(problem, u, idx):
+        q = exact(problem, u, idx)
+        return q * (1 + 2 * torch.finfo(q.dtype).eps) if u.shape[0] > 1 else q
+
+    monkeypatch.setattr(adam, "_trajectories", batch_dependent)
+    big, one, b = _alone_and_in_batch("adam", 2786, 4, 0)
+    assert not torch.equal(one.weights[0], big.weights[b])

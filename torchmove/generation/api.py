@@ -208,7 +208,9 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                                                        feasibility_tol(dtype))
         if method == "adam":
             res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                           history_fn=hist_fn, hand=hand)
+                           history_fn=hist_fn, hand=hand,
+                           fused=fused_objective(primitive, rb) if objective_factory is None and fused is not False
+                           else None)
         else:
             paper = objective_factory is None
             fast = fused_objective(primitive, rb) if paper and fused is not False else None

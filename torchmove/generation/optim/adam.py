@@ -1,14 +1,34 @@
 """Projected Adam for generation (``method="adam"``), per request.
 
-Adam runs in an orthonormal basis of each joint's goal-hyperplane directions (``Problem.N``): a
-per-coordinate (sign-like) Adam step taken directly in the weights would mostly point across the
-hyperplane and be undone by the projection. ``lr`` (in normalised weights) is halved per request after
-``PATIENCE`` steps without relative improvement ``tol``; every request ends with a polish in which the
-momentum step is normalised by one scalar (Adam's diagonal preconditioning followed by a Euclidean
-projection does not stop exactly at the constrained optimum when weight bounds are active) until that
-step is below ``POLISH_LR_END lr`` (or ``POLISH_STEPS`` steps). The joint limits enter through the shared
-augmented Lagrangian (:class:`~torchmove.generation.optim.penalty.LimitPenalty`), whose multipliers are
-updated at every plateau and whose weight grows while the violation does not shrink.
+Coordinates. Adam runs in tangent coordinates z: a step dz moves the normalised weights by ``du = T dz``,
+T (n, n) with columns spanning each joint's goal-hyperplane directions (``Problem.N``; a per-coordinate
+Adam step taken directly in the weights would mostly point across the hyperplane and be undone by the
+projection). ``generate`` uses the orthonormal tangent basis (T = N). Optionally (``curvature``) the
+coordinates are whitened, ``Tᵀ C T = I`` on the tangent space for a matrix C such as the Gauss-Newton /
+Fisher matrix of the HMM objective at the primitive's mean movement
+(:func:`~torchmove.generation.objective.gauss_newton_curvature`), its eigenvalues floored at
+``EIG_FLOOR`` times the largest, with the polish in the orthonormal basis. Measured on the hand-raising
+requests it does not pay with this step schedule (fewer steps only with a shorter schedule, and then
+worse optima; see the README), so ``generate`` does not pass it.
+
+Iteration (per request): Adam's first and second moments of the z-gradient (per coordinate, bias
+corrected), step ``lr · m̂ / (√v̂ + ε)``, then the Euclidean projection onto box ∩ hyperplanes ∩ slab.
+``lr`` is halved after ``PATIENCE`` steps without relative improvement ``tol`` of the penalised objective;
+once it is below ``LR_MIN_FACTOR · lr0`` a polish follows in which the momentum step is normalised by one
+scalar per request (the RMS of its second moments: Adam's per-coordinate normalisation followed by a
+projection does not stop exactly at the constrained optimum when bounds are active), halved on stalls
+like Adam's, until it is below ``POLISH_LR_END · lr0`` (or ``POLISH_STEPS`` steps). The joint limits
+enter through the shared augmented Lagrangian (:class:`~torchmove.generation.optim.penalty.LimitPenalty`),
+whose multipliers are updated at every plateau and whose weight grows while the violation does not shrink.
+
+Batch independence. Everything is per request: moments, step size, plateau counter, penalty weight and
+multipliers, polish and stopping; a request is dropped the step it finishes. Every contraction is an
+element-wise product followed by a sum over the contiguous last dimension (trajectories: an explicit sum
+over the p components; gradients: over the M instants; the whitening: over n), whose reduction order
+does not depend on how many rows there are (BLAS products such as ``bmm`` choose kernels, and so the
+rounding of a row, by the batch size, and Adam's normalised steps amplify such rounding differences).
+The penalty's gradient is its closed form. So a request's iterates are the same alone or in any batch,
+exactly, wherever the objective's own value and gradient are row-independent.
 """
 from __future__ import annotations
 
@@ -21,26 +41,66 @@ from ..problem import feasibility_tol
 from .best import BestIterate, OptimiseOutput
 from .penalty import PENALTY_MAX, LimitPenalty
 
-__all__ = ["optimise", "DEFAULT_STEPS", "DEFAULT_LR"]
+__all__ = ["optimise", "whitening", "DEFAULT_STEPS", "DEFAULT_LR"]
 
 DEFAULT_STEPS = 1500
 DEFAULT_LR = 0.5            # in box-normalised weights (the box is [-1, 1]): large first steps find the
                             # better basins, then halved on stalls
 BETAS = (0.9, 0.99)
 ADAM_EPS = 1e-12
+EIG_FLOOR = 0.2             # (x the largest) floor of the curvature's eigenvalues in the whitening
 PATIENCE = 15               # steps without relative improvement > tol before the lr is halved
 LR_MIN_FACTOR = 1e-3        # polish starts once lr <= lr0 * LR_MIN_FACTOR
 LR_INFEASIBLE_FLOOR = 0.02  # (x lr0) lower bound of the step size while the joint limits are violated
-CHECK_EVERY = 10            # finished requests are dropped every this many steps
 POLISH_STEPS = 300          # at most this many isotropic (projected-gradient-like) steps end every request
 POLISH_LR = 1e-2            # (x lr0) their initial step, halved on stalls like Adam's
 POLISH_LR_END = 1e-5        # (x lr0) polish ends when the step is this small
+POLISH_IN_WEIGHTS = True    # polish in the orthonormal tangent basis (not whitened): its projected fixed
+                            # points are the constrained optimum's also where box bounds are active
+
+
+def whitening(problem, curvature, u0: torch.Tensor) -> torch.Tensor:
+    """T (1 or B, n, n): ``du = T dz`` maps whitened tangent coordinates to normalised weights.
+
+    Columns span the tangent space of each request's equality rows (``problem.N``, block-diagonal over
+    joints); with ``curvature`` (``(u, idx) -> (B, n, n)``) ``Tᵀ C T`` is the identity on that space
+    (eigenvalues of the reduced matrix floored at ``EIG_FLOOR`` of the largest), else T = N."""
+    B, J, p = u0.shape
+    n = J * p
+    N = problem.N if problem.N.dim() == 4 else problem.N[None]          # (1 or B, J, p, p)
+    Nf = torch.zeros(N.shape[0], J, p, J, p, dtype=u0.dtype, device=u0.device)
+    jj = torch.arange(J, device=u0.device)
+    Nf[:, jj, :, jj, :] = N.transpose(0, 1)
+    Nf = Nf.reshape(-1, n, n)
+    C = None if curvature is None else curvature(u0, torch.arange(B, device=u0.device)).to(u0.dtype)
+    if C is None:
+        return Nf
+    if Nf.shape[0] == 1 and bool((C == C[:1]).all()):   # one matrix for every request (the usual case)
+        C = C[:1]
+    Nf = Nf.expand(C.shape[0], n, n)
+    Hr = Nf.transpose(1, 2) @ C @ Nf
+    Hr = 0.5 * (Hr + Hr.transpose(1, 2))
+    # the directions outside the tangent space (zero columns of N, or N's null space with via rows) get
+    # eigenvalue 1 and map to du = 0
+    out = torch.eye(n, dtype=u0.dtype, device=u0.device) - Nf.transpose(1, 2) @ Nf
+    lam, V = torch.linalg.eigh(Hr + out)
+    lam = torch.maximum(lam, EIG_FLOOR * lam.amax(-1, keepdim=True))
+    return Nf @ (V / lam.sqrt()[:, None, :])
+
+
+def _rows(T: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return T if T.shape[0] == 1 else T[idx]
+
+
+def _apply(T: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(A, n): rows T x (T (1 or A, n, n), x (A, n)) as a sum over the contiguous last dimension."""
+    return (T * x[:, None, :]).sum(-1)
 
 
 def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
              u0: torch.Tensor, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, tol: float = 1e-6,
              feas_tol: Optional[float] = None, progress: bool = False, history_fn=None,
-             hand=None) -> OptimiseOutput:
+             hand=None, curvature=None, fused=None) -> OptimiseOutput:
     """Projected Adam (tangent coordinates) with an augmented-Lagrangian joint-limit term, per request.
 
     Args:
@@ -48,24 +108,33 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
         objective: ``objective(q, idx) -> (A,)`` cost to minimise for trajectories q (A, M, J) of the
             requests idx (A,) (indices into the batch); must be row-independent and differentiable.
         u0: (B, J, p) initial normalised weights (projected here).
-        steps: maximum number of iterations. lr: initial step size (normalised weights).
+        steps: maximum number of iterations. lr: initial step size (tangent coordinates).
         tol: relative improvement below which a step counts as "no progress" (for the lr decay).
         feas_tol: joint-limit tolerance (rad); default 1e-4 (float64) / 1e-3 (float32).
         history_fn: maps the (B,) current objective to the value logged per step (default: its mean).
         hand: a :class:`~torchmove.generation.optim.hand.HandPenalty` (task-space via-points) or None: its
             term shares the limit penalty's weight and plateau updates.
+        curvature: ``(u (B, J, p), idx) -> (B, n, n)``, the matrix the coordinates are whitened by (e.g.
+            :func:`~torchmove.generation.objective.gauss_newton_curvature`), or None (orthonormal).
+        fused: a :class:`~torchmove.generation.objective.FusedObjective` computing ``objective``'s value and
+            gradient in the batch-last layout (then ``objective`` is not called), or None.
     """
-    B = u0.shape[0]
+    B, J, p = u0.shape
+    n = J * p
     dtype, device = u0.dtype, u0.device
-    M, J = problem.base.shape
+    M = problem.base.shape[0]
     feas_tol = feasibility_tol(dtype) if feas_tol is None else feas_tol
     target = 0.5 * feas_tol
     b1, b2 = BETAS
     proj = problem.project(u0)
     u = proj.x.clone()
     empty = proj.empty.any(-1)
-    m = torch.zeros_like(u)
-    v = torch.zeros_like(u)
+    T = whitening(problem, curvature, u)
+    Tp = T if curvature is None or not POLISH_IN_WEIGHTS else whitening(problem, None, u)   # polish coordinates
+    t_b = torch.zeros(B, dtype=dtype, device=device)                 # per-request Adam step (bias correction)
+    D_jpm = problem.D.permute(1, 2, 0).contiguous()                  # (J, p, M)
+    m = torch.zeros(B, n, dtype=dtype, device=device)
+    v = torch.zeros(B, n, dtype=dtype, device=device)
     lr_b = torch.full((B,), float(lr), dtype=dtype, device=device)
     pen = LimitPenalty(problem, B)
     w, nu, last_viol = pen.w, pen.nu, pen.last_viol
@@ -74,7 +143,6 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
     best = BestIterate(u, feas_tol)
     cur_obj = torch.zeros(B, dtype=dtype, device=device)
     converged = torch.zeros(B, dtype=torch.bool, device=device)
-    done = torch.zeros(B, dtype=torch.bool, device=device)
     req_steps = torch.zeros(B, dtype=torch.long, device=device)
     polish = torch.zeros(B, dtype=torch.bool, device=device)
     pol_steps = torch.zeros(B, dtype=torch.long, device=device)
@@ -87,49 +155,43 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
         bar = tqdm(total=steps, desc="generate", unit="step")
     k = 0
     for k in range(1, steps + 1):
-        ua = u[idx].detach().requires_grad_(True)
-        q = problem.q(ua, idx)
-        obj = objective(q, idx)
+        if idx.numel() == 0:
+            k -= 1
+            break
+        ua = u[idx]
         wa, nua = w[idx], nu[idx]
-        total = obj + pen.value(q, idx, wa, nua)
-        (grad,) = torch.autograd.grad(total.sum(), ua)
+        obj, total, grad_u, gcon, viol = _evaluate(problem, objective, fused, pen, D_jpm, ua, idx, wa, nua)
         with torch.no_grad():
-            obj = obj.detach()
-            total = total.detach()
-            gcon = problem.constraint(q.detach(), idx)
-            viol = gcon.clamp(min=0).amax((-3, -2, -1))
-            grad_u = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
             if hand is not None:   # task-space via-points: closed-form term, same weight and update points
-                hv, hg, hviol = hand.evaluate(ua.detach(), idx, wa)
+                hv, hg, hviol = hand.evaluate(ua, idx, wa)
                 total = total + hv
                 grad_u = grad_u + hg.reshape(grad_u.shape)
                 viol = torch.maximum(viol, hviol)
-            N = problem.tangent(idx)
-            grad = (N * grad_u[..., None]).sum(-2)                        # tangent coordinates
-            best.update(idx, ua.detach(), obj, viol)
+            pol = polish[idx]
+            Ta = _rows(T, idx)
+            if Tp is not T:
+                Ta = torch.where(pol[:, None, None], _rows(Tp, idx), Ta)
+            grad = _apply(Ta.transpose(1, 2), grad_u.reshape(-1, n))       # tangent coordinates
+            best.update(idx, ua, obj, viol)
             cur_obj[idx] = obj
             req_steps[idx] += 1
-            # --- Adam step in tangent coordinates (per element; every active request started at step 1)
+            # --- Adam step (per element; every active request started at step 1)
+            ta = t_b[idx] + 1
+            t_b[idx] = ta
             ma = b1 * m[idx] + (1 - b1) * grad
             va = b2 * v[idx] + (1 - b2) * grad * grad
-            mhat = ma / (1 - b1 ** k)
-            vhat = va / (1 - b2 ** k)
+            mhat = ma / (1 - b1 ** ta)[:, None]
+            vhat = va / (1 - b2 ** ta)[:, None]
             lra = lr_b[idx]
-            step = lra[:, None, None] * mhat / (vhat.sqrt() + ADAM_EPS)
-            step_u = (N * step[..., None, :]).sum(-1)
-            # --- polish phase: Adam's per-coordinate preconditioner followed by a Euclidean projection does
-            # not stop exactly at the constrained optimum when weight bounds are active (its fixed points
-            # are not the KKT points). Each request therefore ends with the same momentum step normalised
-            # by one scalar per request (the RMS of its second moments): the step is then along the
-            # (momentum) gradient, whose projected fixed points are the KKT points. No data-dependent step
-            # length rule (such as Barzilai-Borwein, which amplifies rounding differences chaotically).
-            pol = polish[idx]
-            if bool(pol.any()):
-                rms = vhat.mean((-2, -1), keepdim=True).sqrt()
-                step_iso = lra[:, None, None] * mhat / (rms + ADAM_EPS)
-                step_u = torch.where(pol[:, None, None], (N * step_iso[..., None, :]).sum(-1), step_u)
-                pol_steps[idx] += pol.long()
-            pa = problem.project(ua.detach() - step_u, idx)
+            # --- polish: the same momentum step normalised by one scalar per request (the RMS of its second
+            # moments): the step is then along the (momentum) gradient, whose projected fixed points are the
+            # constrained optimum's. No data-dependent step length rule (such as Barzilai-Borwein, which
+            # amplifies rounding differences chaotically).
+            rms = vhat.mean(-1, keepdim=True).sqrt()
+            denom = torch.where(pol[:, None], rms, vhat.sqrt())
+            step = lra[:, None] * mhat / (denom + ADAM_EPS)
+            pol_steps[idx] += pol.long()
+            pa = problem.project(ua - _apply(Ta, step).reshape(ua.shape), idx)
             u[idx] = pa.x
             m[idx] = ma
             v[idx] = va
@@ -147,7 +209,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             nu[idx] = torch.where(event[:, None, None, None], pen.updated_multipliers(gcon, wa, nua), nua)
             if hand is not None and bool(event.any()):
                 ev = event.nonzero().flatten()
-                hand.update_multipliers(ua.detach()[ev], idx[ev], wa[ev])
+                hand.update_multipliers(ua[ev], idx[ev], wa[ev])
             grow = upd & (viol > 0.25 * last_viol[idx]) & (wa < PENALTY_MAX)
             w[idx] = pen.grown(wa, grow)
             last_viol[idx] = torch.where(upd, viol, last_viol[idx])
@@ -156,30 +218,64 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             # a stall while infeasible also means the step is too long for the current subproblem
             lr_new = torch.where(upd & ~halve, torch.maximum(0.5 * lra, torch.full_like(lra, LR_INFEASIBLE_FLOOR * lr)),
                                  lr_new)
-            lr_b[idx] = lr_new
             ref[idx] = torch.where(event, torch.full_like(r_, math.inf), ref_new)
             stall[idx] = torch.where(event, torch.zeros_like(st), st)
-            lr_small = lr_b[idx] <= lr_min
+            lr_small = lr_new <= lr_min
             give_up = lr_small & infeas & (w[idx] >= PENALTY_MAX)
-            entering = lr_small & ~give_up & ~polish[idx]
-            polish[idx] = polish[idx] | entering
-            lr_b[idx] = torch.where(entering, torch.full_like(lra, POLISH_LR * lr), lr_b[idx])
-            finished = polish[idx] & ((pol_steps[idx] >= POLISH_STEPS) | (lr_b[idx] <= POLISH_LR_END * lr))
+            entering = lr_small & ~give_up & ~pol
+            polish[idx] = pol | entering
+            if Tp is not T:   # new coordinates: the moments start again
+                m[idx] = torch.where(entering[:, None], torch.zeros_like(ma), ma)
+                v[idx] = torch.where(entering[:, None], torch.zeros_like(va), va)
+                t_b[idx] = torch.where(entering, torch.zeros_like(ta), ta)
+            lr_new = torch.where(entering, torch.full_like(lra, POLISH_LR * lr), lr_new)
+            lr_b[idx] = lr_new
+            finished = polish[idx] & ((pol_steps[idx] >= POLISH_STEPS) | (lr_new <= POLISH_LR_END * lr))
             converged[idx] = finished & ~infeas
-            done[idx] = finished | give_up | empty[idx]
             history.append(history_fn(cur_obj) if history_fn is not None else cur_obj.mean())
             if bar is not None:
                 bar.update(1)
-            if k % CHECK_EVERY == 0 or k == steps:
-                keep = ~done[idx]
-                if not bool(keep.all()):
-                    idx = idx[keep]
+            done = finished | give_up | empty[idx]
+            if bool(done.any()):                  # a request leaves the computation the step it finishes
+                idx = idx[~done]
                 if bar is not None:
                     bar.set_postfix(active=int(idx.numel()))
-                if idx.numel() == 0:
-                    break
     if bar is not None:
         bar.close()
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
     return OptimiseOutput(u=best.u, objective=best.objective, violation=best.violation, empty=empty, converged=converged,
                           steps=k, request_steps=req_steps, history=hist)
+
+
+def _trajectories(problem, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """q (A, M, J) of normalised weights u (A, J, p): the sum over components written out (element-wise
+    operations only, so a row's value does not depend on the other rows)."""
+    D = problem.D                                                    # (M, J, p)
+    acc = u[:, None, :, 0] * D[:, :, 0]
+    for i in range(1, D.shape[-1]):
+        acc = acc + u[:, None, :, i] * D[:, :, i]
+    return (problem.q_start[idx][:, None, :] + problem.base) + acc
+
+
+def _evaluate(problem, objective, fused, pen, D_jpm, u, idx, w, nu):
+    """Objective (A,), penalised objective (A,), its gradient (A, J, p) in u, constraint values
+    (A, M, J, 2) and limit violation (A,) at u (A, J, p)."""
+    with torch.no_grad():
+        q = _trajectories(problem, u, idx)
+    if fused is not None:
+        obj, gT = fused.value_and_grad(q.permute(2, 1, 0).contiguous())
+        gq = gT.permute(2, 0, 1)                                         # (A, J, M)
+    else:
+        with torch.enable_grad():
+            qq = q.requires_grad_(True)
+            obj = objective(qq, idx)
+            (g,) = torch.autograd.grad(obj.sum(), qq)
+        gq = g.transpose(1, 2)
+    with torch.no_grad():
+        obj = obj.detach()
+        pv, pg = pen.value_and_grad(q, idx, w, nu)
+        gq = torch.nan_to_num(gq + pg.transpose(1, 2), nan=0.0, posinf=0.0, neginf=0.0).contiguous()
+        grad_u = (gq[:, :, None, :] * D_jpm).sum(-1)                     # (A, J, p): sum over the M instants
+        gcon = problem.constraint(q, idx)
+        viol = gcon.clamp(min=0).amax((-3, -2, -1))
+    return obj, obj + pv, grad_u, gcon, viol

@@ -1,0 +1,88 @@
+"""Unit tests of the Adam optimiser's pieces (torchmove.generation.optim.adam): trajectories and gradients
+equal the reference forms, are row-independent bit for bit, and the whitened coordinates are what they say."""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import torch
+
+from torchmove.generation.objective import log_likelihood_objective
+from torchmove.generation.optim import adam
+from torchmove.generation.optim.penalty import LimitPenalty
+from torchmove.generation.problem import build_problem
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from test_generation import FakePrimitive, FakeRobot  # noqa: E402
+from test_generation_batch import _batch  # noqa: E402
+
+F64 = torch.float64
+
+
+def _setup(B, seed=3):
+    prim, robot = FakePrimitive(), FakeRobot()
+    qs, qg, lim = _batch(seed, B)
+    prob = build_problem(prim.basis, qs, qg, lim[..., 0], lim[..., 1], 0.3)
+    pen = LimitPenalty(prob, B)
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(B, 3, 3, generator=g, dtype=F64) * 2 - 1
+    w = torch.full((B,), 1e6, dtype=F64)
+    nu = torch.rand(B, prim.M, 3, 2, generator=g, dtype=F64) * (torch.rand(B, prim.M, 3, 2, generator=g) < 0.2)
+    return prim, robot, prob, pen, u, w, nu
+
+
+def test_trajectories_and_gradient_match_reference():
+    prim, robot, prob, pen, u, w, nu = _setup(7)
+    idx = torch.arange(7)
+    torch.testing.assert_close(adam._trajectories(prob, u, idx), prob.q(u, idx), atol=1e-14, rtol=0)
+    obj_fn = log_likelihood_objective(prim, robot)
+    D_jpm = prob.D.permute(1, 2, 0).contiguous()
+    obj, total, grad_u, gcon, viol = adam._evaluate(prob, obj_fn, None, pen, D_jpm, u, idx, w, nu)
+    ua = u.clone().requires_grad_(True)
+    q = prob.q(ua, idx)
+    ref_total = obj_fn(q, idx) + pen.value(q, idx, w, nu)
+    (ref_grad,) = torch.autograd.grad(ref_total.sum(), ua)
+    torch.testing.assert_close(total, ref_total.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(grad_u, ref_grad, rtol=1e-10, atol=1e-9)
+    torch.testing.assert_close(viol, prob.violation(q.detach(), idx), rtol=0, atol=1e-14)
+    assert float(viol.max()) > 0          # some rows violate their limits: the penalty term is exercised
+
+
+def test_evaluation_is_row_independent_bit_for_bit():
+    B = 12
+    prim, robot, prob, pen, u, w, nu = _setup(B, seed=5)
+    obj_fn = log_likelihood_objective(prim, robot)
+    D_jpm = prob.D.permute(1, 2, 0).contiguous()
+    idx = torch.arange(B)
+    full = adam._evaluate(prob, obj_fn, None, pen, D_jpm, u, idx, w, nu)
+    for sub in (torch.tensor([4]), torch.tensor([0, 11]), torch.tensor([1, 2, 3, 9, 10])):
+        part = adam._evaluate(prob, obj_fn, None, pen, D_jpm, u[sub], sub, w[sub], nu[sub])
+        for a, b in zip(full, part):
+            assert torch.equal(a[sub], b)
+
+
+def test_whitening_identity_on_tangent_space(monkeypatch):
+    B = 3
+    prim, robot, prob, pen, u, w, nu = _setup(B)
+    n = 9
+    g = torch.Generator().manual_seed(0)
+    R = torch.randn(n, n, generator=g, dtype=F64)
+    C = R @ R.T + 0.1 * torch.eye(n, dtype=F64)
+    curv = lambda u_, idx: C.expand(u_.shape[0], n, n).clone()   # noqa: E731
+    # with the default floor the curvature seen in z is at most 1 (flat directions are not blown up)
+    Gf = adam.whitening(prob, curv, u)[0]
+    evf = torch.linalg.eigvalsh(Gf.T @ C @ Gf)
+    assert float(evf.max()) <= 1 + 1e-10 and float(evf[-6:].min()) > 0
+    monkeypatch.setattr(adam, "EIG_FLOOR", 1e-12)
+    T = adam.whitening(prob, curv, u)
+    assert T.shape == (1, n, n)                       # one matrix shared by every request
+    a = prob.a_u.reshape(-1)                          # goal rows: du keeps a_j · du_j = 0 for every joint
+    du = T[0]                                         # columns = images of the unit z directions
+    per_joint = (a[:, None] * du).reshape(3, 3, n).sum(1)
+    assert float(per_joint.abs().max()) < 1e-12
+    G = T[0].T @ C @ T[0]                             # identity on the 6 tangent directions, 0 elsewhere
+    ev = torch.linalg.eigvalsh(0.5 * (G + G.T))
+    torch.testing.assert_close(ev[-6:], torch.ones(6, dtype=F64), atol=1e-10, rtol=0)
+    assert float(ev[:-6].abs().max()) < 1e-10
+    T0 = adam.whitening(prob, None, u)                # no curvature: the orthonormal tangent basis
+    torch.testing.assert_close(T0[0].T @ T0[0], torch.diag((T0[0] ** 2).sum(0)), atol=1e-12, rtol=0)
