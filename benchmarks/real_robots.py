@@ -8,7 +8,11 @@ docs/real_robots.md (one table per robot) and one figure per robot (docs/real_ro
 
 Usage::
 
-    python benchmarks/real_robots.py [--n 20] [--threads 1] [--write docs/real_robots.md]
+    python benchmarks/real_robots.py [--n 20] [--requests 1000] [--threads 1] [--write docs/real_robots.md]
+
+Requests: the retargeted demonstrations' own (start, goal) pairs first, then convex combinations
+``a s_i + (1 - a) s_j`` of two demonstrations' starts and, independently drawn, of two goals (inside the
+limits, since the limits are a box), up to ``--requests`` per robot and movement, in one batched call.
 """
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ from pathlib import Path
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 ap.add_argument("--n", type=int, default=20, help="synthetic demonstrations per movement (requests = n)")
+ap.add_argument("--requests", type=int, default=1000, help="generate requests per robot and movement")
 ap.add_argument("--threads", type=int, default=1)
 ap.add_argument("--write", default="docs/real_robots.md")
 ap.add_argument("--robots", default=os.environ.get("TORCHMOVE_ROBOTS", "../shared/robots"))
@@ -29,6 +34,7 @@ ap.add_argument("--only", default=None, help="comma-separated robot names (defau
 ARGS = ap.parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     os.environ["OMP_NUM_THREADS"] = str(ARGS.threads)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's torchmove first
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -69,6 +75,20 @@ def dhp_raises(data: Path):
     return Demonstrations.from_segments(ik.q, segs, ik.joint_names, M=100, rate=100.0)
 
 
+def requests(q: torch.Tensor, B: int, limits: torch.Tensor, seed: int = 0):
+    """(B, J) starts and goals from the demonstrations q (N, M, J): their own pairs, then convex mixtures
+    (clamped into the limits (J, 2): a mixture of two values on a limit can round one ulp past it)."""
+    N = q.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    extra = max(B - N, 0)
+    i, j, k, m = (torch.randint(N, (extra,), generator=g) for _ in range(4))
+    a, c = (torch.rand(extra, 1, generator=g, dtype=q.dtype) for _ in range(2))
+    qs = torch.cat([q[:, 0], a * q[i, 0] + (1 - a) * q[j, 0]])[:B]
+    qg = torch.cat([q[:, -1], c * q[k, -1] + (1 - c) * q[m, -1]])[:B]
+    lo, hi = limits[:, 0].to(q.dtype), limits[:, 1].to(q.dtype)
+    return torch.minimum(torch.maximum(qs, lo), hi), torch.minimum(torch.maximum(qg, lo), hi)
+
+
 def figure(path, name, robot, R, prim, rets):
     import matplotlib
     matplotlib.use("Agg")
@@ -97,7 +117,7 @@ def figure(path, name, robot, R, prim, rets):
         lim = robot.joint_limits.numpy()
         for j, jn in enumerate(rt.arm_joints(robot)):
             c = robot.joint_names.index(jn)
-            for i in range(res.q.shape[0]):
+            for i in range(r.demonstrations.shape[0]):   # the demonstrations' own requests
                 ax.plot(t, res.q[i, :, c].detach().numpy(), color=f"C{j}", lw=0.7, alpha=0.6,
                         label=jn if i == 0 else None)
             for v in lim[c]:
@@ -129,17 +149,23 @@ def main(a):
         prims[mv] = tm.MovementPrimitive.learn(demos, human, **kw)
         print(f"learned {mv}: {len(demos)} demonstrations", flush=True)
     out = ["# A human-trained primitive on real humanoid arms", "",
-           f"Produced by `OMP_NUM_THREADS={a.threads} python benchmarks/real_robots.py --n {a.n}` "
+           f"Produced by `OMP_NUM_THREADS={a.threads} python benchmarks/real_robots.py --n {a.n} --requests {a.requests}` "
            f"(torch {torch.__version__}, CPU, float64, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}). "
            "Each primitive is learned on `human_arm` with the library defaults and retargeted with "
-           "`prim.retarget(robot, base_rotation=R)` (posture matching, wrists held at 0); requests: the "
-           "retarget demonstrations' own start/goal, one batched `tm.generate` call per robot and movement "
-           f"(B = the number of demonstrations: {a.n} synthetic, 10 DHP19; not 1,000, for time).", "",
+           "`prim.retarget(robot, base_rotation=R)` (posture matching with the default smoothness "
+           "`continuity=0.1`, wrists held at 0; the basis gets more components until every projected "
+           "demonstration is within the limits to `limit_tol=0.02` rad). "
+           f"Requests: B = {a.requests} per robot and movement in one batched `tm.generate` call (default "
+           "settings): the retargeted demonstrations' own start/goal pairs, then convex combinations of two "
+           "demonstrations' starts and (independently) of two goals. The figures show the demonstrations' own "
+           "requests.", "",
            "Columns: hand error = median over instants of the distance between the robot's and the human's "
            "normalised hand (fraction of the reach); floor = the same for the closest the arm can get within "
            "its limits (per-instant hand least squares); excess = median of (error - floor), the acceptance "
            "quantity (<= 0.02); LL = log-likelihood under the (unchanged) HMM, training range = the human "
-           "demonstrations'.", ""]
+           "demonstrations'; p = components per moving joint; overshoot = the largest limit violation of "
+           "the demonstrations projected onto the retargeted basis (rad); not ok = the statuses of the "
+           "infeasible or widened requests (count).", ""]
     for name, (robot, R) in arms.items():
         Rm = torch.eye(3, dtype=torch.float64) if R is None else R
         rows, rets = [], {}
@@ -151,32 +177,41 @@ def main(a):
             err = rt.hand_error(q, robot, prim.demonstrations, human, base_rotation=R)
             floor = rt.hand_floor(prim.demonstrations, human, robot, base_rotation=R, start=q)
             replay = torch.tensor(r.info["retarget"]["replay_log_likelihood"])
+            qs, qg = requests(q, a.requests, robot.joint_limits)
             t0 = time.perf_counter()
-            res = tm.generate(r, robot, q[:, 0], q[:, -1])
+            res = tm.generate(r, robot, qs, qg)
             t_gen = time.perf_counter() - t0
+            bad = {}
+            for st in res.status:
+                if st != "ok":
+                    bad[st] = bad.get(st, 0) + 1
             ll = res.log_likelihood.detach()
             tl = prim.training_log_likelihood
             rets[mv] = (prim, r, res)
-            rows.append([mv, f"{float(res.feasible.double().mean()) * 100:.0f} %",
+            info = r.info["retarget"]
+            rows.append([mv, f"{float(res.feasible.double().mean()) * 100:.1f} %",
+                         ", ".join(f"{k_} {v_}" for k_, v_ in bad.items()) or "-",
+                         str(info["n_components"]), f"{info['projected_limit_overshoot']:.3f}",
                          f"{float(res.boundary_error.max()):.1e}", f"{float(res.limit_violation.max()):.1e}",
                          f"{float(err.median()):.4f}", f"{float(floor.median()):.4f}",
                          f"{float((err - floor).median()):.4f}",
                          f"{float(tl.min()):.1f} .. {float(tl.max()):.1f}", f"{float(replay.median()):.1f}",
-                         f"{float(ll.median()):.1f}", f"{t_ret:.1f}", f"{1000 * t_gen / q.shape[0]:.0f}"])
+                         f"{float(ll.median()):.1f}", f"{t_ret:.1f}", f"{1000 * t_gen / qs.shape[0]:.1f}"])
             print(name, rows[-1], flush=True)
         out += [f"## {name}: `{robot.name}`, {robot.dof} joints, reach {robot.reach:.3f} m", "",
                 f"Arm joints (matched): {rt.arm_joints(robot)}; held: "
                 f"{[n for n in robot.joint_names if n not in rt.arm_joints(robot)]}.", "",
-                "| movement | feasible | max boundary err (rad) | max limit viol. (rad) | hand error | floor | "
-                "excess (median) | training LL range | retargeted replay LL (median) | generated LL (median) | "
-                "retarget s | ms / request |", "|" + "---|" * 12]
+                "| movement | feasible | not ok | p | overshoot (rad) | max boundary err (rad) | max limit viol. (rad) | "
+                "hand error | floor | excess (median) | training LL range | retargeted replay LL (median) | "
+                "generated LL (median) | retarget s | ms / request |", "|" + "---|" * 15]
         out += ["| " + " | ".join(r_) + " |" for r_ in rows]
         fig_path = Path(a.write).parent / f"real_robots_{name}.png"
+        fig_path.parent.mkdir(parents=True, exist_ok=True)
         figure(fig_path, name, robot, Rm, None, rets)
         out += ["", f"![{name}](real_robots_{name}.png)", ""]
-    Path(a.write).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.write).write_text("\n".join(out) + "\n")
-    print(f"written {a.write}")
+        Path(a.write).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.write).write_text("\n".join(out) + "\n")     # after every robot: a long run keeps its part
+        print(f"written {a.write} ({name})", flush=True)
 
 
 if __name__ == "__main__":

@@ -94,11 +94,15 @@ def test_match_boundary_errors(human):
 
 def test_retarget_trajectories_identity_and_correspondence(human):
     q = tm.data.synthetic("hand_raise", n=4, seed=5).to_tensor()[:, :40]
-    same = rt.retarget_trajectories(q, human, human)
+    same = rt.retarget_trajectories(q, human, human, continuity=1e-6)
     # posture matching onto itself gives the same angles (the humeral rotation of a nearly straight arm is
-    # weakly determined, hence the looser angle tolerance) and the same hand path
+    # weakly determined, hence the looser angle tolerance) and the same hand path, as the smoothness weight
+    # goes to 0; the default smoothness (0.1) trades a little of both for smaller joint steps
     assert torch.allclose(same, q, atol=1e-3)
     assert float(rt.hand_error(same, human, q, human).max()) < 1e-6
+    smooth = rt.retarget_trajectories(q, human, human)
+    assert float(rt.hand_error(smooth, human, q, human).median()) < 0.01
+    assert float(smooth.diff(dim=1).abs().max()) <= float(q.diff(dim=1).abs().max()) + 1e-9
     corr = {n: (n, 1.0, 0.0) for n in human.joint_names}
     assert torch.equal(rt.retarget_trajectories(q, human, human, correspondence=corr), q)
     flipped = rt.retarget_trajectories(q, human, human, correspondence={"elbow_flexion": ("elbow_flexion", -1, 0.5)})
@@ -157,7 +161,7 @@ def test_retarget_human_model_generates(prim):
     assert bool(((q >= lim[:, 0] - 1e-12) & (q <= lim[:, 1] + 1e-12)).all())
     assert float(q.diff(dim=1).abs().max()) < 0.5                        # continuous
     err = rt.hand_error(q, robot, prim.demonstrations, prim.demonstrator, base_rotation=R)
-    assert float(err.median()) < 1e-3
+    assert float(err.median()) < 3e-3     # 1.1e-3: the price of the default smoothness (continuity=0.1)
     res = tm.generate(r, robot, q[:10, 0], q[:10, -1])
     assert float(res.feasible.double().mean()) >= 0.9
     lo, hi = float(prim.training_log_likelihood.min()), float(prim.training_log_likelihood.max())
@@ -181,3 +185,52 @@ def test_retarget_real_arm_hand_path_near_its_floor(prim, name):
     m = tm.match_boundary(q_src[:, 0], prim.demonstrator, robot, base_rotation=R)
     f0 = rt.hand_floor(q_src[:, 0], prim.demonstrator, robot, base_rotation=R, start=m.q)
     assert float((m.residual - f0).max()) < 0.02
+
+
+# ---------------------------------------------------------------------- smooth trajectory matching
+def test_lm_smooth_is_the_closed_form_of_a_quadratic_and_respects_the_box():
+    # min sum_t ||x_t - y_t||^2 + s sum_t ||x_{t+1} - x_t||^2 has the solution (I + s D^T D)^-1 y per joint
+    g = torch.Generator().manual_seed(3)
+    N, M, n, s = 3, 12, 2, 0.7
+    y = torch.randn(N, M, n, generator=g, dtype=F64)
+    big = torch.full((n,), 1e3, dtype=F64)
+    X, cost = rt._lm_smooth(lambda x: x - y, torch.zeros_like(y), -big, big, s, 50)
+    D = torch.diff(torch.eye(M, dtype=F64), dim=0)
+    ref = torch.linalg.solve(torch.eye(M, dtype=F64) + s * D.T @ D, y)
+    assert torch.allclose(X, ref, atol=1e-7)
+    assert torch.allclose(cost, ((ref - y) ** 2).sum((1, 2)) + s * (torch.diff(ref, dim=1) ** 2).sum((1, 2)),
+                          rtol=1e-9)
+    # a box that binds: the result stays inside and no worse than the clipped closed form
+    lo, hi = -0.3 * torch.ones(n, dtype=F64), 0.3 * torch.ones(n, dtype=F64)
+    Xb, cb = rt._lm_smooth(lambda x: x - y, torch.zeros_like(y), lo, hi, s, 50)
+    assert bool(((Xb >= lo) & (Xb <= hi)).all())
+    clipped = ref.clamp(-0.3, 0.3)
+    c_clip = ((clipped - y) ** 2).sum((1, 2)) + s * (torch.diff(clipped, dim=1) ** 2).sum((1, 2))
+    assert bool((cb <= c_clip + 1e-12).all())
+    # s = 0: every instant on its own (here: y clipped into the box)
+    X0, _ = rt._lm_smooth(lambda x: x - y, torch.zeros_like(y), lo, hi, 0.0, 50)
+    assert torch.allclose(X0, y.clamp(-0.3, 0.3), atol=1e-9)
+
+
+@needs_robots
+@pytest.mark.slow
+def test_retarget_romeo_hand_raise_is_smooth_within_limits_and_generates(prim):
+    # Romeo's shoulder singularities and binding limits asked the instant-by-instant matching for joint flips
+    # (steps up to 0.9 rad between instants) that the 4-component basis overshot by 0.18 rad: 15-25 % feasible
+    robot, R = real_robot("romeo")
+    r = prim.retarget(robot, base_rotation=R)
+    q = r.demonstrations.double()
+    info = r.info["retarget"]
+    assert float(q.diff(dim=1).abs().max()) < 0.3
+    assert info["projected_limit_overshoot"] <= 0.02 and info["n_components"] >= 4
+    qp = r.basis.double().trajectory(r.basis.double().project(q))
+    lim = robot.joint_limits.double()
+    assert float(torch.maximum(qp - lim[:, 1], lim[:, 0] - qp).clamp_min(0).max()) <= 0.02 + 1e-12
+    err = rt.hand_error(q, robot, prim.demonstrations, prim.demonstrator, base_rotation=R)
+    floor = rt.hand_floor(prim.demonstrations, prim.demonstrator, robot, base_rotation=R, start=q)
+    assert float((err - floor).median()) <= 0.02
+    res = tm.generate(r, robot, q[:, 0], q[:, -1])
+    assert float(res.feasible.double().mean()) >= 0.95
+    assert float(res.boundary_error.max()) <= 1e-9
+    lo_ll = float(prim.training_log_likelihood.min())
+    assert float(res.log_likelihood.median()) >= max(lo_ll, float(torch.tensor(info["replay_log_likelihood"]).median()))

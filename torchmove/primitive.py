@@ -569,7 +569,7 @@ class MovementPrimitive(nn.Module):
     # ------------------------------------------------------------------ retargeting
     def retarget(self, robot: Any, correspondence: Any = None, wrist_posture: dict[str, float] | None = None, *,
                  base_rotation: Any = None, direction_weight: float = 0.1,
-                 continuity: float = 1e-3) -> "MovementPrimitive":
+                 continuity: float = 0.1, limit_tol: float = 0.02) -> "MovementPrimitive":
         """A primitive for ``robot``'s own joints (any arm: other joint order, conventions, limits, wrists).
 
         The training demonstrations (kept in the primitive) are carried into ``robot``'s joint space by
@@ -580,6 +580,15 @@ class MovementPrimitive(nn.Module):
         learned from them with the component rule this primitive was learned with; the task-space HMM is
         this one, unchanged (expressed in the robot's base frame when ``base_rotation`` (3, 3), robot base ->
         demonstrator base, is not the identity: rotated means and covariances, the same likelihoods).
+
+        ``continuity`` weighs the squared joint steps between instants against the posture match (see
+        :func:`~torchmove.retarget.retarget_trajectories`): near the robot's own shoulder singularities or
+        its limits a humanlike posture can ask for a near-instant flip of a joint, which no few-component
+        basis represents. The basis keeps at least the component count of this primitive's rule, and more
+        (the same count for every moving joint, up to N - 1) until every retargeted demonstration projected
+        onto it stays within the robot's limits to ``limit_tol`` rad (where the limits bind over a long
+        stretch the clipped demonstrations have kinks that few components overshoot); the count reached
+        and the remaining overshoot are in ``info["retarget"]``.
 
         Returns a new primitive whose ``demonstrator`` is ``robot``, whose ``demonstrations`` are the
         retargeted ones, whose ``training_log_likelihood`` is this primitive's (the HMM's training range)
@@ -603,14 +612,31 @@ class MovementPrimitive(nn.Module):
         q = rt.retarget_trajectories(q_src, self.demonstrator.to(torch.float64), dst, correspondence=correspondence,
                                      wrist_posture=wrist_posture, base_rotation=R,
                                      direction_weight=direction_weight, continuity=continuity)
+        if isinstance(limit_tol, bool) or not isinstance(limit_tol, (int, float)) or not limit_tol >= 0 \
+                or not math.isfinite(float(limit_tol)):
+            raise ParameterError(f"limit_tol is {limit_tol!r}; expected a finite number >= 0 (rad)")
         info = dict(self.info)
-        if info.get("n_components") is not None:
-            basis = PCABasis.fit(q, n_components=min(int(info["n_components"]), q.shape[0] - 1),
-                                 degree=info.get("degree", "auto"), fit_tol=info.get("fit_tol", 1e-3))
-        else:
-            basis = _fit_basis_at_least(q, float(info.get("variance") or defaults.VARIANCE),
-                                        int(info.get("min_components") or defaults.N_COMPONENTS),
-                                        info.get("degree", "auto"), float(info.get("fit_tol", 1e-3)))
+        lim = dst.joint_limits.to(torch.float64)
+
+        def fit(k):
+            if info.get("n_components") is not None:
+                return PCABasis.fit(q, n_components=min(max(int(info["n_components"]), k), q.shape[0] - 1),
+                                    degree=info.get("degree", "auto"), fit_tol=info.get("fit_tol", 1e-3))
+            return _fit_basis_at_least(q, float(info.get("variance") or defaults.VARIANCE),
+                                       max(int(info.get("min_components") or defaults.N_COMPONENTS), k),
+                                       info.get("degree", "auto"), float(info.get("fit_tol", 1e-3)))
+
+        def overshoot(b):
+            qp = b.trajectory(b.project(q))
+            return float(torch.maximum(qp - lim[:, 1], lim[:, 0] - qp).clamp_min(0).max())
+
+        basis = fit(0)
+        k = basis.n_components
+        over = overshoot(basis)
+        while over > limit_tol and k < q.shape[0] - 1:
+            k += 1
+            basis = fit(k)
+            over = overshoot(basis)
         basis = basis.to(self.dtype)
         hmm = _rotated_hmm(self.hmm, R)
         hdt = self.hmm_dtype
@@ -629,6 +655,8 @@ class MovementPrimitive(nn.Module):
             "base_rotation": R.tolist(), "correspondence": corr,
             "wrist_posture": {k: float(v) for k, v in (wrist_posture or {}).items()},
             "direction_weight": float(direction_weight), "continuity": float(continuity),
+            "limit_tol": float(limit_tol), "n_components": int(basis.n_components),
+            "projected_limit_overshoot": over,
             "hand_error_median": float(err.median()), "hand_error_max": float(err.max()),
             "replay_log_likelihood": [float(v) for v in replay],
         }

@@ -256,6 +256,74 @@ def _lm(fun, x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, iters: int, to
     return x, cost
 
 
+def _lm_smooth(fun, X: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, smooth: float, iters: int,
+               tol: float = 1e-10):
+    """Box-constrained Levenberg-Marquardt over whole trajectories, batched over N:
+    ``min_X sum_t ||fun(X[:, t])||^2 + smooth sum_t ||X[:, t + 1] - X[:, t]||^2``, lo <= X <= hi, X (N, M, n).
+
+    ``fun`` maps (..., n) -> (..., R) instant by instant, so its Jacobian is block diagonal over time (2n + 1
+    batched evaluations, central differences); the smoothness term couples neighbouring instants with a
+    constant (tridiagonal) Hessian, so each step solves one (M n, M n) system per trajectory. Bounds and
+    damping as in :func:`_lm`, per trajectory. Unlike instant-by-instant solves, this cannot leave single
+    instants in another branch of the inverse kinematics. Returns (X, cost (N,)).
+    """
+    N, M, n = X.shape
+    dt = X.dtype
+    X = torch.minimum(torch.maximum(X, lo), hi)
+    h = 1e-6
+    eye = torch.eye(n, dtype=dt)
+    E = torch.cat([torch.zeros(1, n, dtype=dt), h * eye, -h * eye], 0)[:, None, None, :]   # (2n+1,1,1,n)
+    # D^T D of the first differences over time (M, M): tridiagonal [1, 2, ..., 2, 1], off-diagonal -1
+    L = torch.diag(torch.cat([torch.ones(1, dtype=dt), 2 * torch.ones(max(M - 2, 0), dtype=dt),
+                              torch.ones(1, dtype=dt)])[:M]) if M > 1 else torch.zeros(1, 1, dtype=dt)
+    if M > 1:
+        off = -torch.ones(M - 1, dtype=dt)
+        L = L + torch.diag(off, 1) + torch.diag(off, -1)
+    Lfull = torch.einsum("ts,ab->tasb", L, eye).reshape(M * n, M * n)
+    s = float(smooth)
+
+    def rj(X):
+        R = fun(X[None] + E)                                                   # (2n+1, N, M, R)
+        return R[0], ((R[1:n + 1] - R[n + 1:]) / (2 * h)).permute(1, 2, 3, 0)    # (N, M, R), (N, M, R, n)
+
+    def total(r, X):
+        d = X[:, 1:] - X[:, :-1]
+        return (r * r).sum((-1, -2)) + s * (d * d).sum((-1, -2))
+
+    r, J = rj(X)
+    cost = total(r, X)
+    mu = torch.full((N,), 1e-3, dtype=dt)
+    done = torch.zeros(N, dtype=torch.bool)
+    for _ in range(iters):
+        xf = X.reshape(N, M * n)
+        g = (J.transpose(-1, -2) @ r[..., None])[..., 0].reshape(N, M * n) + s * xf @ Lfull
+        gx = g.reshape(N, M, n)
+        fixed = ((X <= lo) & (gx > 0)) | ((X >= hi) & (gx < 0))
+        free = (~fixed).to(dt).reshape(N, M * n)
+        JtJ = J.transpose(-1, -2) @ J                                          # (N, M, n, n)
+        H = torch.zeros(N, M, n, M, n, dtype=dt)
+        idx = torch.arange(M)
+        H[:, idx, :, idx, :] = JtJ.permute(1, 0, 2, 3)
+        H = H.reshape(N, M * n, M * n) + s * Lfull
+        H = H * free[:, :, None] * free[:, None, :]
+        dg = H.diagonal(dim1=-2, dim2=-1)
+        A = H + torch.diag_embed(mu[:, None] * (dg + 1e-12) + (1.0 - free)) + 1e-14 * torch.eye(M * n, dtype=dt)
+        step = -torch.linalg.solve(A, (g * free)[..., None])[..., 0].reshape(N, M, n)
+        Xn = torch.minimum(torch.maximum(X + step, lo), hi)
+        rn = fun(Xn)
+        cn = total(rn, Xn)
+        better = (cn < cost) & ~done
+        moved = (Xn - X).abs().amax((-1, -2))
+        X = torch.where(better[:, None, None], Xn, X)
+        cost = torch.where(better, cn, cost)
+        mu = torch.where(better, (mu * 0.3).clamp_min(1e-12), (mu * 10.0).clamp_max(1e12))
+        done = done | (better & (moved <= tol)) | (mu >= 1e6)
+        if bool(done.all()):
+            break
+        r, J = rj(X)
+    return X, cost
+
+
 def _embed(x: torch.Tensor, base: torch.Tensor, cols: list[int]) -> torch.Tensor:
     """Full joint vectors: ``base`` (B, dof) with columns ``cols`` replaced by x (B, n); linear in x."""
     S = torch.zeros(len(cols), base.shape[-1], dtype=x.dtype)
@@ -282,6 +350,27 @@ def _posture_solve(arm: _Arm, targets, base: torch.Tensor, x0: torch.Tensor, *, 
         return torch.cat(parts, -1)
 
     return _lm(fun, x0, lo, hi, iters)
+
+
+def _posture_polish(arm: _Arm, targets, held: torch.Tensor, X: torch.Tensor, *, w_dir: float, smooth: float,
+                    iters: int) -> torch.Tensor:
+    """Posture matching of whole trajectories X (N, M, n) at once with a smoothness term over time (weight
+    ``smooth`` on the squared joint steps; see :func:`_lm_smooth`); targets (N, M, 3) each."""
+    h_t, u_t, f_t = targets
+    lo, hi = arm.lo[arm.arm_cols], arm.hi[arm.arm_cols]
+    N, M, _ = X.shape
+    base = held.expand(N, M, held.shape[-1])
+
+    def fun(x):
+        q = _embed(x, base.expand(*x.shape[:-1], base.shape[-1]), arm.arm_cols)
+        hh, u, f = arm.points(q)
+        parts = [hh - h_t]
+        if w_dir > 0:
+            parts += [w_dir * (u - u_t), w_dir * (f - f_t)]
+        return torch.cat(parts, -1)
+
+    X, _ = _lm_smooth(fun, X, lo, hi, smooth, iters)
+    return X
 
 
 def _multistart(arm: _Arm, targets, base: torch.Tensor, *, w_dir: float, n_starts: int, iters: int,
@@ -449,7 +538,7 @@ def match_boundary(q: Any, from_robot: Any, to_robot: Any, *, match: str = "auto
 
 def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, correspondence: Any = None,
                           wrist_posture: Mapping[str, float] | None = None, base_rotation: Any = None,
-                          direction_weight: float = 0.1, continuity: float = 1e-3, n_starts: int = 16,
+                          direction_weight: float = 0.1, continuity: float = 0.1, n_starts: int = 16,
                           iterations: int = 30) -> torch.Tensor:
     """Carry joint trajectories q (N, M, J_from) of ``from_robot`` into ``to_robot``'s joint space.
 
@@ -460,7 +549,10 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
     hand path the HMM scores as closely as the arm can; the directions keep the posture (elbow swivel,
     humeral rotation) humanlike and resolve the arm's redundancy. The first instant takes the best of
     ``n_starts`` starts; every later instant starts from the previous one (warm start), so the result is
-    continuous; joints without limits are unwrapped over time. The other joints (wrists) are held at
+    continuous; then all instants are solved together with ``c`` on the squared joint steps between
+    neighbouring instants (a smoothness term: near the robot's own shoulder singularities a humanlike posture
+    can ask for a near-instant joint flip, which a larger ``c`` trades for a small posture and hand
+    deviation); joints without limits are unwrapped over time. The other joints (wrists) are held at
     ``wrist_posture`` (default 0, moved into the limits).
 
     With ``correspondence`` — ``{source joint: (robot joint, sign, offset)}`` (sign +-1, offset rad; a
@@ -514,12 +606,12 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
         XK = torch.stack(xs, 1).reshape(N, K, M, -1)
         best = total.reshape(N, K).argmin(-1)
         X = XK[torch.arange(N), best]                                 # (N, M, n)
-        # ... then every instant converged at once, from (and weakly pulled towards) the tracked values
-        flat = [t.reshape(N * M, 3) for t in (h_t, u_t, f_t)]
-        Xf = X.reshape(N * M, -1)
-        Xf, _ = _posture_solve(arm_d, flat, held.expand(N * M, dst.dof), Xf, w_dir=direction_weight,
-                               x_ref=Xf.clone(), lam=1e-6 * continuity, iters=iterations)
-        X = Xf.reshape(N, M, -1)
+        # ... then every instant converged at once, from (and pulled towards, with the tracking's own
+        # weight) the tracked values: a negligible pull lets single instants fall into another branch (a
+        # jump of up to 2 pi in a shoulder joint near a singularity or a limit), which no few-component
+        # basis reconstructs and which then leaves the projected demonstrations outside the limits
+        X = _posture_polish(arm_d, (h_t, u_t, f_t), held, X, w_dir=direction_weight, smooth=continuity,
+                            iters=iterations)
     out = held.expand(N, M, dst.dof).clone()
     out[..., arm_d.arm_cols] = X
     free = ~(torch.isfinite(arm_d.lo) & torch.isfinite(arm_d.hi))
