@@ -38,6 +38,9 @@ __all__ = ["Match", "base_rotation", "match_boundary", "retarget_trajectories", 
            "arm_joints", "hand_error"]
 
 _F64 = torch.float64
+# pull of each tracked instant towards the previous one: weak, so that the branch chosen over the movement
+# is the one that matches the posture best, not the one that moves least (a branch stuck at its limits)
+_TRACK_PULL = 1e-3
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -600,7 +603,7 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
         xs, total = [x], torch.zeros(N * K, dtype=_F64)
         for t in range(1, M):
             x, c = _posture_solve(arm_d, (tk[0][:, t], tk[1][:, t], tk[2][:, t]), baseK, x,
-                                  w_dir=direction_weight, x_ref=x, lam=continuity, iters=3)
+                                  w_dir=direction_weight, x_ref=x, lam=min(continuity, _TRACK_PULL), iters=3)
             xs.append(x)
             total = total + c
         XK = torch.stack(xs, 1).reshape(N, K, M, -1)
