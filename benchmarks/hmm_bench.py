@@ -9,9 +9,19 @@ Workload: 10,000 sequences x T = 100 x D = 6, K = 7 left-right, full covariance.
 Each thread setting runs in its own process (the peers read their thread settings from the
 environment at import): torch.set_num_threads(n) and OMP/MKL/OPENBLAS_NUM_THREADS=n,
 XLA_FLAGS intra-op threads = n. Times are medians of repeated runs: wall clock and process CPU
-time (the latter is the fairer one on a shared, loaded machine).
+time (the latter is the fairer one on a shared, loaded machine). pomegranate's time moves a lot
+from process to process, so torchmove's and pomegranate's log_prob are measured in ``--rounds``
+alternating processes (torchmove, pomegranate, torchmove, ...) and the table shows the medians over
+the rounds together with the range of the per-round ratios.
 
-    python benchmarks/hmm_bench.py            # full run, threads 1 and 2
+The floor: the FLOPs of the dense emission product and recursion (2 N T K D^2 + 2 N T K^2) at the
+measured peak of a 1024^3 matmul, or the bytes of the observations at the measured copy bandwidth,
+whichever is larger. The breakdown line compares it with the minimum an exact method must do
+(triangular factors: N T K D (D + 1) flops plus the squares, banded left-right recursion, one exp per
+state and frame) and with the measured rate of the mandatory emission product, a (K D + 1, D + 1)
+by (D + 1, n) matmul, in this torch's BLAS.
+
+    python benchmarks/hmm_bench.py            # full run, threads 1 and 2 (~3 min on a quiet machine)
     python benchmarks/hmm_bench.py --quick    # small smoke run
 """
 from __future__ import annotations
@@ -63,6 +73,15 @@ def _model(torch, GaussianHMM, dtype):
     return m
 
 
+def _emission_gemm_rate(torch, dtype, n=1524):
+    """GFLOP/s of the emission product's shape ((K D + 1) x (D + 1) by (D + 1) x n) in this BLAS."""
+    W = torch.randn(K * D + 1, D + 1, dtype=dtype)
+    X = torch.randn(D + 1, n, dtype=dtype)
+    Y = torch.empty(K * D + 1, n, dtype=dtype)
+    w, _ = _time(lambda: [torch.mm(W, X, out=Y) for _ in range(50)], 5)
+    return 50 * 2 * (K * D + 1) * (D + 1) * n / w
+
+
 def child(threads: int, quick: bool, part: str) -> dict:
     """Measure one library (``part``) in this process: every library runs in a fresh process so
     that none can disturb another's state (thread pools, allocator, FP flags)."""
@@ -90,6 +109,11 @@ def child(threads: int, quick: bool, part: str) -> dict:
     xf, _ = m64.sample(nf, T, generator=torch.Generator().manual_seed(2))
     start = GaussianHMM(K, D).fit(xf, n_iter=1)       # init="auto" + 1 EM step: the common start
 
+    if part == "torchmove-lp":
+        with torch.no_grad():
+            rows["log_prob f64"] = {"torchmove": _time(lambda: m64.log_prob(x64), rep)}
+        return res
+
     if part == "torchmove":
         def peak(dtype):
             a = torch.randn(1024, 1024, dtype=dtype)
@@ -106,7 +130,8 @@ def child(threads: int, quick: bool, part: str) -> dict:
             nbytes = N * T * D * (8 if dt == torch.float64 else 4)
             res[f"floor_{name}"] = max(fl / pf, nbytes / bw)
             res[f"floor_{name}_detail"] = dict(gflop=fl / 1e9, mbytes=nbytes / 1e6,
-                                               peak_gflops=pf / 1e9, bw_gbs=bw / 1e9)
+                                               peak_gflops=pf / 1e9, bw_gbs=bw / 1e9,
+                                               gemm_gflops=_emission_gemm_rate(torch, dt) / 1e9)
         with torch.no_grad():
             rows["log_prob f64"] = {"torchmove": _time(lambda: m64.log_prob(x64), rep)}
             rows["log_prob f32"] = {"torchmove": _time(lambda: m32.log_prob(x32), rep)}
@@ -119,6 +144,14 @@ def child(threads: int, quick: bool, part: str) -> dict:
             m32.log_prob(xg).sum().backward()
         rows["log_prob+grad f32"] = {"torchmove": _time(grad32, rep)}
         assert torch.isfinite(xg.grad).all()
+        for p in m64.parameters():
+            p.requires_grad_(False)
+        xg64 = x64.clone().requires_grad_(True)
+
+        def grad64():
+            xg64.grad = None
+            m64.log_prob(xg64).sum().backward()
+        rows["log_prob+grad f64"] = {"torchmove": _time(grad64, rep)}
         sd = start.state_dict()
 
         def ours():
@@ -237,6 +270,35 @@ def report(results, cmd):
             print(f"floor {name}: {fl * 1e3:.2f} ms ({det['gflop']:.2f} GFLOP at "
                   f"{det['peak_gflops']:.1f} GFLOP/s, {det['mbytes']:.0f} MB at {det['bw_gbs']:.1f} GB/s)"
                   f"; torchmove log_prob {name} = {tw / fl:.1f}x the floor")
+        rd = r.get("rounds", {}).get("log_prob f64", {})
+        if len(rd.get("pomegranate", [])) > 1 and len(rd.get("torchmove", [])) > 1:
+            pairs = list(zip(rd["torchmove"], rd["pomegranate"]))
+            print(f"pomegranate / torchmove log_prob f64 per round ({len(pairs)} alternating process "
+                  f"pairs): wall " + ", ".join(f"{p[0] / t[0]:.1f}x" for t, p in pairs)
+                  + "; cpu " + ", ".join(f"{p[1] / t[1]:.1f}x" for t, p in pairs)
+                  + f"; torchmove ms {', '.join(f'{t[0] * 1e3:.1f}' for t, _ in pairs)}, "
+                  f"pomegranate ms {', '.join(f'{p[0] * 1e3:.1f}' for _, p in pairs)}")
+        for name in ("f32", "f64"):
+            g = r["rows"].get(f"log_prob+grad {name}", {}).get("torchmove")
+            lp = r["rows"].get(f"log_prob {name}", {}).get("torchmove")
+            if g and lp:
+                print(f"log_prob+grad / log_prob {name}: {g[0] / lp[0]:.2f}x wall, "
+                      f"{g[1] / lp[1]:.2f}x cpu (target <= 2.5x)")
+        N_, T_, K_, D_ = r["N"], r["T"], r["K"], r["D"]
+        dense = 2 * N_ * T_ * K_ * D_ * D_ + 2 * N_ * T_ * K_ * K_
+        minimal = N_ * T_ * K_ * (D_ * (D_ + 1) + 2 * D_) + N_ * T_ * (4 * K_ + 2 * K_)
+        for name in ("float64", "float32"):
+            det = r[f"floor_{name}_detail"]
+            if "gemm_gflops" not in det:
+                continue
+            em = 2 * N_ * T_ * (K_ * D_ + 1) * (D_ + 1)
+            print(f"floor breakdown {name}: counted {dense / 1e9:.3f} GFLOP (dense factors, dense "
+                  f"transitions); an exact method's minimum {minimal / 1e9:.3f} GFLOP (triangular factors, "
+                  f"banded left-right recursion) + {N_ * T_ * K_ / 1e6:.0f} M exp; the emission "
+                  f"product's shape runs at {det['gemm_gflops']:.1f} GFLOP/s here (peak "
+                  f"{det['peak_gflops']:.1f}): {em / 1e9:.3f} GFLOP of it alone take "
+                  f"{em / det['gemm_gflops'] / 1e6:.1f} ms = "
+                  f"{em / det['gemm_gflops'] / 1e9 / r[f'floor_{name}']:.1f}x the floor")
         fl_ = {k: v for k, v in r.get("fit_ll", {}).items() if v is not None}
         if len(fl_) == 2:
             a_, b_ = fl_["torchmove"], fl_["hmmlearn"]
@@ -250,10 +312,52 @@ def report(results, cmd):
               f"{r['rows']['log_prob f32']['torchmove'][0] / r['N'] * 1e6:.1f} us")
 
 
+def _run_parts(th, parts, quick):
+    """Run each part in a fresh process with the thread settings of ``th``; returns the merged
+    results with every (wall, cpu) kept per round: rows[workload][library] = [(wall, cpu), ...]."""
+    env = dict(os.environ)
+    for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        env[v] = str(th)
+    env["XLA_FLAGS"] = (f"--xla_cpu_multi_thread_eigen={'true' if th > 1 else 'false'} "
+                        f"intra_op_parallelism_threads={th}")
+    env["JAX_PLATFORMS"] = "cpu"
+    merged = None
+    for part in parts:
+        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--_child", str(th),
+                              "--_part", part] + (["--quick"] if quick else []), env=env,
+                             capture_output=True, text=True)
+        line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+        if out.returncode != 0 or not line:
+            print(f"[{part}, threads={th}] failed:\n", out.stdout[-2000:], out.stderr[-2000:],
+                  file=sys.stderr)
+            continue
+        r = json.loads(line[0][7:])
+        lib = part.split("-")[0]
+        rows = {wl: {k: [v] for k, v in d.items()} for wl, d in r.pop("rows").items()}
+        if merged is None:
+            merged = dict(r, rows={}, notes=[], fit_ll={})
+        elif "floor_float64" in r:
+            merged.update({k: v for k, v in r.items() if k.startswith("floor_")})
+        for wl, d in rows.items():
+            for k, v in d.items():
+                merged["rows"].setdefault(wl, {}).setdefault(k, []).extend(v)
+        merged["notes"] += r.get("notes", [])
+        if r.get("fit_ll") is not None:
+            merged["fit_ll"][lib] = r["fit_ll"]
+    if merged is None:
+        return None
+    merged["rounds"] = {wl: {k: list(v) for k, v in d.items()} for wl, d in merged["rows"].items()}
+    merged["rows"] = {wl: {k: (_median([w for w, _ in v]), _median([c for _, c in v]))
+                           for k, v in d.items()} for wl, d in merged["rows"].items()}
+    return merged
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small smoke run")
     ap.add_argument("--threads", default="1,2", help="comma-separated thread counts (default 1,2)")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="alternating torchmove / pomegranate log_prob processes (default 3)")
     ap.add_argument("--json", default=None, help="also write the raw results here")
     ap.add_argument("--_child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_part", default="torchmove", help=argparse.SUPPRESS)
@@ -261,35 +365,15 @@ def main(argv=None):
     if a._child is not None:
         print("RESULT " + json.dumps(child(a._child, a.quick, a._part)))
         return
+    if a.rounds < 1:
+        ap.error("--rounds must be >= 1")
     cmd = " ".join([os.path.basename(sys.executable)] + sys.argv)
-    results = []
-    for th in [int(t) for t in a.threads.split(",")]:
-        env = dict(os.environ)
-        for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            env[v] = str(th)
-        env["XLA_FLAGS"] = (f"--xla_cpu_multi_thread_eigen={'true' if th > 1 else 'false'} "
-                            f"intra_op_parallelism_threads={th}")
-        env["JAX_PLATFORMS"] = "cpu"
-        merged = None
-        for part in PARTS:
-            out = subprocess.run([sys.executable, os.path.abspath(__file__), "--_child", str(th),
-                                  "--_part", part] + (["--quick"] if a.quick else []), env=env,
-                                 capture_output=True, text=True)
-            line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
-            if out.returncode != 0 or not line:
-                print(f"[{part}, threads={th}] failed:\n", out.stdout[-2000:], out.stderr[-2000:],
-                      file=sys.stderr)
-                continue
-            r = json.loads(line[0][7:])
-            if merged is None:
-                merged = r
-                merged["fit_ll"] = {part: r.get("fit_ll")}
-            else:
-                for wl, d in r["rows"].items():
-                    merged["rows"].setdefault(wl, {}).update(d)
-                merged["notes"] += r["notes"]
-                merged["fit_ll"][part] = r.get("fit_ll")
-        results.append(merged)
+    parts = ["torchmove", "pomegranate"]
+    for _ in range(a.rounds - 1):
+        parts += ["torchmove-lp", "pomegranate"]
+    parts += ["hmmlearn", "dynamax"]
+    results = [r for r in (_run_parts(int(t), parts, a.quick) for t in a.threads.split(","))
+               if r is not None]
     report(results, cmd)
     if a.json:
         with open(a.json, "w") as f:
