@@ -235,28 +235,40 @@ def _scaled_forward(startprob, transmat, logB, T, K, N, store: bool, valid=None)
     return (alpha if store else None), (E if store else None), c, m
 
 
-def _scaled_backward(transmat, E, c, lengths, valid):
-    """b_t = beta_t / c_t (T, K, N) and W_t = E_{t+1} * b_{t+1} (T-1, K, N), 0 past each end (where
-    b = 1 / c_{len-1})."""
+def _scaled_backward(transmat, E, c, lengths, valid, alpha, scale=None, keep_W=True):
+    """The beta recursion b_t = beta_t / c_t, turned into gamma_t = alpha_t * b_t (times ``scale``
+    (N,) if given) step by step while b_t is still in cache.
+
+    Returns gamma (T, K, N) (not yet masked past the ends) and W_t = E_{t+1} * b_{t+1} (T-1, K, N)
+    (0 past each end, where b = 1 / c_{len-1}), or None without ``keep_W`` (only xi needs W)."""
     T, K, N = E.shape
     beta = torch.empty_like(E)
-    W = torch.empty(max(T - 1, 0), K, N, dtype=E.dtype, device=E.device)
+    W = torch.empty(max(T - 1, 0) if keep_W else min(T - 1, 1), K, N, dtype=E.dtype,
+                    device=E.device)
     ragged = valid is not None
     c_end = c.gather(0, (lengths - 1).unsqueeze(0))[0] if ragged else c[T - 1]
     b_end = c_end.reciprocal()
     beta[T - 1] = b_end
+    bs, als = beta.unbind(0), alpha.unbind(0)
+
+    def to_gamma(t):
+        bs[t].mul_(als[t])
+        if scale is not None:
+            bs[t].mul_(scale)
     if T > 1:
         ended = (~valid[1:]).unbind(0) if ragged else None
-        Ws, Es, bs = W.unbind(0), E.unbind(0), beta.unbind(0)
+        Ws, Es = W.unbind(0), E.unbind(0)
         for t in range(T - 2, -1, -1):
-            w = Ws[t]
+            w = Ws[t] if keep_W else Ws[0]
             torch.mul(Es[t + 1], bs[t + 1], out=w)
             if ragged:
                 w.masked_fill_(ended[t], 0.0)
+            to_gamma(t + 1)
             torch.mm(transmat, w, out=bs[t])
             if ragged:
                 torch.where(ended[t], b_end, bs[t], out=bs[t])
-    return beta, W
+    to_gamma(0)
+    return beta, (W if keep_W else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -365,27 +377,30 @@ def _forward_lattice(log_startprob, log_transmat, logB, T, K, lengths, loglik_of
 
 @no_denormals
 def _posteriors_from_lattice(log_startprob, log_transmat, logB, lengths, lat: _Lattice,
-                             xi: Optional[str] = "sum", weights=None, consume: bool = False):
+                             xi: Optional[str] = "sum", weights=None, consume: bool = False,
+                             gamma_weights=None):
     """gamma (T, K, N) (0 past each end) and xi: (K, K) = sum_n weights_n xi_n (``xi="sum"``,
-    weights default 1), (N, K, K) per sequence (``"per_sequence"``) or None. ``consume``: gamma
-    overwrites the lattice's alpha (a lattice can then not be used again)."""
+    weights default 1), (N, K, K) per sequence (``"per_sequence"``) or None. ``gamma_weights`` (N,):
+    gamma comes back multiplied by them per sequence. ``consume``: the lattice's alpha is released
+    (a lattice can then not be used again)."""
     T, K, N = logB.shape
     valid = lat.valid
     transmat = log_transmat.exp()
-    beta, W = _scaled_backward(transmat, lat.E, lat.c, lengths, valid if lat.ragged else None)
+    alpha = lat.alpha
+    gamma, W = _scaled_backward(transmat, lat.E, lat.c, lengths, valid if lat.ragged else None,
+                                alpha, gamma_weights, keep_W=xi is not None)
     # the scaled betas of a state with a tiny forward mass can overflow although the forward scales did
-    # not underflow (seen with observations far from every state); such sequences are redone exactly
-    overflow = ~torch.isfinite(beta.sum((0, 1)))
-    if T > 1:
-        overflow |= ~torch.isfinite(W.sum((0, 1)))
+    # not underflow (seen with observations far from every state); such sequences are redone exactly.
+    # alpha is finite where the forward scales are, so gamma = alpha * b is finite iff b is, and then
+    # so is W = E * b (E <= 1)
+    overflow = ~torch.isfinite(gamma.sum((0, 1)))
     bad = lat.bad | overflow
     any_bad = bool(bad.any())
-    alpha = lat.alpha
     if any_bad:
         idx = bad.nonzero().squeeze(-1)
-        alpha[:, :, idx] = 0.0
-        W[:, :, idx] = 0.0
-        beta[:, :, idx] = 0.0
+        if W is not None:
+            alpha[:, :, idx] = 0.0
+            W[:, :, idx] = 0.0
     out_xi = None
     if xi is not None:
         per_seq = xi == "per_sequence"
@@ -399,17 +414,17 @@ def _posteriors_from_lattice(log_startprob, log_transmat, logB, lengths, lat: _L
             out_xi = torch.zeros((N, K, K) if per_seq else (K, K), dtype=logB.dtype,
                                  device=logB.device)
     if consume:
-        gamma = alpha.mul_(beta)
         lat.alpha = None
-    else:
-        gamma = beta.mul_(alpha)
     if lat.ragged:
         gamma.masked_fill_(~valid.unsqueeze(1), 0.0)
     if any_bad:
         lB = _mask_padding(logB[:, :, idx], valid[:, idx], lat.ragged)
         g, x = _log_space_posteriors(log_startprob, log_transmat, lB, valid[:, idx],
                                      need_xi=out_xi is not None)
-        gamma[:, :, idx] = g.to(gamma.dtype)
+        g = g.to(gamma.dtype)
+        if gamma_weights is not None:
+            g = g * gamma_weights[idx]
+        gamma[:, :, idx] = g
         if x is not None:
             x = x.to(out_xi.dtype)
             if xi == "per_sequence":
@@ -443,9 +458,10 @@ class _LogNormalizer(torch.autograd.Function):
         need_pi, need_A, need_B, _ = ctx.needs_input_grad
         gamma, xi = _posteriors_from_lattice(log_startprob, log_transmat, logB, lengths, ctx.lat,
                                              xi="sum" if need_A else None,
-                                             weights=grad if need_A else None)
-        g_pi = (gamma[0] * grad).sum(-1) if need_pi else None
-        g_B = gamma.mul_(grad) if need_B else None
+                                             weights=grad if need_A else None,
+                                             gamma_weights=grad)
+        g_pi = gamma[0].sum(-1) if need_pi else None
+        g_B = gamma if need_B else None
         return g_pi, xi, g_B, None
 
 
