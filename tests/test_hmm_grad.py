@@ -72,6 +72,27 @@ def test_pure_forward_gradients_are_posteriors():
     assert torch.isfinite(lA.grad).all() and torch.isfinite(lp.grad).all()
 
 
+def test_weighted_upstream_gradients_are_weighted_posteriors():
+    """d sum_n w_n log P_n / d logB = w_n gamma_n (and the xi / start counts weighted the same way),
+    also for a sequence far from every state, which the backward redoes exactly in log space."""
+    m = random_model(4, 2, "left-right", "full", seed=4)
+    x, _ = m.sample(4, 12, generator=torch.Generator().manual_seed(1))
+    x = x.clone()
+    x[3] = x[3] + 1e3                                   # far from every state: the exact redo
+    L = torch.tensor([12, 7, 2, 12])
+    w = torch.tensor([0.5, -2.0, 3.0, 1.5], dtype=torch.float64)
+    lB = m.emission_log_likelihood(inference.transpose_to_internal(x)).detach()
+    lB = inference.transpose_from_internal(lB).requires_grad_(True)  # (N, T, K)
+    lp, lA = (t.detach().requires_grad_(True) for t in m.log_params())
+    z = inference.forward(lp, lA, lB, L)
+    (z * w).sum().backward()
+    post = inference.posteriors(lp, lA, lB, L)
+    assert bool((post.gamma[3].sum(-1) - 1).abs().max() < 1e-9)      # the redo gave posteriors
+    torch.testing.assert_close(lB.grad, post.gamma * w[:, None, None], atol=1e-12, rtol=0)
+    torch.testing.assert_close(lA.grad, (post.xi_sum * w[:, None, None]).sum(0), atol=1e-12, rtol=0)
+    torch.testing.assert_close(lp.grad, (post.gamma[:, 0] * w[:, None]).sum(0), atol=1e-12, rtol=0)
+
+
 def _all_grads_finite(m, x):
     x = x.clone().requires_grad_(True)
     m.zero_grad()
