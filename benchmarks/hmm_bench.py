@@ -305,7 +305,7 @@ def report(results, cmd):
             print(f"fit ({r['n_fit']} x {r['T']} x {r['D']}, K={r['K']}, {r['n_iter']} EM iterations from "
                   f"the same start): final log-likelihood torchmove {a_:.6f}, hmmlearn {b_:.6f} "
                   f"(rel diff {abs(a_ / b_ - 1):.1e})")
-        for n in r["notes"]:
+        for n in dict.fromkeys(r["notes"]):
             print("note:", n)
         print(f"per sequence: torchmove log_prob f64 "
               f"{r['rows']['log_prob f64']['torchmove'][0] / r['N'] * 1e6:.1f} us, f32 "
