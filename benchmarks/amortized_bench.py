@@ -1,18 +1,29 @@
 """The amortized generator on held-out requests: quality, speed, and as a warm start for generate.
 
-    OMP_NUM_THREADS=1 python benchmarks/amortized_bench.py --checkpoint runs/amortized_hand_raise/.../best.ckpt
+    OMP_NUM_THREADS=1 python benchmarks/amortized_bench.py --checkpoint CKPT                  # ~3-6 min quiet
+    OMP_NUM_THREADS=1 python benchmarks/amortized_bench.py --checkpoint CKPT --timing-only    # seconds
+    python benchmarks/amortized_bench.py --checkpoint CKPT --timing-only --device cuda --n 100000
+    OMP_NUM_THREADS=1 python benchmarks/amortized_bench.py --checkpoint CKPT --robots human_arm,humanoid1,...
 
-Requests: ``--n`` (1,000) sampled by torchmove.lightning.sample_requests with ``--seed`` (default 10,000:
-no training or validation seed), clamped to the robot's limits. Reports, for the same requests:
-torchmove.generate (cold: its default init), the amortized network alone (median log-likelihood, paired
-gap, boundary error, weight box, limit violations, time for the batch at 1 thread, best of ``--repeat``),
-and generate warm-started from the network's weights, with its default steps and capped at half of the
-cold mean evaluations per request. Prints a JSON object (and --json PATH writes it).
+Requests: ``--n`` (1,000) per robot, sampled by torchmove.lightning.sample_requests with ``--seed``
+(default 10,000: no training or validation seed), clamped to the robot's limits.
+
+Timing protocol (:func:`time_amortized`): ``torch.set_num_threads(--threads)`` (1), the requests already
+on the device, 3 warm-up calls, then the median (and min) of ``--repeat`` calls of
+``AmortizedGenerator.initial_weights`` (the whole path: interpolation, network, exact projection, offsets),
+and separately of the network forward alone and of the projection alone (on cuda each call is
+synchronised). Quality and warm start, per robot, on the same requests: torchmove.generate (cold: its
+default init), the network alone (median log-likelihood, paired gap, boundary error, weight box, limit
+violations), and generate warm-started from the network (``init=model``, so its time includes the
+network) with its default steps and with ``steps`` = half of ``--cold-reference`` (28, the issue's
+"today"), evaluations per request (``request_steps``) and end-to-end seconds, all in one process.
+Prints a JSON object (``--json PATH`` writes it).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 
 import torch
@@ -22,62 +33,111 @@ from torchmove.lightning import AmortizedGenerator, sample_requests
 from torchmove.lightning._specs import load_robot
 
 
+def _clock(device):
+    def now():
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter()
+    return now
+
+
+def _repeat_ms(fn, repeat, now, warmup=3):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeat):
+        t = now()
+        fn()
+        ts.append(1e3 * (now() - t))
+    return {"median_ms": statistics.median(ts), "min_ms": min(ts)}
+
+
+def time_amortized(model, n=1000, device="cpu", repeat=50, seed=10_000, robot=None) -> dict:
+    """Milliseconds for ``n`` requests on ``device``: the whole ``initial_weights`` path, the network
+    forward alone and the exact projection alone (median and min of ``repeat`` calls after 3 warm-ups)."""
+    model = model.to(device).eval()
+    rb = model.robot if robot is None else robot
+    qs, qg = sample_requests(model.primitive, n, seed=seed, joint_limits=rb.joint_limits.cpu())
+    qs, qg = qs.to(device), qg.to(device)
+    now = _clock(device)
+    out = {"n": n, "device": str(device), "threads": torch.get_num_threads()}
+    out["initial_weights"] = _repeat_ms(lambda: model.initial_weights(qs, qg, rb), repeat, now)
+    net = model._inference_net()
+    with torch.no_grad():
+        x = model._features(qs, qg, rb).to(next(net.parameters()).dtype)
+        out["network_forward"] = _repeat_ms(lambda: net(x), repeat, now)
+        y = model._unprojected(qs, qg, rb, net=net)
+        out["projection"] = _repeat_ms(lambda: model._project_requests(y, qs, qg), repeat, now)
+        st = model._statics(qs.dtype, qs.device)
+        lo, hi, a = st["lo_u"], st["hi_u"], st["a_u"]
+        aa = (a * a).sum(-1)
+        x_h = y - (((a * y).sum(-1) - (qg - qs - st["dmean"])) / aa)[..., None] * a
+        out["box_active_fraction"] = float(((x_h < lo) | (x_h > hi)).any(-1).double().mean())
+    out["network_dtype"] = str(next(net.parameters()).dtype).replace("torch.", "")
+    return out
+
+
 def _timed(fn):
     t = time.perf_counter()
     out = fn()
     return out, time.perf_counter() - t
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--robot", default=None, help="bundled robot (default: the network's)")
-    p.add_argument("--n", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=10_000)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--repeat", type=int, default=20)
-    p.add_argument("--json", default=None)
-    args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    model = AmortizedGenerator.load_from_checkpoint(args.checkpoint, map_location="cpu").eval()
+def quality(model, robot, n, seed, cold_reference) -> dict:
+    """Cold generate, the network alone and warm-started generate on the same n requests for one robot."""
     prim = model.primitive
-    robot = model.robot if args.robot is None else load_robot(args.robot)
-    qs, qg = sample_requests(prim, args.n, seed=args.seed, joint_limits=robot.joint_limits)
-
+    qs, qg = sample_requests(prim, n, seed=seed, joint_limits=robot.joint_limits)
     cold, t_cold = _timed(lambda: tm.generate(prim, robot, qs, qg, delta=model.delta))
-    times = []
-    for _ in range(args.repeat):
-        w, dt = _timed(lambda: model.initial_weights(qs, qg, robot))
-        times.append(dt)
     ev = model.evaluate(qs, qg, robot)
     low, high = prim.basis.bounds(model.delta)
     box_excess = torch.maximum((ev["weights"] - high).clamp(min=0), (low - ev["weights"]).clamp(min=0)).amax()
     gap = cold.log_likelihood - ev["log_likelihood"]
-    cold_steps = float(cold.request_steps.float().mean())
-    warm, t_warm = _timed(lambda: tm.generate(prim, robot, qs, qg, delta=model.delta, init=w))
-    cap = max(1, int(cold_steps // 2))
-    warm_cap, t_warm_cap = _timed(lambda: tm.generate(prim, robot, qs, qg, delta=model.delta, init=w, steps=cap))
     out = {
-        "n": args.n, "threads": args.threads, "robot": robot.name,
-        "generate": {"median_ll": float(cold.log_likelihood.median()), "mean_evaluations": cold_steps,
-                     "seconds": t_cold, "feasible": float(cold.feasible.float().mean())},
-        "amortized": {"median_ll": float(ev["log_likelihood"].median()), "median_paired_gap": float(gap.median()),
-                      "p90_paired_gap": float(gap.quantile(0.9)), "ms_per_batch_best": 1e3 * min(times),
-                      "ms_per_batch_median": 1e3 * sorted(times)[len(times) // 2],
+        "robot": robot.name, "n": n,
+        "generate": {"median_ll": float(cold.log_likelihood.median()),
+                     "mean_evaluations": float(cold.request_steps.float().mean()), "seconds": t_cold,
+                     "feasible": float(cold.feasible.float().mean())},
+        "amortized": {"median_ll": float(ev["log_likelihood"].median()),
+                      "median_ll_minus_generate": float(ev["log_likelihood"].median() - cold.log_likelihood.median()),
+                      "median_paired_gap": float(gap.median()), "p90_paired_gap": float(gap.quantile(0.9)),
                       "max_boundary_error": float(ev["boundary_error"].max()), "max_box_excess": float(box_excess),
                       "feasible": float(ev["feasible"].float().mean()),
                       "max_limit_violation": float(ev["limit_violation"].max())},
-        "warm": {"median_ll": float(warm.log_likelihood.median()),
-                 "mean_evaluations": float(warm.request_steps.float().mean()), "seconds": t_warm,
-                 "median_paired_diff_to_cold": float((warm.log_likelihood - cold.log_likelihood).median()),
-                 "min_paired_diff_to_cold": float((warm.log_likelihood - cold.log_likelihood).min()),
-                 "feasible": float(warm.feasible.float().mean())},
-        "warm_capped": {"steps": cap, "median_ll": float(warm_cap.log_likelihood.median()),
-                        "mean_evaluations": float(warm_cap.request_steps.float().mean()), "seconds": t_warm_cap,
-                        "median_paired_diff_to_cold": float((warm_cap.log_likelihood - cold.log_likelihood).median()),
-                        "p10_paired_diff_to_cold": float((warm_cap.log_likelihood - cold.log_likelihood).quantile(0.1)),
-                        "feasible": float(warm_cap.feasible.float().mean())},
     }
+    cap = max(1, int(cold_reference // 2))
+    for name, kw in (("warm", {}), ("warm_capped", {"steps": cap})):
+        res, t = _timed(lambda: tm.generate(prim, robot, qs, qg, delta=model.delta, init=model, **kw))
+        d = res.log_likelihood - cold.log_likelihood
+        out[name] = {"steps": kw.get("steps"), "median_ll": float(res.log_likelihood.median()),
+                     "mean_evaluations": float(res.request_steps.float().mean()), "seconds": t,
+                     "speedup_vs_cold": t_cold / t,
+                     "median_paired_diff_to_cold": float(d.median()), "p10_paired_diff_to_cold": float(d.quantile(0.1)),
+                     "feasible": float(res.feasible.float().mean())}
+    return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--robots", default=None, help="comma-separated bundled robots (default: the network's robot)")
+    p.add_argument("--n", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--repeat", type=int, default=50)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--cold-reference", type=float, default=28.0,
+                   help="evaluations per request of today's cold generate (the warm cap is half of it)")
+    p.add_argument("--timing-only", action="store_true")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model = AmortizedGenerator.load_from_checkpoint(args.checkpoint, map_location="cpu").eval()
+    dt = "float64" if model.primitive.dtype == torch.float64 else "float32"
+    robots = [model.robot] if args.robots is None else [load_robot(r, dt) for r in args.robots.split(",")]
+    out = {"timing": time_amortized(model, args.n, args.device, args.repeat, args.seed, robots[0])}
+    model = model.to("cpu")
+    if not args.timing_only:
+        out["quality"] = [quality(model, rb, args.n, args.seed, args.cold_reference) for rb in robots]
     print(json.dumps(out, indent=1))
     if args.json:
         with open(args.json, "w") as fh:

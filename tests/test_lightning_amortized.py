@@ -24,10 +24,11 @@ def _randomise(model, scale, seed):
             prm.copy_(scale * torch.randn(prm.shape, generator=g, dtype=prm.dtype))
 
 
-@pytest.mark.parametrize("conditioned", [False, True])
-def test_boundary_values_and_weight_box_exact_for_any_network(prim, conditioned):
+@pytest.mark.parametrize("conditioned,output,idt", [(False, "tangent", "float32"), (True, "tangent", "float64"),
+                                                    (False, "full", "float64"), (True, "full", "float32")])
+def test_boundary_values_and_weight_box_exact_for_any_network(prim, conditioned, output, idt):
     model = AmortizedGenerator(prim, "humanoid2", hidden=16, condition_on_robot=conditioned,
-                               robots=["humanoid2", "kibo"])
+                               robots=["humanoid2", "kibo"], output=output, inference_dtype=idt)
     _randomise(model, 1.0, seed=3)  # a wild, untrained network
     low, high = prim.basis.bounds(0.3)
     for name in ("humanoid2", "kibo"):
@@ -106,3 +107,64 @@ def test_amortized_data_targets_and_cache(prim, tmp_path):
     dm3 = AmortizedData(str(path), robots=["humanoid2"], n_train=4, n_val=2, cache=str(tmp_path / "c.pt"))
     dm3.setup("fit")  # other settings: recomputed, not the stale cache
     assert dm3._sets["train"]["q_start"].shape == (4, 4)
+
+
+def test_float32_network_keeps_float64_constraints_exact(prim):
+    robot = tm.robots.load("humanoid2")
+    m64 = AmortizedGenerator(prim, robot, hidden=16, inference_dtype="float64")
+    _randomise(m64, 0.3, seed=4)
+    m32 = AmortizedGenerator(prim, robot, hidden=16, inference_dtype="float32")
+    m32.net.load_state_dict(m64.net.state_dict())
+    qs, qg = sample_requests(prim, 200, seed=8, joint_limits=robot.joint_limits)
+    w64, w32 = m64.initial_weights(qs, qg), m32.initial_weights(qs, qg)
+    assert w32.dtype == torch.float64 and not torch.equal(w32, w64)   # the network really ran in float32
+    torch.testing.assert_close(w32, w64, atol=1e-4, rtol=0)
+    q = prim.basis.trajectory(w32)
+    torch.testing.assert_close(q[:, 0], qs, atol=1e-12, rtol=0)
+    torch.testing.assert_close(q[:, -1], qg, atol=1e-12, rtol=0)
+    low, high = prim.basis.bounds(0.3)
+    assert ((w32 >= low - 1e-12) & (w32 <= high + 1e-12)).all()
+    # the float32 copy follows the trained parameters
+    with torch.no_grad():
+        m32.net[-1].bias.add_(0.05)
+    assert not torch.allclose(m32.initial_weights(qs, qg), w32)
+
+
+def test_tangent_output_moves_along_the_goal_hyperplane(prim):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, output="tangent")
+    _randomise(model, 1.0, seed=6)
+    qs, qg = sample_requests(prim, 50, seed=3)
+    st = model._statics(qs.dtype, qs.device)
+    y = model._unprojected(qs, qg)
+    zero = torch.nn.Linear(model.net[0].in_features, model.J * model.p).double()
+    torch.nn.init.zeros_(zero.weight), torch.nn.init.zeros_(zero.bias)
+    u0 = model._unprojected(qs, qg, net=zero)
+    # the step N z has no component along the hyperplane normal: a·y = a·u0
+    torch.testing.assert_close((st["a_u"] * y).sum(-1), (st["a_u"] * u0).sum(-1), atol=1e-10, rtol=0)
+    # u0 is eq. (4)'s interpolation in normalised weights
+    w0 = prim.basis.interpolate(qs, qg)[..., : model.p]
+    torch.testing.assert_close(u0, torch.where(st["hi_u"] > st["lo_u"], w0 / st["scale"], torch.zeros_like(w0)),
+                               atol=1e-10, rtol=0)
+
+
+def test_pretraining_epochs_use_the_distillation_loss_alone(prim):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, pretrain_epochs=1, distill_weight=1.0)
+    _randomise(model, 0.3, seed=2)
+    model.log = lambda *a, **k: None
+    qs, qg = sample_requests(prim, 8, seed=1)
+    with torch.no_grad():
+        y = model._unprojected(qs, qg)
+    batch = {"q_start": qs, "q_goal": qg, "u": y + 0.1}
+    loss = model._loss(batch, "train")               # current_epoch 0 < pretrain_epochs
+    torch.testing.assert_close(loss, torch.tensor(0.01 * model.J * model.p, dtype=loss.dtype), rtol=1e-9, atol=0)
+    loss.backward()
+    assert all(p.grad is not None for p in model.net.parameters())
+    full = model._loss(dict(batch, u=model.normalised_weights(qs, qg).detach()), "val")   # validation: full loss
+    assert torch.isfinite(full) and full.item() < 0   # the -log P / M term dominates
+
+
+@pytest.mark.parametrize("kw", [{"output": "other"}, {"pretrain_epochs": -1}, {"pretrain_epochs": 1.5},
+                                {"inference_dtype": "float16"}])
+def test_bad_options_are_refused(prim, kw):
+    with pytest.raises(tm.errors.ParameterError):
+        AmortizedGenerator(prim, "humanoid2", hidden=8, **kw)

@@ -31,7 +31,7 @@ from .loss import NaturalnessLoss
 from .requests import sample_requests
 
 from ..generation.problem import build_problem
-from ..generation.projection import project_box_hyperplane_slab
+from ..generation.projection import _project_box_hyperplane, project_box_hyperplane_slab
 
 __all__ = ["AmortizedGenerator", "AmortizedData", "robot_features"]
 
@@ -51,22 +51,35 @@ def robot_features(robot, dtype=None) -> torch.Tensor:
 def _project(u, st, r, s_lo, s_hi):
     """Exact projection of u (B, J, p) onto box ∩ hyperplane ∩ slab, per (request, joint).
 
-    When the Euclidean projection onto the hyperplane alone lies in the box and the slab it is the
-    projection onto their intersection (a subset of the hyperplane); only the other (request, joint) pairs
-    go through :func:`torchmove.generation.projection.project_box_hyperplane_slab`."""
+    A convex set's nearest point is also the nearest point of any convex superset containing it, so: the
+    closed-form projection onto the hyperplane (masked components held at 0) where it lies in the box;
+    the breakpoint projection onto box ∩ hyperplane (closed form, no iteration) for the (request, joint)
+    pairs where it does not; and where that point leaves the offset slab (rare: the slab is wide) the
+    iterative :func:`torchmove.generation.projection.project_box_hyperplane_slab`."""
     a, g, lo, hi = st["a_u"], st["g_u"], st["lo_u"], st["hi_u"]
     free = hi > lo
+    af = torch.where(free, a, torch.zeros_like(a))
     y = torch.where(free, u, torch.zeros_like(u))
-    aa = (a * a).sum(-1)                                                  # (J,)
-    x = y - (((a * y).sum(-1) - r) / aa.clamp(min=torch.finfo(u.dtype).tiny))[..., None] * a
+    aa = (af * af).sum(-1)                                                  # (J,)
+    x = y - (((af * y).sum(-1) - r) / aa.clamp(min=torch.finfo(u.dtype).tiny))[..., None] * af
+    inbox = ((x >= lo) & (x <= hi)).all(-1) & (aa > 0)
+    if not bool(inbox.all()):
+        bi, ji = (~inbox).nonzero(as_tuple=True)
+        xb, _, _ = _project_box_hyperplane(y[bi, ji], a[ji], r[bi, ji], lo[ji], hi[ji])
+        x = x.index_put((bi, ji), xb)
     gx = (g * x).sum(-1)
-    ok = (x >= lo).all(-1) & (x <= hi).all(-1) & (gx >= s_lo) & (gx <= s_hi) & (aa > 0)
+    tol = _slab_tol(u.dtype) * (1.0 + s_lo.abs().clamp(max=1e300) + s_hi.abs().clamp(max=1e300))
+    ok = (gx >= s_lo - tol) & (gx <= s_hi + tol)
     if bool(ok.all()):
         return x
     bi, ji = (~ok).nonzero(as_tuple=True)
     sub = project_box_hyperplane_slab(y[bi, ji], a[ji], r[bi, ji], g[ji], s_lo[bi, ji], s_hi[bi, ji], lo[ji],
                                       hi[ji]).x
     return x.index_put((bi, ji), sub)
+
+
+def _slab_tol(dtype) -> float:
+    return 64.0 * torch.finfo(dtype).eps
 
 
 class AmortizedGenerator(LightningModule):
@@ -82,12 +95,21 @@ class AmortizedGenerator(LightningModule):
         distill_weight: weight of the squared error to the target normalised weights (batches with "u").
         likelihood_weight: weight of ``-log P / M`` (the naturalness loss).
         robots: the robots a batch's ``robot`` index refers to (names or Robots; default [robot]).
+        output: "tangent" (the network's J p outputs are coordinates in an orthonormal basis of the goal
+            hyperplane's directions, so the prediction moves along the hyperplane and the projection only
+            clips it into the box) or "full" (a correction in u, projected across the hyperplane too).
+        pretrain_epochs: the first epochs train on the distillation loss alone (squared error of the
+            unprojected prediction to the target u: no projection, no likelihood; cheap).
+        inference_dtype: the network's dtype in :meth:`initial_weights` / :meth:`evaluate` ("float32": a
+            float32 copy of the trained network; the interpolation, projection and offsets stay in the
+            request's dtype, so the boundary values and the box stay exact).
     """
 
     def __init__(self, primitive, robot="humanoid2", hidden: int = 128, delta: float = 0.3,
                  limit_weight: float = 100.0, lr: float = 1e-3, depth: int = 2, condition_on_robot: bool = False,
                  distill_weight: float = 0.0, likelihood_weight: float = 1.0, robots: Optional[Sequence] = None,
-                 dtype: str = "float64"):
+                 dtype: str = "float64", output: str = "tangent", pretrain_epochs: int = 0,
+                 inference_dtype: str = "float32"):
         require_lightning()
         super().__init__()
         ignore = [k for k, v in (("primitive", primitive), ("robot", robot)) if not isinstance(v, (str, type(None)))]
@@ -103,6 +125,13 @@ class AmortizedGenerator(LightningModule):
         self.delta, self.limit_weight, self.lr = float(delta), float(limit_weight), float(lr)
         self.distill_weight, self.likelihood_weight = float(distill_weight), float(likelihood_weight)
         self.condition_on_robot = bool(condition_on_robot)
+        if output not in ("tangent", "full"):
+            raise ParameterError(f"output is {output!r}; expected 'tangent' or 'full'")
+        if isinstance(pretrain_epochs, bool) or not isinstance(pretrain_epochs, int) or pretrain_epochs < 0:
+            raise ParameterError(f"pretrain_epochs is {pretrain_epochs!r}; expected an integer >= 0")
+        self.output, self.pretrain_epochs = output, int(pretrain_epochs)
+        self.inference_dtype = as_dtype(inference_dtype)
+        self._fast = None
         J, p = len(primitive.joint_names), int(primitive.basis.n_components)
         self.J, self.p = J, p
         dt = primitive.dtype
@@ -133,7 +162,13 @@ class AmortizedGenerator(LightningModule):
             lo_w, hi_w = basis.bounds(self.delta)
             st = dict(a_u=P.a_u, g_u=P.g_u, lo_u=P.lo_u, hi_u=P.hi_u, scale=P.scale, mean0=P.mean0, comp0=P.comp0,
                       dmean=(mean_t[-1] - mean_t[0]).to(dtype), o_lo=lo_w[:, self.p].to(dtype),
-                      o_hi=hi_w[:, self.p].to(dtype))
+                      o_hi=hi_w[:, self.p].to(dtype), N=P.N)
+            # eq. (4) is linear in (q_start, q_goal) and separate per joint: u0 = c + q_start k_s + q_goal k_g
+            free = P.hi_u > P.lo_u
+            one = torch.ones_like(z)
+            w = basis.interpolate(torch.cat([z, one, z]), torch.cat([z, z, one])).to(dtype)[..., : self.p]
+            u = torch.where(free, w / P.scale, torch.zeros_like(w))
+            st.update(u_c=u[0], u_ks=u[1] - u[0], u_kg=u[2] - u[0])
             self._static = (key, st)
         return self._static[1]
 
@@ -149,22 +184,52 @@ class AmortizedGenerator(LightningModule):
             x = torch.cat([x, f], -1)
         return x
 
-    def normalised_weights(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None) -> torch.Tensor:
-        """u (B, J, p): box-normalised component weights, exactly on box ∩ goal hyperplane ∩ offset slab.
-
-        ``robot``: a Robot, or (B, 3 J + 1) / (3 J + 1,) :func:`robot_features` (conditioned networks)."""
+    def _check_requests(self, q_start, q_goal):
         if q_start.shape != q_goal.shape or q_start.dim() != 2 or q_start.shape[-1] != self.J:
             raise ShapeError(f"q_start {tuple(q_start.shape)} and q_goal {tuple(q_goal.shape)}; expected both "
                              f"(B, {self.J}) rad")
+
+    def _unprojected(self, q_start, q_goal, robot=None, net=None):
+        """The prediction before the projection, (B, J, p): interpolation + the network's step."""
         st = self._statics(q_start.dtype, q_start.device)
-        w0 = self.primitive.basis.interpolate(q_start, q_goal).to(q_start.dtype)
-        free = st["hi_u"] > st["lo_u"]
-        u0 = torch.where(free, w0[..., : self.p] / st["scale"], torch.zeros_like(w0[..., : self.p]))
-        u = u0 + self.net(self._features(q_start, q_goal, robot)).view(-1, self.J, self.p)
+        u0 = st["u_c"] + q_start[..., None] * st["u_ks"] + q_goal[..., None] * st["u_kg"]
+        net = self.net if net is None else net
+        x = self._features(q_start, q_goal, robot)
+        dt = next(net.parameters()).dtype
+        z = net(x.to(dt)).to(q_start.dtype).view(-1, self.J, self.p)
+        if self.output == "tangent":   # N (J, p, p) z (B, J, p): a step within the goal hyperplane
+            z = (st["N"] * z[..., None, :]).sum(-1)
+        return u0 + z
+
+    def _project_requests(self, y, q_start, q_goal):
+        st = self._statics(q_start.dtype, q_start.device)
         r = q_goal - q_start - st["dmean"]
         s_lo = q_start - st["mean0"] - st["o_hi"]
         s_hi = q_start - st["mean0"] - st["o_lo"]
-        return _project(u, st, r, s_lo, s_hi)
+        return _project(y, st, r, s_lo, s_hi)
+
+    def normalised_weights(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None) -> torch.Tensor:
+        """u (B, J, p): box-normalised component weights, exactly on box ∩ goal hyperplane ∩ offset slab
+        (differentiable; the training network).
+
+        ``robot``: a Robot, or (B, 3 J + 1) / (3 J + 1,) :func:`robot_features` (conditioned networks)."""
+        self._check_requests(q_start, q_goal)
+        return self._project_requests(self._unprojected(q_start, q_goal, robot), q_start, q_goal)
+
+    def _inference_net(self):
+        """The network in ``inference_dtype`` (a copy, remade when the parameters change)."""
+        if self.inference_dtype == next(self.net.parameters()).dtype:
+            return self.net
+        params = list(self.net.parameters())
+        key = tuple((p_.data_ptr(), p_._version, p_.device) for p_ in params)
+        if self._fast is None or self._fast[0] != key:
+            import copy
+
+            fast = copy.deepcopy(self.net).to(self.inference_dtype).eval()
+            for p_ in fast.parameters():
+                p_.requires_grad_(False)
+            self._fast = (key, fast)
+        return self._fast[1]
 
     def weights_from_normalised(self, u: torch.Tensor, q_start: torch.Tensor) -> torch.Tensor:
         """Full weights (B, J, p + 1): components u h and the offset that makes q(0) = q_start."""
@@ -182,7 +247,10 @@ class AmortizedGenerator(LightningModule):
         qg = torch.as_tensor(q_goal, dtype=dt, device=self.in_mean.device)
         if qs.dim() == 1:
             qs, qg = qs[None], qg[None]
-        return self.weights_from_normalised(self.normalised_weights(qs, qg, robot), qs)
+        self._check_requests(qs, qg)
+        with torch.no_grad():   # not inference_mode: the cached constraint data also serve training
+            y = self._unprojected(qs, qg, robot, net=self._inference_net())
+            return self.weights_from_normalised(self._project_requests(y, qs, qg), qs)
 
     def forward(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None):
         """Trajectories (B, M, J), full weights (B, J, p+1) and the generation problem (limits of ``robot``)."""
@@ -214,13 +282,18 @@ class AmortizedGenerator(LightningModule):
             batch = {"q_start": batch[0], "q_goal": batch[1]}
         qs, qg = batch["q_start"], batch["q_goal"]
         ridx = batch.get("robot")
+        if stage == "train" and "u" in batch and self.current_epoch < self.pretrain_epochs:
+            return self._distill_loss(batch, ridx)
         groups = [(0, torch.arange(qs.shape[0], device=qs.device))] if ridx is None else \
             [(int(k), (ridx == k).nonzero().flatten()) for k in torch.unique(ridx)]
         total, n, lls, gaps = 0.0, qs.shape[0], [], []
         for k, gi in groups:
             rb = self.robots[k]
-            q, _, problem = self(qs[gi], qg[gi], rb)
-            u = self.normalised_weights(qs[gi], qg[gi], rb) if "u" in batch else None
+            lim = rb.joint_limits.to(qs)
+            problem = build_problem(self.primitive.basis, qs[gi], qg[gi], lim[:, 0].expand(gi.numel(), -1),
+                                    lim[:, 1].expand(gi.numel(), -1), self.delta)
+            u = self.normalised_weights(qs[gi], qg[gi], rb)
+            q = problem.q(u)
             viol = problem.constraint(q).clamp(min=0)
             loss = self.limit_weight * (viol ** 2).sum((-1, -2)).mean(-1)
             need_ll = self.likelihood_weight > 0 or stage != "train"
@@ -231,7 +304,7 @@ class AmortizedGenerator(LightningModule):
                     gaps.append((batch["log_likelihood"][gi] - ll).detach())
                 if self.likelihood_weight > 0:
                     loss = loss - self.likelihood_weight * ll / q.shape[-2]
-            if u is not None and self.distill_weight > 0:
+            if "u" in batch and self.distill_weight > 0:
                 loss = loss + self.distill_weight * ((u - batch["u"][gi]) ** 2).sum((-1, -2))
             total = total + loss.sum()
         loss = total / n
@@ -240,6 +313,17 @@ class AmortizedGenerator(LightningModule):
             self.log(f"{stage}/log_likelihood", torch.cat(lls).mean(), batch_size=n)
         if gaps:
             self.log(f"{stage}/gap_median", torch.cat(gaps).median(), batch_size=n, prog_bar=True)
+        return loss
+
+    def _distill_loss(self, batch, ridx):
+        """Squared error of the unprojected prediction to the target u, summed over (J, p), batch mean."""
+        qs, qg, n = batch["q_start"], batch["q_goal"], batch["q_start"].shape[0]
+        feats = None
+        if self.condition_on_robot and ridx is not None:
+            feats = torch.stack([robot_features(rb, qs.dtype).to(qs.device) for rb in self.robots])[ridx]
+        y = self._unprojected(qs, qg, feats)
+        loss = ((y - batch["u"]) ** 2).sum((-1, -2)).mean()
+        self.log("train/loss", loss, prog_bar=True, batch_size=n)
         return loss
 
     def training_step(self, batch, batch_idx):

@@ -3,12 +3,15 @@
 seed_everything: 0
 model:
   robot: humanoid2
-  hidden: 128
+  hidden: 256
   depth: 2
   lr: 0.003
   distill_weight: 1.0
   likelihood_weight: 1.0
   limit_weight: 100.0
+  output: tangent
+  pretrain_epochs: 5
+  inference_dtype: float32
 data:
   primitive: synthetic:figure3
   robots: [humanoid2]
@@ -20,7 +23,7 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 60
+  max_epochs: 30
   log_every_n_steps: 4
   enable_progress_bar: false
   default_root_dir: runs/amortized_figure3

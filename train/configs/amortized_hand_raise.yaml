@@ -3,16 +3,19 @@
 seed_everything: 0
 model:
   robot: humanoid2
-  hidden: 128
+  hidden: 256
   depth: 2
   lr: 0.003
   distill_weight: 1.0
   likelihood_weight: 1.0
   limit_weight: 100.0
+  output: tangent
+  pretrain_epochs: 5
+  inference_dtype: float32
 data:
   primitive: synthetic:hand_raise
   robots: [humanoid2]
-  n_train: 2000
+  n_train: 8000
   n_val: 500
   seed: 0
   batch_size: 256
@@ -20,7 +23,7 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 60
+  max_epochs: 30
   log_every_n_steps: 4
   enable_progress_bar: false
   default_root_dir: runs/amortized_hand_raise
