@@ -103,11 +103,44 @@ def main(argv=None) -> int:
             rows.append((f"  generate B={B} {str(dtype)[6:]}: feasible {feas:.3f}, boundary {bnd:.1e}",
                          float("nan"), float("nan"), t_dev, t_cpu, ""))
 
+    ok &= amortized_rows(prim, device, rows, quick=args.quick)
     print(f"{'check':<44} {'max |dev-cpu|':>14} {'tol':>9} {'device s':>9} {'cpu s':>9}")
     for name, err, tol, t_dev, t_cpu, flag in rows:
         print(f"{name:<44} {err:>14.2e} {tol:>9.1e} {t_dev:>9.4f} {t_cpu:>9.4f}  {flag}")
     print("all device results agree with the CPU" if ok else "SOME DEVICE RESULTS DISAGREE")
     return 0 if ok else 1
+
+
+def amortized_rows(prim, device, rows, quick=False) -> bool:
+    """The amortized generator (tm.lightning) on the device against the CPU: weights of 1,000 requests
+    (float32 network, float64 projection) and the time per batch of 1,000 / 100,000 requests (whole path,
+    network alone, projection alone; benchmarks/amortized_bench.py's protocol). A trained checkpoint from
+    $TORCHMOVE_AMORTIZED_CKPT, else a randomly initialised network on ``prim``. Appends to ``rows``."""
+    from benchmarks.amortized_bench import time_amortized
+    from torchmove.lightning import AmortizedGenerator, sample_requests
+
+    ckpt = os.environ.get("TORCHMOVE_AMORTIZED_CKPT")
+    if ckpt:
+        model = AmortizedGenerator.load_from_checkpoint(ckpt, map_location="cpu").eval()
+    else:
+        model = AmortizedGenerator(prim.to(torch.float64), "humanoid2", hidden=256).eval()
+        g = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            for prm in model.net.parameters():
+                prm.copy_(0.1 * torch.randn(prm.shape, generator=g, dtype=prm.dtype))
+    qs, qg = sample_requests(model.primitive, 1000, seed=10_000, joint_limits=model.robot.joint_limits)
+    w_cpu, t_cpu = timed(lambda: model.initial_weights(qs, qg), torch.device("cpu"))
+    model = model.to(device)
+    w_dev, t_dev = timed(lambda: model.initial_weights(qs.to(device), qg.to(device)), device)
+    err = float((w_dev.cpu() - w_cpu).abs().max())
+    good = err <= 1e-4
+    rows.append(("amortized initial_weights B=1000", err, 1e-4, t_dev, t_cpu, "ok" if good else "MISMATCH"))
+    for n in ((1000,) if quick else (1000, 100_000)):
+        t = time_amortized(model, n, device, repeat=20, robot=model.robot)
+        rows.append((f"  amortized B={n}: net {t['network_forward']['median_ms']:.2f} ms, "
+                     f"proj {t['projection']['median_ms']:.2f} ms", float("nan"), float("nan"),
+                     t["initial_weights"]["median_ms"] / 1e3, float("nan"), ""))
+    return good
 
 
 if __name__ == "__main__":
