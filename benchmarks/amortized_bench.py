@@ -15,8 +15,9 @@ and separately of the network forward alone and of the projection alone (on cuda
 synchronised). Quality and warm start, per robot, on the same requests: torchmove.generate (cold: its
 default init), the network alone (median log-likelihood, paired gap, boundary error, weight box, limit
 violations), and generate warm-started from the network (``init=model``, so its time includes the
-network) with its default steps and with ``steps`` = half of ``--cold-reference`` (28, the issue's
-"today"), evaluations per request (``request_steps``) and end-to-end seconds, all in one process.
+network) with its default steps, with ``steps`` = half of ``--cold-reference`` (28, the issue's
+"today") and with ``--refine`` k steps (a fixed number of exact, batched refinement steps), evaluations per
+request (``request_steps``) and end-to-end seconds, all in one process.
 Prints a JSON object (``--json PATH`` writes it).
 """
 from __future__ import annotations
@@ -83,7 +84,7 @@ def _timed(fn):
     return out, time.perf_counter() - t
 
 
-def quality(model, robot, n, seed, cold_reference) -> dict:
+def quality(model, robot, n, seed, cold_reference, warm=True, refine=()) -> dict:
     """Cold generate, the network alone and warm-started generate on the same n requests for one robot."""
     prim = model.primitive
     qs, qg = sample_requests(prim, n, seed=seed, joint_limits=robot.joint_limits)
@@ -105,7 +106,9 @@ def quality(model, robot, n, seed, cold_reference) -> dict:
                       "max_limit_violation": float(ev["limit_violation"].max())},
     }
     cap = max(1, int(cold_reference // 2))
-    for name, kw in (("warm", {}), ("warm_capped", {"steps": cap})):
+    runs = ((("warm", {}), ("warm_capped", {"steps": cap})) if warm else ()) + tuple(
+        (f"refined_{k}", {"steps": k}) for k in refine)
+    for name, kw in runs:
         res, t = _timed(lambda: tm.generate(prim, robot, qs, qg, delta=model.delta, init=model, **kw))
         d = res.log_likelihood - cold.log_likelihood
         out[name] = {"steps": kw.get("steps"), "median_ll": float(res.log_likelihood.median()),
@@ -128,6 +131,8 @@ def main(argv=None) -> dict:
     p.add_argument("--cold-reference", type=float, default=28.0,
                    help="evaluations per request of today's cold generate (the warm cap is half of it)")
     p.add_argument("--timing-only", action="store_true")
+    p.add_argument("--no-warm", action="store_true", help="skip the warm-started generate runs")
+    p.add_argument("--refine", default="2,4", help="comma-separated k: generate(init=model, steps=k) (exact refinement)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -137,7 +142,8 @@ def main(argv=None) -> dict:
     out = {"timing": time_amortized(model, args.n, args.device, args.repeat, args.seed, robots[0])}
     model = model.to("cpu")
     if not args.timing_only:
-        out["quality"] = [quality(model, rb, args.n, args.seed, args.cold_reference) for rb in robots]
+        out["quality"] = [quality(model, rb, args.n, args.seed, args.cold_reference, not args.no_warm,
+                                  [int(k) for k in args.refine.split(",") if k]) for rb in robots]
     print(json.dumps(out, indent=1))
     if args.json:
         with open(args.json, "w") as fh:
