@@ -9,7 +9,7 @@ Requests: ``--n`` (1,000) per robot, sampled by torchmove.lightning.sample_reque
 (default 10,000: no training or validation seed), clamped to the robot's limits.
 
 Timing protocol (:func:`time_amortized`): ``torch.set_num_threads(--threads)`` (1), the requests already
-on the device, 3 warm-up calls, then the median (and min) of ``--repeat`` calls of
+on the device, 3 warm-up calls, then the median (and min) wall time and the median thread CPU time of ``--repeat`` calls of
 ``AmortizedGenerator.initial_weights`` (the whole path: interpolation, network, exact projection, offsets),
 and separately of the network forward alone and of the projection alone (on cuda each call is
 synchronised). Quality and warm start, per robot, on the same requests: torchmove.generate (cold: its
@@ -24,14 +24,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import sys
 import time
 
-import torch
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))   # this checkout's torchmove
 
-import torchmove as tm
-from torchmove.lightning import AmortizedGenerator, sample_requests
-from torchmove.lightning._specs import load_robot
+import torch  # noqa: E402
+
+import torchmove as tm  # noqa: E402
+from torchmove.lightning import AmortizedGenerator, sample_requests  # noqa: E402
+from torchmove.lightning._specs import load_robot  # noqa: E402
 
 
 def _clock(device):
@@ -45,12 +49,14 @@ def _clock(device):
 def _repeat_ms(fn, repeat, now, warmup=3):
     for _ in range(warmup):
         fn()
-    ts = []
+    ts, cpu = [], []
     for _ in range(repeat):
-        t = now()
+        c, t = time.thread_time(), now()
         fn()
         ts.append(1e3 * (now() - t))
-    return {"median_ms": statistics.median(ts), "min_ms": min(ts)}
+        cpu.append(1e3 * (time.thread_time() - c))
+    # thread CPU time: on a loaded machine the wall clock also counts the time other processes ran
+    return {"median_ms": statistics.median(ts), "min_ms": min(ts), "cpu_median_ms": statistics.median(cpu)}
 
 
 def time_amortized(model, n=1000, device="cpu", repeat=50, seed=10_000, robot=None) -> dict:
