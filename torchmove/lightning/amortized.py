@@ -1,8 +1,9 @@
 """The amortized generator: one forward pass from a request (and optionally the robot) to basis weights.
 
-A small MLP predicts a correction to the paper's interpolation weights (eq. 4) in box-normalised weights
-u (J, p); the result is then projected exactly onto box ∩ goal hyperplane ∩ offset slab with the same
-Euclidean projection :func:`torchmove.generate` uses, so the boundary values q(0) = q_start,
+A small MLP predicts a step from the paper's interpolation weights (eq. 4) in box-normalised weights
+u (J, p) — by default in coordinates of the goal hyperplane's directions — and the result is projected
+exactly onto box ∩ goal hyperplane ∩ offset slab (closed form where the slab does not bind; the
+iterative projection :func:`torchmove.generate` uses where it does), so the boundary values q(0) = q_start,
 q(1) = q_goal and the weight box hold by construction (to rounding); joint limits are penalised in
 training and reported (:meth:`AmortizedGenerator.evaluate`). Training (:class:`AmortizedData`):
 requests sampled over the region the primitive serves (:func:`~torchmove.lightning.sample_requests`,
@@ -11,8 +12,8 @@ well-conditioned target) and/or trained directly on the naturalness loss; valida
 another seed (unseen). With ``condition_on_robot`` the robot's proportions, reach and joint limits are
 inputs, so one network serves several arms.
 
-Uses: thousands of movements per millisecond, and a warm start,
-``tm.generate(..., init=amortized.initial_weights(q_start, q_goal, robot))``.
+Uses: a movement per request in one batched pass, and a warm start, ``tm.generate(..., init=amortized)``
+(a few steps from it close most of the gap to generate's optimum).
 """
 from __future__ import annotations
 
