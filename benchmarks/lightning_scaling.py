@@ -52,7 +52,7 @@ def main(argv=None) -> dict:
         for w in (1, args.processes):
             out = os.path.join(tmp, f"w{w}")
             index, wall = _run(args.n, w, out, args.extra)
-            runs[w] = {"predict_seconds": index["run"]["predict_seconds"] if "run" in index else index.get("predict_seconds"),
+            runs[w] = {"predict_seconds": index["last_run"]["predict_seconds"],
                        "wall_seconds": wall, "results": read_results(out)}
         a, b = runs[1]["results"], runs[args.processes]["results"]
         identical = all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
