@@ -40,8 +40,8 @@ class BestIterate:
         feas_now = (viol <= self.feas_tol) & torch.isfinite(obj)
         hf = self.feasible[idx]
         better = (feas_now & (~hf | (obj < self.objective[idx]))) | (~feas_now & ~hf & (viol < self.violation[idx]))
-        bi = idx[better]
-        self.u[bi] = u[better]
-        self.objective[bi] = obj[better]
-        self.violation[bi] = viol[better]
-        self.feasible[bi] = hf[better] | feas_now[better]
+        # masked (no data-dependent row selection, so no host synchronisation)
+        self.u[idx] = torch.where(better[:, None, None], u, self.u[idx])
+        self.objective[idx] = torch.where(better, obj, self.objective[idx])
+        self.violation[idx] = torch.where(better, viol, self.violation[idx])
+        self.feasible[idx] = hf | (better & feas_now)

@@ -65,7 +65,7 @@ def active_set(problem, u, g, idx, eps):
     pg0, _, _ = reduce(g, free, a, gs, none)
     ds = -(gs * pg0).sum(-1)                          # slab change along the reduced descent direction
     bind_s = ((su >= s_hi - sc) & (ds > 0)) | ((su <= s_lo + sc) & (ds < 0))
-    pg = torch.where(bind_s[..., None], reduce(g, free, a, gs, bind_s)[0], pg0) if bool(bind_s.any()) else pg0
+    pg = torch.where(bind_s[..., None], reduce(g, free, a, gs, bind_s)[0], pg0)
     return ActiveSet(free, bind_s, pg, at_lo, at_hi, s_lo, s_hi, su, sc)
 
 
@@ -86,8 +86,7 @@ def kkt_step(H, g, free, bind_s, a, gs):
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)   # identity rows / columns for fixed weights
     L, info = torch.linalg.cholesky_ex(Hr)
     bad = info != 0
-    if bool(bad.any()):
-        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    L = torch.where(bad[:, None, None], eye, L)
     # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
     # slab) normal on its block as columns 1 + j (and 1 + J + j)
     jj = torch.arange(J, device=g.device)
@@ -178,8 +177,7 @@ def _kkt_step_rows(H, g, free, bind_s, E, gs):
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)
     L, info = torch.linalg.cholesky_ex(Hr)
     bad = info != 0
-    if bool(bad.any()):
-        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    L = torch.where(bad[:, None, None], eye, L)
     # columns: the gradient, then normal i of joint j on joint j's block as column 1 + i J + j
     jj = torch.arange(J, device=g.device)
     R = torch.zeros(A, J, p, 1 + k1 * J, dtype=dt, device=g.device)

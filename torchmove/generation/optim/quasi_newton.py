@@ -207,10 +207,10 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             gm = Pg.abs().amax(-1)
             c0 = torch.where(gm > 0, gm / lr, torch.ones_like(gm))
             Hk = torch.where(init[:, None, None], eye * c0[:, None, None], Hk)
-            if curvature is not None and bool(init.any()):
-                Hc = curvature(u_new[init], idx[init])
-                Hk[init] = torch.where(torch.isfinite(Hc).all(-1).all(-1)[:, None, None], Hc, Hk[init])
-                st.modelled[idx[init]] = True
+            if curvature is not None and k == 1:   # every request starts (fresh) at the first evaluation
+                Hc = curvature(u_new, idx)
+                Hk = torch.where((init & torch.isfinite(Hc).all(-1).all(-1))[:, None, None], Hc, Hk)
+                st.modelled[idx] = st.modelled[idx] | init
             viol_cur = torch.where(accept, viol, st.viol[idx])        # violation at the current point
             st.viol[idx] = viol_cur
             # --- KKT step with the penalty's exact Hessian on the rows that have a penalty term
