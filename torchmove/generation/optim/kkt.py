@@ -85,8 +85,7 @@ def kkt_step(H, g, free, bind_s, a, gs):
     eye = torch.eye(n, dtype=dt, device=g.device)
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)   # identity rows / columns for fixed weights
     L, info = torch.linalg.cholesky_ex(Hr)
-    bad = info != 0
-    L = torch.where(bad[:, None, None], eye, L)
+    bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
     # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
     # slab) normal on its block as columns 1 + j (and 1 + J + j)
     jj = torch.arange(J, device=g.device)
@@ -176,8 +175,7 @@ def _kkt_step_rows(H, g, free, bind_s, E, gs):
     eye = torch.eye(n, dtype=dt, device=g.device)
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)
     L, info = torch.linalg.cholesky_ex(Hr)
-    bad = info != 0
-    L = torch.where(bad[:, None, None], eye, L)
+    bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
     # columns: the gradient, then normal i of joint j on joint j's block as column 1 + i J + j
     jj = torch.arange(J, device=g.device)
     R = torch.zeros(A, J, p, 1 + k1 * J, dtype=dt, device=g.device)

@@ -56,19 +56,14 @@ class LimitPenalty:
         D = self.problem.D                                                 # (M, J, p)
         M, J, p = D.shape
         A = g.shape[0]
-        Hf = torch.zeros(A, J, p, J, p, dtype=g.dtype, device=g.device)
-        # only rows with a violated limit or a multiplier can have active terms (rows are independent)
-        rows = ((g > 0).flatten(1).any(-1) | (nu > 0).flatten(1).any(-1)).nonzero().flatten()
-        if rows.numel() == 0:
-            return Hf.reshape(A, J * p, J * p)
-        gr, nr, wr = g[rows], nu[rows], w[rows]
-        act = ((nr / wr[:, None, None, None] + gr) > 0).to(g.dtype).sum(-1)   # (R, M, J) active sides (0-2)
+        # a row without a violated limit or a multiplier has no active term (its Hessian is exactly 0);
+        # callers pass the rows that have a penalty term, so no row selection here
+        act = ((nu / w[:, None, None, None] + g) > 0).to(g.dtype).sum(-1)   # (A, M, J) active sides (0-2)
         DD = D[:, :, :, None] * D[:, :, None, :]
-        Hj = (act[..., None, None] * DD).sum(1) * (wr / M)[:, None, None, None]   # (R, J, p, p)
+        Hj = (act[..., None, None] * DD).sum(1) * (w / M)[:, None, None, None]   # (A, J, p, p)
         jj = torch.arange(J, device=g.device)
-        Hr = torch.zeros(rows.numel(), J, p, J, p, dtype=g.dtype, device=g.device)
-        Hr[:, jj, :, jj, :] = Hj.permute(1, 0, 2, 3)
-        Hf[rows] = Hr
+        Hf = torch.zeros(A, J, p, J, p, dtype=g.dtype, device=g.device)
+        Hf[:, jj, :, jj, :] = Hj.permute(1, 0, 2, 3)
         return Hf.reshape(A, J * p, J * p)
 
     def updated_multipliers(self, g: torch.Tensor, w: torch.Tensor, nu: torch.Tensor) -> torch.Tensor:

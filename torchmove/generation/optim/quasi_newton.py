@@ -243,15 +243,18 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
             al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
             st.since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)
-            if bool(al_upd.any()):   # al_upd rows are infeasible, so they are among hr
+            # the rows that update their multipliers (rare: a request's inner convergence while infeasible);
+            # one synchronisation for both places below, worth it: the step of those rows is recomputed
+            ai = al_upd.nonzero().flatten()
+            any_upd = ai.numel() > 0
+            if any_upd:   # al_upd rows are infeasible, so they are among hr
                 sel = al_upd[hr]
                 ri = idx[hr[sel]]
                 nu_r = pen.updated_multipliers(gcon_h[sel], wa[hr[sel]], nu_h[sel])
                 pen.nu[ri] = nu_r
                 pen.nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
                 if hand is not None:
-                    hi_ = al_upd.nonzero().flatten()
-                    hand.update_multipliers(u_new[hi_], idx[hi_], wa[hi_])
+                    hand.update_multipliers(u_new[ai], idx[ai], wa[ai])
             w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * pen.last_viol[idx]))
             pen.last_viol[idx] = torch.where(al_upd, viol_cur, pen.last_viol[idx])
             finish = inner & ~al_upd
@@ -264,8 +267,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                                                               accept)
             # AL update: the penalised objective, its gradient and the step at the current point with the
             # new multipliers / weight in closed form (the objective part is unchanged: no re-evaluation)
-            if bool(al_upd.any()):
-                ai = al_upd.nonzero().flatten()
+            if any_upd:
                 ri = idx[ai]
                 ua_ = u_new[ai]
                 qa = problem.q(ua_, ri)
