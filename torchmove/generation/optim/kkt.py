@@ -110,12 +110,11 @@ def newton_step(problem, u, g, H, act, idx):
         out = free & ((act.at_lo & (dj < 0)) | (act.at_hi & (dj > 0)))
         ds = (gs * dj).sum(-1)
         s_out = ~bind_s & (((act.su >= act.s_hi - act.sc) & (ds > 0)) | ((act.su <= act.s_lo + act.sc) & (ds < 0)))
-        rows = out.flatten(1).any(-1) | s_out.any(-1)
-        if not bool(rows.any()):
+        r = (out.flatten(1).any(-1) | s_out.any(-1)).nonzero().flatten()   # one synchronisation per round:
+        if r.numel() == 0:                                                   # recomputing every row costs more
             break
         free = free & ~out
         bind_s = bind_s | s_out
-        r = rows.nonzero().flatten()
         d = d.clone()
         d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a if a.dim() == 2 else a[r], gs)
     return d

@@ -344,15 +344,13 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
         with torch.no_grad():
             qT = problem.q_T(ut, idx)
             viol = problem.violation_T(qT, idx)
-            pen_rows = (viol > 0) | pen.nu_any[idx]
-            pen_on = bool(pen_rows.any())
+            pr = ((viol > 0) | pen.nu_any[idx]).nonzero().flatten()   # the penalty rows (one synchronisation)
         obj, gqT = fused.value_and_grad(qT)
     else:
         with torch.no_grad():
             qv = problem.q(ut, idx)
             viol = problem.violation(qv, idx)
-            pen_rows = (viol > 0) | pen.nu_any[idx]
-            pen_on = bool(pen_rows.any())
+            pr = ((viol > 0) | pen.nu_any[idx]).nonzero().flatten()
         # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
         qg = qv.requires_grad_(True)
         obj = objective(qg, idx)
@@ -365,8 +363,7 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
             gq = torch.nan_to_num(gq, nan=0.0, posinf=0.0, neginf=0.0)
             gobj = problem.grad_u(gq).reshape(A, n)
         total, gt = obj, gobj
-        if pen_on:
-            pr = pen_rows.nonzero().flatten()
+        if pr.numel() > 0:   # the penalty on every row would cost ~40 % of an objective evaluation
             if fused is not None:
                 q_pr, gq_pr = qT[:, :, pr].permute(2, 1, 0), gqT[:, :, pr].permute(2, 1, 0)
             else:
@@ -433,9 +430,8 @@ def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
     n = J * p
     trial = _project_trial(problem, base + al[:, None, None] * d.reshape(A, J, p), idx)
     dphi = _dot(g, (trial - base).reshape(A, n))
-    sd = check & (dphi >= 0)
-    if bool(sd.any()):   # only those rows
-        si = sd.nonzero().flatten()
+    si = (check & (dphi >= 0)).nonzero().flatten()
+    if si.numel() > 0:   # only those rows (rare; one synchronisation)
         d_s, tr_s, dp_s = _fallback_step(problem, base[si], g[si], d[si], rad[si], idx[si])
         d = d.clone()
         d[si] = d_s
