@@ -65,7 +65,7 @@ def active_set(problem, u, g, idx, eps):
     pg0, _, _ = reduce(g, free, a, gs, none)
     ds = -(gs * pg0).sum(-1)                          # slab change along the reduced descent direction
     bind_s = ((su >= s_hi - sc) & (ds > 0)) | ((su <= s_lo + sc) & (ds < 0))
-    pg = torch.where(bind_s[..., None], reduce(g, free, a, gs, bind_s)[0], pg0) if bool(bind_s.any()) else pg0
+    pg = torch.where(bind_s[..., None], reduce(g, free, a, gs, bind_s)[0], pg0)
     return ActiveSet(free, bind_s, pg, at_lo, at_hi, s_lo, s_hi, su, sc)
 
 
@@ -85,9 +85,7 @@ def kkt_step(H, g, free, bind_s, a, gs):
     eye = torch.eye(n, dtype=dt, device=g.device)
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)   # identity rows / columns for fixed weights
     L, info = torch.linalg.cholesky_ex(Hr)
-    bad = info != 0
-    if bool(bad.any()):
-        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
     # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
     # slab) normal on its block as columns 1 + j (and 1 + J + j)
     jj = torch.arange(J, device=g.device)
@@ -112,12 +110,11 @@ def newton_step(problem, u, g, H, act, idx):
         out = free & ((act.at_lo & (dj < 0)) | (act.at_hi & (dj > 0)))
         ds = (gs * dj).sum(-1)
         s_out = ~bind_s & (((act.su >= act.s_hi - act.sc) & (ds > 0)) | ((act.su <= act.s_lo + act.sc) & (ds < 0)))
-        rows = out.flatten(1).any(-1) | s_out.any(-1)
-        if not bool(rows.any()):
+        r = (out.flatten(1).any(-1) | s_out.any(-1)).nonzero().flatten()   # one synchronisation per round:
+        if r.numel() == 0:                                                   # recomputing every row costs more
             break
         free = free & ~out
         bind_s = bind_s | s_out
-        r = rows.nonzero().flatten()
         d = d.clone()
         d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a if a.dim() == 2 else a[r], gs)
     return d
@@ -177,9 +174,7 @@ def _kkt_step_rows(H, g, free, bind_s, E, gs):
     eye = torch.eye(n, dtype=dt, device=g.device)
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)
     L, info = torch.linalg.cholesky_ex(Hr)
-    bad = info != 0
-    if bool(bad.any()):
-        L = torch.where(bad[:, None, None], eye.expand(A, n, n), L)
+    bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
     # columns: the gradient, then normal i of joint j on joint j's block as column 1 + i J + j
     jj = torch.arange(J, device=g.device)
     R = torch.zeros(A, J, p, 1 + k1 * J, dtype=dt, device=g.device)

@@ -207,10 +207,10 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             gm = Pg.abs().amax(-1)
             c0 = torch.where(gm > 0, gm / lr, torch.ones_like(gm))
             Hk = torch.where(init[:, None, None], eye * c0[:, None, None], Hk)
-            if curvature is not None and bool(init.any()):
-                Hc = curvature(u_new[init], idx[init])
-                Hk[init] = torch.where(torch.isfinite(Hc).all(-1).all(-1)[:, None, None], Hc, Hk[init])
-                st.modelled[idx[init]] = True
+            if curvature is not None and k == 1:   # every request starts (fresh) at the first evaluation
+                Hc = curvature(u_new, idx)
+                Hk = torch.where((init & torch.isfinite(Hc).all(-1).all(-1))[:, None, None], Hc, Hk)
+                st.modelled[idx] = st.modelled[idx] | init
             viol_cur = torch.where(accept, viol, st.viol[idx])        # violation at the current point
             st.viol[idx] = viol_cur
             # --- KKT step with the penalty's exact Hessian on the rows that have a penalty term
@@ -243,15 +243,18 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
             al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
             st.since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)
-            if bool(al_upd.any()):   # al_upd rows are infeasible, so they are among hr
+            # the rows that update their multipliers (rare: a request's inner convergence while infeasible);
+            # one synchronisation for both places below, worth it: the step of those rows is recomputed
+            ai = al_upd.nonzero().flatten()
+            any_upd = ai.numel() > 0
+            if any_upd:   # al_upd rows are infeasible, so they are among hr
                 sel = al_upd[hr]
                 ri = idx[hr[sel]]
                 nu_r = pen.updated_multipliers(gcon_h[sel], wa[hr[sel]], nu_h[sel])
                 pen.nu[ri] = nu_r
                 pen.nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
                 if hand is not None:
-                    hi_ = al_upd.nonzero().flatten()
-                    hand.update_multipliers(u_new[hi_], idx[hi_], wa[hi_])
+                    hand.update_multipliers(u_new[ai], idx[ai], wa[ai])
             w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * pen.last_viol[idx]))
             pen.last_viol[idx] = torch.where(al_upd, viol_cur, pen.last_viol[idx])
             finish = inner & ~al_upd
@@ -264,8 +267,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                                                               accept)
             # AL update: the penalised objective, its gradient and the step at the current point with the
             # new multipliers / weight in closed form (the objective part is unchanged: no re-evaluation)
-            if bool(al_upd.any()):
-                ai = al_upd.nonzero().flatten()
+            if any_upd:
                 ri = idx[ai]
                 ua_ = u_new[ai]
                 qa = problem.q(ua_, ri)
@@ -342,15 +344,13 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
         with torch.no_grad():
             qT = problem.q_T(ut, idx)
             viol = problem.violation_T(qT, idx)
-            pen_rows = (viol > 0) | pen.nu_any[idx]
-            pen_on = bool(pen_rows.any())
+            pr = ((viol > 0) | pen.nu_any[idx]).nonzero().flatten()   # the penalty rows (one synchronisation)
         obj, gqT = fused.value_and_grad(qT)
     else:
         with torch.no_grad():
             qv = problem.q(ut, idx)
             viol = problem.violation(qv, idx)
-            pen_rows = (viol > 0) | pen.nu_any[idx]
-            pen_on = bool(pen_rows.any())
+            pr = ((viol > 0) | pen.nu_any[idx]).nonzero().flatten()
         # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
         qg = qv.requires_grad_(True)
         obj = objective(qg, idx)
@@ -363,8 +363,7 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
             gq = torch.nan_to_num(gq, nan=0.0, posinf=0.0, neginf=0.0)
             gobj = problem.grad_u(gq).reshape(A, n)
         total, gt = obj, gobj
-        if pen_on:
-            pr = pen_rows.nonzero().flatten()
+        if pr.numel() > 0:   # the penalty on every row would cost ~40 % of an objective evaluation
             if fused is not None:
                 q_pr, gq_pr = qT[:, :, pr].permute(2, 1, 0), gqT[:, :, pr].permute(2, 1, 0)
             else:
@@ -431,9 +430,8 @@ def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
     n = J * p
     trial = _project_trial(problem, base + al[:, None, None] * d.reshape(A, J, p), idx)
     dphi = _dot(g, (trial - base).reshape(A, n))
-    sd = check & (dphi >= 0)
-    if bool(sd.any()):   # only those rows
-        si = sd.nonzero().flatten()
+    si = (check & (dphi >= 0)).nonzero().flatten()
+    if si.numel() > 0:   # only those rows (rare; one synchronisation)
         d_s, tr_s, dp_s = _fallback_step(problem, base[si], g[si], d[si], rad[si], idx[si])
         d = d.clone()
         d[si] = d_s
