@@ -9,12 +9,20 @@ the held-out demonstration:
   the same after dynamic time warping of the two hand paths ("aligned");
 * joint error: mean over time of the Euclidean joint-angle difference (rad), unaligned and aligned.
 
-Methods: ours (tm.generate), eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of
-the training weights conditioned on start and goal: torchmove.prior.conditioned_weights) and MAP (HMM +
-weight prior: torchmove.prior.map_objective through torchmove.generation.solve). Also the held-out
-log-likelihoods against the training 5 % quantile.
+Methods:
 
-Run: ``OMP_NUM_THREADS=1 python -m benchmarks.predict_humans [--quick] [--out docs/predict_humans.md]``.
+* ours — the library's recommended prediction: ``tm.generate(prim, robot, q_s, q_g, prior=prim.weight_prior(),
+  prior_weight=w)``, the MAP objective (HMM likelihood + the training demonstrations' weight distribution,
+  fused path), with ``w`` chosen per fold by ``torchmove.prior.select_prior_weight`` (leave-one-out inside
+  the training set over SELECT_WEIGHTS; the held-out take is never used);
+* paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
+* eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
+  conditioned on start and goal: torchmove.prior.conditioned_weights), MAP(w) for fixed weights w.
+
+Also the held-out log-likelihoods against the training 5 % quantile.
+
+Run: ``OMP_NUM_THREADS=1 python -m benchmarks.predict_humans [--jobs 6] [--quick] [--out docs/predict_humans.md]``
+(``--jobs 6``: one single-threaded process per set).
 """
 from __future__ import annotations
 
@@ -32,11 +40,13 @@ import torch
 import torchmove as tm
 from torchmove import baselines
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
-from torchmove.prior import conditioned_weights, map_objective, weight_prior
+from torchmove.prior import conditioned_weights, select_prior_weight
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
 HMM_KW = {"min_covar": 0.05}
+FOLD_LOG = os.environ.get("PREDICT_HUMANS_FOLD_LOG")   # optional per-fold JSON lines
+SELECT_WEIGHTS = (0.0, 1.0, 10.0, 100.0)   # candidate prior weights of ours (chosen per fold)
 
 
 # ------------------------------------------------------------------------------------------- data sets
@@ -112,7 +122,7 @@ def errors(robot, q_pred: torch.Tensor, q_true: torch.Tensor) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- one fold
-def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_weights) -> tuple[dict, float, np.ndarray]:
+def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_weights) -> tuple[dict, float, np.ndarray, float]:
     prim = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4, hmm_kwargs=HMM_KW)
     qt = test.to_tensor()[0]
     qs, qg = qt[0][None], qt[-1][None]
@@ -120,46 +130,68 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     # the demonstrator's limits, widened to hold the demonstrations (real takes touch them)
     allq = torch.cat([train.to_tensor().reshape(-1, 4), qt])
     lim = torch.stack([torch.minimum(lim[:, 0], allq.min(0).values - 1e-3), torch.maximum(lim[:, 1], allq.max(0).values + 1e-3)], -1)
+    # the limits chosen inside the training set only (what the library's user has)
+    tq = train.to_tensor().reshape(-1, 4)
+    lim_train = torch.stack([torch.minimum(robot.joint_limits[:, 0], tq.min(0).values - 1e-3),
+                             torch.maximum(robot.joint_limits[:, 1], tq.max(0).values + 1e-3)], -1)
+    prior = prim.weight_prior()
+    # ours: the MAP objective, its weight chosen by leave-one-out inside the training set
+    lam, _ = select_prior_weight(prim, robot, SELECT_WEIGHTS, joint_limits=lim_train)
     preds = {}
-    preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
+    preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=prior, prior_weight=lam).q[0]
+    preds["paper"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
     preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
     for name, fn in baselines.CRITERIA.items():
         preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
-    prior = weight_prior(prim.basis, train.to_tensor())
     preds["ProMP"] = prim.basis.trajectory(conditioned_weights(prim.basis, prior, qs, qg))[0]
-    from torchmove.generation import solve
-
-    for lam in map_weights:
-        preds[f"MAP({lam:g})"] = solve(prim, robot, qs, qg, joint_limits=lim, objective_factory=map_objective(prior, lam),
-                                      history="objective").q[0]
+    for w in map_weights:
+        preds[f"MAP({w:g})"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=prior, prior_weight=w).q[0]
     with torch.no_grad():
         held = float(prim.log_likelihood(qt[None], robot)[0])
         train_ll = prim.training_log_likelihood.numpy()
-    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, train_ll
+    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, train_ll, lam
 
 
-def run(quick: bool, map_weights) -> dict:
+def one_set(args) -> tuple[str, dict]:
+    name, demos, n_states, map_weights = args
     torch.set_num_threads(1)
     robot = tm.robots.load("human_arm")
-    results = {}
-    for name, (demos, n_states) in sets(quick).items():
-        t0 = time.perf_counter()
-        per, held_ok = [], []
-        for i, train, test in demos.leave_one_out():
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                e, held, tr = fold(train, test, robot, n_states, map_weights)
-            per.append(e)
-            held_ok.append(held >= np.quantile(tr, 0.05))
-        methods = list(per[0])
-        res = {m: {k: float(np.median([p[m][k] for p in per])) for k in per[0][m]} for m in methods}
-        results[name] = {"n": len(demos), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
-                         "seconds": time.perf_counter() - t0}
-        print(f"{name}: {time.perf_counter() - t0:.0f} s, held-out >= q05: {np.mean(held_ok):.0%}", file=sys.stderr)
-        for m in methods:
-            print(f"  {m:10s} hand {res[m]['hand']:.4f} aligned {res[m]['hand_aligned']:.4f} joint {res[m]['joint']:.3f}"
-                  f" aligned {res[m]['joint_aligned']:.3f}", file=sys.stderr)
-    return results
+    t0 = time.perf_counter()
+    per, held_ok, lams = [], [], []
+    for i, train, test in demos.leave_one_out():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            e, held, tr, lam = fold(train, test, robot, n_states, map_weights)
+        per.append(e)
+        lams.append(lam)
+        held_ok.append(bool(held >= np.quantile(tr, 0.05)))
+        if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
+            with open(FOLD_LOG, "a") as fh:
+                fh.write(json.dumps({"set": name, "fold": i, "errors": e, "held_ok": held_ok[-1], "prior_weight": lam,
+                                     "seconds": time.perf_counter() - t0}) + "\n")
+    methods = list(per[0])
+    res = {m: {k: float(np.median([p[m][k] for p in per])) for k in per[0][m]} for m in methods}
+    out = {"n": len(demos), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
+           "prior_weights": lams, "seconds": time.perf_counter() - t0}
+    lines = [f"{name}: {out['seconds']:.0f} s, held-out >= q05: {np.mean(held_ok):.0%}, chosen prior weights {lams}"]
+    for m in methods:
+        lines.append(f"  {m:10s} hand {res[m]['hand']:.4f} aligned {res[m]['hand_aligned']:.4f} joint {res[m]['joint']:.3f}"
+                     f" aligned {res[m]['joint_aligned']:.3f}")
+    print("\n".join(lines), file=sys.stderr, flush=True)
+    return name, out
+
+
+def run(quick: bool, map_weights, jobs: int = 1) -> dict:
+    torch.set_num_threads(1)
+    tasks = [(name, demos, n_states, map_weights) for name, (demos, n_states) in sets(quick).items()]
+    if jobs > 1:   # one process per set (each single-threaded); results in the sets' order
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(min(jobs, len(tasks))) as pool:
+            done = dict(pool.map(one_set, tasks, chunksize=1))
+    else:
+        done = dict(one_set(t) for t in tasks)
+    return {t[0]: done[t[0]] for t in tasks}
 
 
 def markdown(results: dict) -> str:
@@ -183,6 +215,9 @@ def markdown(results: dict) -> str:
               "above the 5 % quantile of the training demonstrations' (goal >= 90 %).", "",
               "| set | fraction |", "|---|---|"]
     lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} |" for n in names]
+    lines += ["", "Prior weight chosen for ours per fold (leave-one-out inside the training set, candidates "
+              f"{', '.join(f'{w:g}' for w in SELECT_WEIGHTS)}): "
+              + "; ".join(f"{n} {[float(f'{w:g}') for w in results[n].get('prior_weights', [])]}" for n in names)]
     lines += ["", f"Run time per set (s, 1 thread): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
 
@@ -219,13 +254,14 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="two sets of 6 demonstrations (a smoke test)")
     ap.add_argument("--out", default=str(REPO / "docs" / "predict_humans.md"), help="markdown output path")
     ap.add_argument("--json", default=None, help="also write the raw results here")
-    ap.add_argument("--map-weights", default="1,10", help="comma-separated prior weights of the MAP objective")
+    ap.add_argument("--map-weights", default="10", help="comma-separated fixed prior weights (MAP columns)")
+    ap.add_argument("--jobs", type=int, default=1, help="processes (one set each, 1 thread each)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
     if a.from_json:
         res = json.loads(pathlib.Path(a.from_json).read_text())
     else:
-        res = run(a.quick, [float(x) for x in a.map_weights.split(",")])
+        res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs)
     out = pathlib.Path(a.out)
     fig = out.with_suffix(".png")
     figure(res, fig)

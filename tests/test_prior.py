@@ -74,3 +74,101 @@ def test_map_objective_value_and_gradient(basis, demos):
     torch.testing.assert_close(f0, -prim.log_likelihood(q.detach(), robot) / prim.M)
     with pytest.raises(ParameterError, match="weight"):
         map_objective(pr, weight=-1.0)
+
+
+# ---------------------------------------------------------------------- MAP in the fused generation path
+@pytest.fixture(scope="module")
+def map_setup(demos):
+    robot = tm.robots.load("human_arm")
+    prim = tm.MovementPrimitive.learn(demos[:8], robot, n_states=3, n_components=3, M=50)
+    q = demos.to_tensor()[8:12]
+    return robot, prim, prim.weight_prior(), q[:, 0] + 0.02, q[:, -1] - 0.02
+
+
+def test_primitive_weight_prior_is_the_stored_demonstrations(map_setup, demos):
+    robot, prim, pr, _, _ = map_setup
+    ref = weight_prior(prim.basis, demos[:8])
+    torch.testing.assert_close(pr.mean, ref.mean)
+    torch.testing.assert_close(pr.precision, ref.precision)
+
+
+def test_fused_prior_value_and_gradient_match_autograd(map_setup, demos):
+    from torchmove.prior import PriorFusedObjective
+
+    robot, prim, pr, _, _ = map_setup
+    q = demos.to_tensor()[8:11] + 0.01
+    fused = PriorFusedObjective(None, pr, 3.0, prim.basis, F64, q.device)
+    f, g = fused.value_and_grad(q.permute(2, 1, 0).contiguous())
+    qq = q.clone().requires_grad_(True)
+    ref = 3.0 * 0.5 * pr.mahalanobis2(prim.basis.project(qq)) / prim.M
+    (gr,) = torch.autograd.grad(ref.sum(), qq)
+    torch.testing.assert_close(f, ref.detach(), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(g.permute(2, 1, 0), gr, rtol=1e-8, atol=1e-12)
+    assert float(f.min()) > 0
+
+
+def test_prior_hessian_in_u_matches_autograd(map_setup):
+    from torchmove.generation.problem import build_problem
+    from torchmove.prior import prior_hessian_u
+
+    robot, prim, pr, qs, qg = map_setup
+    lim = robot.joint_limits.to(F64)
+    qs, qg = qs[:1], qg[:1]
+    prob = build_problem(prim.basis, qs, qg, lim[:, 0].expand_as(qs), lim[:, 1].expand_as(qs), 0.3)
+    H = prior_hessian_u(pr, 2.0, prob, prim.M)
+    J, p = prob.scale.shape
+
+    def f(u):
+        w = prob.weights(u.reshape(1, J, p))
+        return 2.0 * 0.5 * pr.mahalanobis2(w)[0] / prim.M
+
+    Ha = torch.autograd.functional.hessian(f, torch.zeros(J * p, dtype=F64))
+    torch.testing.assert_close(H, Ha, rtol=1e-9, atol=1e-9)
+    # the quadratic's gradient in u is H u + const: the Hessian is the same at any u
+    Hb = torch.autograd.functional.hessian(f, 0.3 * torch.ones(J * p, dtype=F64))
+    torch.testing.assert_close(H, Hb, rtol=1e-9, atol=1e-9)
+
+
+def test_generate_with_prior_matches_the_map_objective(map_setup):
+    from torchmove.generation import solve
+
+    robot, prim, pr, qs, qg = map_setup
+    fast = tm.generate(prim, robot, qs, qg, prior=pr, prior_weight=5.0)
+    slow = tm.generate(prim, robot, qs, qg, prior=pr, prior_weight=5.0, fused=False)
+    ref = solve(prim, robot, qs, qg, objective_factory=map_objective(pr, 5.0), history="objective")
+    assert bool(fast.feasible.all())
+    torch.testing.assert_close(fast.q, slow.q, atol=1e-6, rtol=0)   # same steps, rounding apart
+    # the same optimum as the autograd MAP objective (a different start model: the optimiser's tolerance)
+    torch.testing.assert_close(fast.objective, ref.objective, atol=1e-7, rtol=1e-7)
+    torch.testing.assert_close(fast.q, ref.q, atol=1e-4, rtol=0)
+    # the prior pulls the weights towards the demonstrations' mean
+    plain = tm.generate(prim, robot, qs, qg)
+    assert bool((pr.mahalanobis2(fast.weights) < pr.mahalanobis2(plain.weights)).all())
+    # weight 0 is the paper's objective
+    zero = tm.generate(prim, robot, qs, qg, prior=pr, prior_weight=0.0)
+    torch.testing.assert_close(zero.q, plain.q, atol=1e-7, rtol=0)
+
+
+def test_generate_prior_bad_inputs(map_setup, basis):
+    robot, prim, pr, qs, qg = map_setup
+    with pytest.raises(ParameterError, match="prior is"):
+        tm.generate(prim, robot, qs, qg, prior="demos")
+    with pytest.raises(ParameterError, match="prior_weight"):
+        tm.generate(prim, robot, qs, qg, prior=pr, prior_weight=-1.0)
+    with pytest.raises(ParameterError, match="prior_weight"):
+        tm.generate(prim, robot, qs, qg, prior=pr, prior_weight=float("nan"))
+    other = weight_prior(PCABasis.fit(tm.data.synthetic("hand_raise", n=8, seed=1, M=50), n_components=2),
+                         tm.data.synthetic("hand_raise", n=8, seed=1, M=50))
+    with pytest.raises(ShapeError, match="prior has weight shape"):
+        tm.generate(prim, robot, qs, qg, prior=other)
+
+
+def test_select_prior_weight(map_setup):
+    from torchmove.prior import select_prior_weight
+
+    robot, prim, pr, _, _ = map_setup
+    best, scores = select_prior_weight(prim, robot, weights=(0.0, 10.0))
+    assert best in (0.0, 10.0) and set(scores) == {0.0, 10.0}
+    assert scores[best] == min(scores.values()) and all(v > 0 for v in scores.values())
+    with pytest.raises(ParameterError, match="weights"):
+        select_prior_weight(prim, robot, weights=(-1.0,))

@@ -559,6 +559,20 @@ class MovementPrimitive(nn.Module):
         q, robot = self._check(q, robot)
         return log_likelihood(self.hmm, robot, q, self.duration)
 
+    def weight_prior(self, shrinkage: float = 0.2, eps: float = 1e-4):
+        """The demonstrations' weight distribution (:func:`torchmove.prior.weight_prior` of the stored
+        training demonstrations on this primitive's basis), for ``generate(..., prior=...)``.
+
+        Raises:
+            IncompatibleError: the primitive stores no demonstrations (a format-1 file) or fewer than 2.
+        """
+        from .prior import weight_prior
+
+        if self.demonstrations is None or self.demonstrations.shape[0] < 2:
+            raise IncompatibleError("this primitive stores fewer than 2 training demonstrations (a format-1 "
+                                    "file?); build the prior with torchmove.prior.weight_prior(basis, demos)")
+        return weight_prior(self.basis, self.demonstrations, shrinkage=shrinkage, eps=eps)
+
     @property
     def hmm_dtype(self) -> torch.dtype:
         for t in list(self.hmm.parameters()) + list(self.hmm.buffers()):

@@ -19,17 +19,28 @@ MAP objective (:func:`map_objective`), minimised per request by
 
 with ``w(q) = basis.project(q)`` (linear in q). The prior term's Hessian in the weights is the constant
 ``weight * cov^-1 / M``.
+
+The fast path: ``torchmove.generate(primitive, robot, q_s, q_g, prior=primitive.weight_prior(),
+prior_weight=weight)`` minimises the same objective with the fused HMM kernel
+(:class:`PriorFusedObjective`: the prior's value and gradient in the batch-last layout, two small batched
+products) and the quasi-Newton model started from the Gauss-Newton matrix plus the prior's constant Hessian
+in the normalised weights (:func:`prior_hessian_u`). :func:`select_prior_weight` chooses ``weight`` by
+leave-one-out prediction inside the training set; this is the library's recommended way to *predict* a
+person's movement (``benchmarks/predict_humans.py``, "ours"). Without ``prior`` generation is the paper's
+objective, unchanged.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Optional
 
 import torch
 
 from .errors import ParameterError, ShapeError
 
-__all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective"]
+__all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective", "PriorFusedObjective",
+           "prior_hessian_u", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight"]
 
 
 @dataclass
@@ -125,3 +136,182 @@ def map_objective(prior: WeightPrior, weight: float = 1.0) -> Callable:
         return objective
 
     return factory
+
+
+# ------------------------------------------------------------------------------ MAP in the fast path
+def _projection_rows(basis: Any, dtype: torch.dtype, device: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """``basis.project`` as a linear map per joint: L (J, p + 1, M) and the mean m (J, M) with
+    ``w_j = L_j (q_j - m_j)`` (component rows: the least-squares pseudo-inverse; offset row: the mean
+    residual ``1/M 1^T (I - C_j pinv_j)``)."""
+    pinv = basis._project_pinv.to(dtype=dtype, device=device)            # (J, p, M)
+    mean_t, comp_t = basis.evaluate(None)
+    mean_t, comp_t = mean_t.to(dtype=dtype, device=device), comp_t.to(dtype=dtype, device=device)
+    M = mean_t.shape[0]
+    C = comp_t.permute(1, 0, 2)                                           # (J, M, p)
+    eye = torch.eye(M, dtype=dtype, device=device)
+    off = (eye - torch.bmm(C, pinv)).mean(-2, keepdim=True)               # (J, 1, M)
+    return torch.cat([pinv, off], -2), mean_t.t().contiguous()
+
+
+class PriorFusedObjective:
+    """``value_and_grad(qT (J, M, A)) -> (f (A,), df/dqT (J, M, A))`` of
+    ``base(qT) + weight * 0.5 * mahalanobis2(project(q)) / M``: a
+    :class:`~torchmove.generation.objective.FusedObjective` (or None: the prior alone) plus the weight
+    prior, in the same batch-last layout. The prior term is a quadratic in q (``project`` is linear), so
+    its value and gradient are two small batched products per call."""
+
+    def __init__(self, base: Any, prior: WeightPrior, weight: float, basis: Any, dtype: torch.dtype, device: Any):
+        self.base = base
+        J, P = prior.shape
+        self.M = int(basis.M)
+        self.L, self.m = _projection_rows(basis, dtype, device)          # (J, P, M), (J, M)
+        self.mean = prior.mean.to(dtype=dtype, device=device).reshape(J, P, 1)
+        self.prec = (prior.precision.to(dtype=dtype, device=device) * (float(weight) / self.M)).reshape(J, P, J, P)
+
+    def prior_value_and_grad(self, qT: torch.Tensor):
+        """The prior term alone: value (A,), gradient (J, M, A)."""
+        d = torch.bmm(self.L, qT - self.m[..., None]) - self.mean          # (J, P, A)
+        Pd = torch.einsum("jpkq,kqa->jpa", self.prec, d)
+        f = 0.5 * (d * Pd).sum((0, 1))
+        return f, torch.bmm(self.L.transpose(1, 2), Pd)
+
+    def value_and_grad(self, qT: torch.Tensor):
+        fp, gp = self.prior_value_and_grad(qT)
+        if self.base is None:
+            return fp, gp
+        f, g = self.base.value_and_grad(qT)
+        return f + fp, g + gp
+
+
+def prior_hessian_u(prior: WeightPrior, weight: float, problem: Any, M: int) -> torch.Tensor:
+    """The prior term's constant Hessian (n, n), n = J p, in a generation problem's normalised weights u
+    (``w = problem.weights(u)`` is affine in u: components ``u h``, offset ``q_s - mean(0) - (u h) . b(0)``)."""
+    scale, comp0 = problem.scale, problem.comp0                          # (J, p)
+    J, p = scale.shape
+    P = p + 1
+    dtype, device = scale.dtype, scale.device
+    G = torch.zeros(J, P, J, p, dtype=dtype, device=device)
+    jj = torch.arange(J, device=device)
+    kk = torch.arange(p, device=device)
+    G[jj[:, None], kk[None, :], jj[:, None], kk[None, :]] = scale
+    G[jj[:, None], torch.full_like(kk, p)[None, :], jj[:, None], kk[None, :]] = -scale * comp0
+    fixed = (problem.hi_u <= problem.lo_u).reshape(J * p)                # masked slots stay at 0
+    G = G.reshape(J * P, J * p)
+    G[:, fixed] = 0
+    H = G.T @ (prior.precision.to(dtype=dtype, device=device) * (float(weight) / int(M))) @ G
+    return 0.5 * (H + H.T)
+
+
+def with_prior(objective: Callable, basis: Any, prior: WeightPrior, weight: float) -> Callable:
+    """A generation objective ``(q (A, M, J), idx) -> (A,)`` plus the weight prior term
+    ``weight * 0.5 * mahalanobis2(project(q)) / M`` (the generic autograd path of the MAP objective)."""
+    M = int(basis.M)
+
+    def objective_map(q: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        return objective(q, idx) + float(weight) * 0.5 * prior.mahalanobis2(basis.project(q)) / M
+
+    return objective_map
+
+
+def with_prior_curvature(curvature: Optional[Callable], prior: WeightPrior, weight: float, problem: Any,
+                         M: int) -> Callable:
+    """``curvature(u, idx) -> (A, n, n)`` plus the prior's constant Hessian (:func:`prior_hessian_u`);
+    ``curvature`` None: the prior's Hessian plus the identity scaled to its mean diagonal (a model for
+    the rest of the objective)."""
+    H = prior_hessian_u(prior, weight, problem, M)
+    if curvature is None:
+        n = H.shape[0]
+        H = H + torch.eye(n, dtype=H.dtype, device=H.device) * H.diagonal().mean().clamp_min(1e-12)
+
+    def curv(u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        base = H.expand(u.shape[0], *H.shape) if curvature is None else curvature(u, idx) + H
+        return base.clone()
+
+    return curv
+
+
+def check_prior(prior: Any, weight: Any, basis: Any) -> float:
+    """Validate ``generate(prior=..., prior_weight=...)``: a :class:`WeightPrior` of this basis's weight
+    shape and a finite weight >= 0; returns the weight as a float."""
+    if not isinstance(prior, WeightPrior):
+        raise ParameterError(f"prior is {type(prior).__name__}; expected a torchmove.prior.WeightPrior "
+                             f"(torchmove.prior.weight_prior(basis, demonstrations)) or None")
+    want = (int(basis.n_joints), int(basis.n_components) + 1)
+    if tuple(prior.shape) != want:
+        raise ShapeError(f"prior has weight shape {tuple(prior.shape)}; the primitive's basis has {want} "
+                         f"(joints, components + 1): build the prior from this primitive's basis")
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(float(weight)) \
+            or float(weight) < 0:
+        raise ParameterError(f"prior_weight is {weight!r}; expected a finite number >= 0")
+    return float(weight)
+
+
+def _leave_one_out_priors(basis: Any, q: torch.Tensor, shrinkage: float, eps: float):
+    """Means (N, K) and precisions (N, K, K) of the weight prior of each demonstration's N - 1 others."""
+    N = q.shape[0]
+    means, precs = [], []
+    for n in range(N):
+        keep = [k for k in range(N) if k != n]
+        pr = weight_prior(basis, q[keep], shrinkage=shrinkage, eps=eps)
+        means.append(pr.mean)
+        precs.append(pr.precision)
+    return torch.stack(means), torch.stack(precs)
+
+
+def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10.0, 100.0), joint_limits: Any = None,
+                        shrinkage: float = 0.2, eps: float = 1e-4) -> tuple[float, dict]:
+    """Choose ``prior_weight`` by leave-one-out prediction inside the training set.
+
+    For every stored training demonstration n and every candidate weight, generate a movement with n's own
+    start and goal under the MAP objective whose prior is built from the *other* demonstrations, and
+    measure its hand-path error against n (mean over the M instants of |hand - hand_n| / reach, same
+    normalised time). The weight with the lowest median error is returned (ties: the smaller weight). The
+    HMM is the primitive's (trained on all demonstrations, n included: refitting it N times would cost N
+    EM runs), which favours small weights slightly; the prior never sees n. All N x len(weights) requests
+    are solved in one batch (the generic autograd objective: each request has its own prior).
+
+    Args:
+        primitive: a :class:`~torchmove.primitive.MovementPrimitive` that stores its demonstrations (N >= 3).
+        robot: the robot the demonstrations were performed on (default: the primitive's demonstrator).
+        weights: candidate prior weights (>= 0; 0 is the paper's objective).
+        joint_limits: passed to :func:`torchmove.generate` ((J, 2) or None).
+        shrinkage, eps: the prior's covariance regularisation (:func:`weight_prior`).
+
+    Returns:
+        (best weight, {weight: median error}).
+    """
+    from .generation import solve
+    from .generation.objective import log_likelihood_objective
+
+    robot = primitive.demonstrator if robot is None else robot
+    q = getattr(primitive, "demonstrations", None)
+    if q is None or q.shape[0] < 3:
+        raise ParameterError("select_prior_weight needs a primitive that stores >= 3 training demonstrations")
+    cands = [float(w) for w in weights]
+    if not cands or any(not (math.isfinite(w) and w >= 0) for w in cands):
+        raise ParameterError(f"weights = {weights!r}; expected a non-empty sequence of finite numbers >= 0")
+    basis = primitive.basis
+    q = q.to(robot.dtype)
+    N, G = q.shape[0], len(cands)
+    means, precs = _leave_one_out_priors(basis, q, shrinkage, eps)
+    lam = torch.tensor(cands, dtype=q.dtype).repeat_interleave(N)        # (G N,) request r: weight r // N
+    demo = torch.arange(N).repeat(G)                                      # demonstration r % N
+    M = int(primitive.M)
+
+    def factory(prim, rb):
+        base = log_likelihood_objective(prim, rb)
+
+        def objective(qq, idx):
+            n = demo[idx.cpu()]
+            d = basis.project(qq).reshape(qq.shape[0], -1) - means[n].to(qq.dtype)
+            m2 = torch.einsum("ak,akl,al->a", d, precs[n].to(qq.dtype), d)
+            return base(qq, idx) + lam[idx.cpu()].to(qq.dtype) * 0.5 * m2 / M
+        return objective
+
+    res = solve(primitive, robot, q[demo, 0], q[demo, -1], joint_limits=joint_limits, objective_factory=factory,
+                history="objective")
+    with torch.no_grad():
+        err = (robot.fk(res.q) / robot.reach - robot.fk(q[demo]) / robot.reach).norm(dim=-1).mean(-1)
+    scores = {w: float(err[g * N:(g + 1) * N].median()) for g, w in enumerate(cands)}
+    best = min(cands, key=lambda w: (scores[w], w))
+    return best, scores

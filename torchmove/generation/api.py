@@ -75,7 +75,7 @@ DEFAULT_METHOD = "quasi-newton"
 def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
              init="interpolate", tol=1e-6, generator=None, progress=False, method=None,
              fused: Optional[bool] = None, via=None, strict_box: bool = False,
-             via_hand=None) -> GenerationResult:
+             via_hand=None, prior=None, prior_weight: float = 1.0) -> GenerationResult:
     """Natural movements for B requests: the most likely basis combination under the constraints.
 
     Args:
@@ -114,6 +114,11 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             (:class:`~torchmove.generation.optim.hand.HandPenalty`) drives the hand within tol of xyz at t;
             a request where it ends farther comes back ``feasible=False``, status "via_unreachable"
             (``via_hand_error``: the largest distance, m).
+        prior, prior_weight: a :class:`torchmove.prior.WeightPrior` (the demonstrations' weight
+            distribution, :meth:`MovementPrimitive.weight_prior`) or None (default: the paper's objective).
+            Given, the objective is the maximum-a-posteriori one of :mod:`torchmove.prior`:
+            ``−log P / M + prior_weight · ½ mahalanobis²(weights) / M``, in the fused path with the
+            prior's constant Hessian added to the Gauss-Newton matrix.
 
     Returns:
         :class:`GenerationResult` with q (B, M, J), weights (B, J, p + 1), log_likelihood (B,),
@@ -128,13 +133,13 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
     """
     return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps, lr=lr,
                  init=init, tol=tol, generator=generator, progress=progress, method=method, fused=fused, via=via,
-                 strict_box=strict_box, via_hand=via_hand)
+                 strict_box=strict_box, via_hand=via_hand, prior=prior, prior_weight=prior_weight)
 
 
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
           history="log_likelihood", method=None, fused: Optional[bool] = None, via=None,
-          strict_box: bool = False, via_hand=None) -> GenerationResult:
+          strict_box: bool = False, via_hand=None, prior=None, prior_weight: float = 1.0) -> GenerationResult:
     """:func:`generate` with a pluggable objective.
 
     ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx (A,)) -> (A,)`` (minimised);
@@ -146,6 +151,7 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     (:class:`~torchmove.generation.objective.FusedObjective`, quasi-Newton only) — None: where it applies,
     True: required (:class:`~torchmove.errors.IncompatibleError` where it does not), False: the generic
     autograd path (``Robot.task_features`` + ``GaussianHMM.log_prob``).
+    ``prior``, ``prior_weight``: the weight prior added to whichever objective (see :func:`generate`).
     """
     if method is None:
         method = DEFAULT_METHOD
@@ -168,6 +174,9 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     p = int(basis.n_components)
     duration = float(getattr(primitive, "duration", 1.0))
     factory = objective_factory or log_likelihood_objective
+    if prior is not None:   # --- weight prior (MAP, torchmove.prior; owned by the prior's maintainer)
+        from .. import prior as _prior
+        prior_weight = _prior.check_prior(prior, prior_weight, basis)
     out = dict(q=torch.zeros(B, M, J, dtype=dtype, device=device),
                weights=torch.zeros(B, J, p + 1, dtype=dtype, device=device),
                log_likelihood=torch.zeros(B, dtype=dtype, device=device),
@@ -203,6 +212,8 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
             init_g = init[gi] if torch.is_tensor(init) else init
         u0 = _initial(prob, basis, init_g, generator, gi.numel())
         objective = factory(primitive, rb)
+        if prior is not None:   # --- weight prior: the generic objective
+            objective = _prior.with_prior(objective, basis, prior, prior_weight)
         hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
         hand = None if hand_t is None else HandPenalty(prob, basis, rb, hand_t, hand_x[gi], hand_tol,
                                                        feasibility_tol(dtype))
@@ -218,6 +229,10 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                                         "the same dtype, M >= 3, and the paper's objective, are needed); pass "
                                         "fused=None or False")
             curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
+            if prior is not None:   # --- weight prior: fused value/gradient and its constant Hessian
+                fast = None if fast is None else _prior.PriorFusedObjective(fast, prior, prior_weight, basis,
+                                                                            dtype, device)
+                curv = _prior.with_prior_curvature(curv, prior, prior_weight, prob, M)
             res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
                               history_fn=hist_fn, curvature=curv, fused=fast, hand=hand)
         with torch.no_grad():
