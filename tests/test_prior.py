@@ -141,9 +141,10 @@ def test_generate_with_prior_matches_the_map_objective(map_setup):
     # the same optimum as the autograd MAP objective (a different start model: the optimiser's tolerance)
     torch.testing.assert_close(fast.objective, ref.objective, atol=1e-7, rtol=1e-7)
     torch.testing.assert_close(fast.q, ref.q, atol=1e-4, rtol=0)
-    # the prior pulls the weights towards the demonstrations' mean
+    # the prior pulls the weights towards the demonstrations' mean (in total: both problems are non-convex,
+    # so a single request's local optimum need not move closer)
     plain = tm.generate(prim, robot, qs, qg)
-    assert bool((pr.mahalanobis2(fast.weights) < pr.mahalanobis2(plain.weights)).all())
+    assert float(pr.mahalanobis2(fast.weights).sum()) < 0.5 * float(pr.mahalanobis2(plain.weights).sum())
     # weight 0 is the paper's objective
     zero = tm.generate(prim, robot, qs, qg, prior=pr, prior_weight=0.0)
     torch.testing.assert_close(zero.q, plain.q, atol=1e-7, rtol=0)
