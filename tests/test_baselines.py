@@ -109,3 +109,72 @@ def test_slsqp_reference_solves_the_same_problem(hand_raise):
     from torchmove.generation import generate
     ours = generate(prim, robot, qs, qg, joint_limits=lim)
     assert (ours.log_likelihood >= ref.log_likelihood - 0.5).all()
+
+
+# ------------------------------------------------------------------------------ task-space via-points
+def _hand_targets(prim, robot, weights, t, shift, seed=0):
+    """Hand positions at t of the movements with these weights, moved by ``shift`` m in random directions."""
+    qt = prim.basis.trajectory(weights, t=torch.tensor([t], dtype=weights.dtype))[:, 0]
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(weights.shape[0], 3, generator=g, dtype=weights.dtype)
+    return robot.fk(qt) + shift * d / d.norm(dim=-1, keepdim=True)
+
+
+def _distance(prim, robot, weights, t, target):
+    qt = prim.basis.trajectory(weights, t=torch.tensor([t], dtype=weights.dtype))[:, 0]
+    return (robot.fk(qt) - target).norm(dim=-1)
+
+
+def test_slsqp_meets_a_hand_via_point(hand_raise):
+    prim, robot, lim, demos = hand_raise
+    qs, qg = _requests(demos, lim, 2, seed=8)
+    free = baselines.slsqp(prim, robot, qs, qg, joint_limits=lim)
+    target = _hand_targets(prim, robot, free.weights, 0.5, 0.03)
+    assert (_distance(prim, robot, free.weights, 0.5, target) > 0.02).all()   # the optimum misses it
+    ref = baselines.slsqp(prim, robot, qs, qg, joint_limits=lim, via_hand=[(0.5, target, 0.01)])
+    dist = _distance(prim, robot, ref.weights, 0.5, target)
+    assert (dist <= 0.01).all() and ref.feasible.all(), dist
+    torch.testing.assert_close(ref.via_hand_error, dist, atol=1e-12, rtol=0)
+    assert ref.boundary_error.max() < 1e-7 and ref.limit_violation.max() < 1e-6
+    assert (ref.log_likelihood <= free.log_likelihood + 1e-6).all()
+
+
+@pytest.mark.parametrize("name", ["MAV", "MV"])
+def test_criteria_meet_a_hand_via_point(hand_raise, name):
+    prim, robot, lim, demos = hand_raise
+    qs, qg = _requests(demos, lim, 3, seed=9)
+    free = baselines.CRITERIA[name](prim, robot, qs, qg, joint_limits=lim)
+    target = _hand_targets(prim, robot, free.weights, 0.4, 0.03, seed=1)
+    res = baselines.CRITERIA[name](prim, robot, qs, qg, joint_limits=lim, via_hand=[(0.4, target, 0.01)])
+    dist = _distance(prim, robot, res.weights, 0.4, target)
+    assert (dist <= 0.01).all() and res.feasible.all(), (dist, res.status)
+    assert res.boundary_error.max() <= 1e-9
+    # the criterion pays for it
+    assert (res.objective >= free.objective * (1 - 1e-9)).all()
+
+
+def test_criteria_meet_end_velocities(hand_raise):
+    prim, robot, lim, demos = hand_raise
+    qs, qg = _requests(demos, lim, 3, seed=10)
+    res = baselines.minimum_joint_acceleration(prim, robot, qs, qg, joint_limits=lim, dq_start=0.0, dq_goal=0.0)
+    v = prim.basis.trajectory(res.weights, t=torch.tensor([0.0, 1.0], dtype=F64), derivative=1)
+    assert float(v.abs().max()) <= 1e-9 and float(res.velocity_error.max()) <= 1e-9 and res.feasible.all()
+
+
+@pytest.mark.slow
+def test_hand_via_point_generate_vs_slsqp(hand_raise):
+    """10 requests, the hand at t = 0.5 moved 3 cm off the unconstrained optimum, tol 1 cm: generate meets it
+    and is >= SLSQP - 0.5 on >= 80 % of SLSQP's feasible requests."""
+    from torchmove.generation import generate
+    prim, robot, lim, demos = hand_raise
+    qs, qg = _requests(demos, lim, 10, seed=12)
+    free = generate(prim, robot, qs, qg, joint_limits=lim)
+    target = _hand_targets(prim, robot, free.weights, 0.5, 0.03, seed=3)
+    via_hand = [(0.5, target, 0.01)]
+    res = generate(prim, robot, qs, qg, joint_limits=lim, via_hand=via_hand)
+    ref = baselines.slsqp(prim, robot, qs, qg, joint_limits=lim, via_hand=via_hand)
+    ok = ref.feasible
+    assert int(ok.sum()) >= 8
+    assert res.feasible[ok].all() and float(res.via_hand_error[ok].max()) <= 0.01
+    d = (res.log_likelihood - ref.log_likelihood)[ok]
+    assert float((d >= -0.5).double().mean()) >= 0.8, d

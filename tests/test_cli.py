@@ -322,3 +322,45 @@ def test_cli_wiring_of_match_from(prim_path, tmp_path, monkeypatch, capsys):
     q = np.load(out)["q"][0]
     assert np.abs(q[0] - np.array([0.11, 0.01, 0.01, 0.01])).max() <= 1e-9
     assert np.abs(q[-1] - np.array([2.91, 0.11, -0.49, 0.06])).max() <= 1e-9
+
+
+# ------------------------------------------------------------------------------ --via-hand
+def test_via_hand_parses_negative_numbers_and_the_default_tolerance():
+    argv = ["generate", "p.pt", "--via-hand", "-0.5:0,0,0", "--via-hand", "0.5:-0.1,0.2,-3e-1",
+            "--via-hand", "0.25:0.1,-0.2,0.3:0.02"]
+    parser = cli.build_parser()
+    with pytest.raises(cli._ParseError, match="outside"):  # -0.5 reached the via-hand parser
+        parser.parse_args(cli._join_negative_values(argv))
+    args = parser.parse_args(cli._join_negative_values(argv[:1] + argv[1:2] + argv[4:]))
+    assert args.via_hand == [(0.5, [-0.1, 0.2, -0.3], cli.VIA_HAND_TOL), (0.25, [0.1, -0.2, 0.3], 0.02)]
+    assert cli.VIA_HAND_TOL == 0.01
+
+
+@pytest.mark.parametrize("value, match", [
+    ("0.5", "T:X,Y,Z"), ("0.5:1,2", "three coordinates"), ("0.5:1,2,3,4", "three coordinates"),
+    ("0.5:1,,3", "three coordinates"), ("1.0:0,0,0", "outside"), ("0:0,0,0", "outside"),
+    ("nan:0,0,0", "not finite"), ("0.5:0,inf,0", "not finite"), ("0.5:0,a,0", "not a number"),
+    ("0.5:0,0,0:0", "not > 0"), ("0.5:0,0,0:-0.01", "not > 0"), ("0.5:0,0,0:x", "not a number"),
+    ("0.5:0,0,0:0.1:2", "T:X,Y,Z"),
+])
+def test_via_hand_bad_values_exit_2_with_one_line(value, match, capsys):
+    rc = cli_main(["generate", "p.pt", "--start", "0,0,0,0", "--goal", "0,0,0,0", "--via-hand", value])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "--via-hand" in err and re.search(match, err), err
+
+
+def test_via_hand_reaches_generate(prim_path, tmp_path, capsys):
+    prim = tm.MovementPrimitive.load(prim_path)
+    robot = tm.robots.load("humanoid1")
+    qs, qg = [0.1, 0, 0, 0], [2.9, 0.1, -0.5, 0.05]
+    free = tm.generate(prim, robot, torch.tensor(qs, dtype=prim.dtype), torch.tensor(qg, dtype=prim.dtype))
+    at = robot.fk(prim.basis.trajectory(free.weights, t=torch.tensor([0.5], dtype=prim.dtype))[:, 0])[0]
+    target = at + torch.tensor([0.0, 0.0, 0.03], dtype=prim.dtype)
+    xyz = ",".join(f"{float(v):.6f}" for v in target)
+    out = tmp_path / "h.npz"
+    rc = cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05",
+                   "--via-hand", f"0.5:{xyz}:0.01", "--out", str(out), "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    with np.load(out) as z:
+        assert float(z["via_hand_error"][0]) <= 0.01
+        assert np.abs(z["q"][0, 0] - qs).max() <= 1e-9

@@ -8,8 +8,10 @@ optimality criteria on the same basis and constraints.
 * :func:`minimum_hand_velocity` (MV), :func:`minimum_hand_acceleration` (MA),
   :func:`minimum_joint_velocity` (MAV), :func:`minimum_joint_acceleration` (MAA) — the same constrained
   problem as :func:`torchmove.generate` (boundary equalities, joint limits at every instant, weight box,
-  offset bound), solved by the same optimiser (quasi-Newton by default), with the HMM log-likelihood replaced by
-  the mean squared hand / joint velocity or acceleration over the M instants.
+  offset bound; optionally ``via``, ``via_hand``, ``dq_start`` / ``dq_goal``), solved by generate's
+  optimisers through :func:`torchmove.generation.solve` (quasi-Newton by default, its BFGS model started
+  from a multiple of the identity), with the HMM log-likelihood replaced by the mean squared hand / joint
+  velocity or acceleration over the M instants.
 
 Every function returns a :class:`torchmove.generation.GenerationResult`; its ``log_likelihood`` is always
 the primitive's HMM log-likelihood of the resulting hand path on the robot (what the paper compares),
@@ -79,10 +81,12 @@ def criterion_objective(name: str) -> Callable:
 
 def _criterion(name):
     def run(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
-            init="interpolate", tol=1e-6, generator=None, progress=False, via=None) -> GenerationResult:
+            init="interpolate", tol=1e-6, generator=None, progress=False, via=None, via_hand=None,
+            dq_start=None, dq_goal=None, strict_box=False) -> GenerationResult:
         return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps,
                      lr=lr, init=init, tol=tol, generator=generator, progress=progress,
-                     objective_factory=criterion_objective(name), history="objective", via=via)
+                     objective_factory=criterion_objective(name), history="objective", via=via,
+                     via_hand=via_hand, dq_start=dq_start, dq_goal=dq_goal, strict_box=strict_box)
 
     return run
 
@@ -181,14 +185,18 @@ def compare(primitive, robot, q_start, q_goal, joint_limits=None, **kwargs: Any)
 
 
 def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init="interpolate", maxiter=500,
-          ftol=1e-10, objective_factory=None, via=None) -> GenerationResult:
+          ftol=1e-10, objective_factory=None, via=None, via_hand=None, dq_start=None,
+          dq_goal=None) -> GenerationResult:
     """Reference solver: scipy SLSQP per request (the stand-in for the paper's fmincon).
 
     Variables: the full weights (J, p + 1) of each request; objective −log P / M (or
     ``objective_factory``) with its exact gradient from torch; equalities q(0) = q_start, q(1) = q_goal;
     inequalities low <= q(t_k) <= high at every instant (linear, exact Jacobians); bounds
-    ``basis.bounds(delta)``; joint-space via-points ``via`` (as :func:`torchmove.generate`) as more
-    equalities. Start: the paper eq. (4) weights (``init="interpolate"``),
+    ``basis.bounds(delta)``; joint-space via-points ``via`` and end velocities ``dq_start`` / ``dq_goal``
+    (as :func:`torchmove.generate`) as more linear equalities; task-space via-points ``via_hand`` (as
+    :func:`torchmove.generate`) as the smooth inequalities ``tol'² − ‖fk(q(t)) − xyz‖² >= 0`` with
+    ``tol' = (1 − 1e-7) tol`` (so that SLSQP's constraint tolerance still leaves the distance <= tol), their
+    exact gradients from torch; ``via_hand_error`` is the largest distance (m). Start: the paper eq. (4) weights (``init="interpolate"``),
     clipped to the bounds, or zeros (``"mean"``). Slow (a Python loop over requests): for tests and
     benchmarks. ``request_steps`` holds SLSQP's iteration counts, ``converged`` its success flags.
     """
@@ -196,7 +204,7 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
     from scipy.optimize import minimize
 
     from .generation import log_likelihood_objective
-    from .generation.requests import parse_via
+    from .generation.requests import parse_end_velocity, parse_via, parse_via_hand
 
     qs, qg, lim, groups = _prepare(primitive, robot, q_start, q_goal, joint_limits, delta)
     basis = primitive.basis
@@ -223,13 +231,30 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
         A_via = A_via.reshape(V * J, J * (p + 1))
         via_np = via_q.double().cpu().numpy().reshape(qs.shape[0], V * J)
         mean_vf = mean_v.reshape(-1)
+    B = qs.shape[0]
+    vel = [(0, v) for v in [parse_end_velocity(dq_start, "dq_start", B, J, qs.dtype, qs.device)]
+           if v is not None]
+    vel += [(1, v) for v in [parse_end_velocity(dq_goal, "dq_goal", B, J, qs.dtype, qs.device)] if v is not None]
+    A_vel = np.zeros((0, J * (p + 1)))
+    if vel:   # rows of dq/dt at t = 0 / 1 (the offset contributes 0)
+        t_v = torch.tensor([float(t) for t, _ in vel], dtype=torch.float64)
+        mean_d1, comp_d1 = (x.to(torch.float64).cpu().numpy() for x in basis.evaluate(t_v, derivative=1))
+        A_vel = np.zeros((len(vel), J, J, p + 1))
+        for j in range(J):
+            A_vel[:, j, j, :p] = comp_d1[:, j, :]
+        A_vel = A_vel.reshape(len(vel) * J, J * (p + 1))
+        mean_d1f = mean_d1.reshape(-1)
+        vel_np = torch.stack([v for _, v in vel], 1).double().cpu().numpy().reshape(B, -1)
+    hand_t, hand_x, hand_tol = parse_via_hand(via_hand, B, qs.dtype, qs.device)
+    if hand_t is not None:
+        mean_h, comp_h = (x.to(dtype=dtype, device=device) for x in basis.evaluate(hand_t))
+        radius2 = ((1 - 1e-7) * hand_tol) ** 2
     bnds = list(zip(lo_w.numpy().reshape(-1), hi_w.numpy().reshape(-1)))
     if init == "interpolate":
         W0 = basis.interpolate(qs, qg).to(torch.float64).cpu()
     else:
         W0 = torch.zeros(qs.shape[0], J, p + 1, dtype=torch.float64)
     W0 = torch.minimum(torch.maximum(W0, lo_w), hi_w)
-    B = qs.shape[0]
     weights = torch.zeros(B, J, p + 1, dtype=torch.float64)
     nit = torch.zeros(B, dtype=torch.long)
     success = torch.zeros(B, dtype=torch.bool)
@@ -255,9 +280,27 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
                 on = np.isfinite(via_np[b])
                 Ae = np.vstack([A_eq, A_via[on]])
                 be = np.concatenate([be, mean_vf[on] - via_np[b][on]])
+            if vel:
+                on = np.isfinite(vel_np[b])
+                Ae = np.vstack([Ae, A_vel[on]])
+                be = np.concatenate([be, mean_d1f[on] - vel_np[b][on]])
             cons = [dict(type="eq", fun=lambda x, Ae=Ae, be=be: Ae @ x + be, jac=lambda x, Ae=Ae: Ae),
                     dict(type="ineq", fun=lambda x: np.concatenate([hi_b - (A @ x + mean), (A @ x + mean) - lo_b]),
                          jac=lambda x: np.vstack([-A, A]))]
+            if hand_t is not None:
+                def hand_gap(x, rb=rb, b=b):
+                    """(value (V,), Jacobian (V, n)) of tol'² − ‖fk(q(t_v)) − xyz_v‖²."""
+                    W = torch.tensor(x, dtype=dtype, device=device).reshape(J, p + 1)
+                    qv = (torch.einsum("vjp,jp->vj", comp_h, W[:, :p]) + mean_h + W[None, :, p]).detach()
+                    qv.requires_grad_(True)
+                    with torch.enable_grad():
+                        gap = radius2 - ((rb.fk(qv) - hand_x[b]) ** 2).sum(-1)          # (V,)
+                        (jq,) = torch.autograd.grad(gap.sum(), qv)                         # (V, J)
+                    jw = torch.cat([jq[:, :, None] * comp_h, jq[:, :, None]], -1)       # (V, J, p + 1)
+                    return (gap.detach().double().cpu().numpy(),
+                            jw.reshape(gap.shape[0], -1).detach().double().cpu().numpy())
+
+                cons.append(dict(type="ineq", fun=lambda x, h=hand_gap: h(x)[0], jac=lambda x, h=hand_gap: h(x)[1]))
             res = minimize(f, W0[b].reshape(-1).numpy(), jac=True, method="SLSQP", bounds=bnds, constraints=cons,
                            options=dict(maxiter=maxiter, ftol=ftol))
             weights[b] = torch.from_numpy(np.clip(res.x, lo_w.numpy().reshape(-1), hi_w.numpy().reshape(-1))
@@ -280,6 +323,20 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
         q_v = basis.trajectory(weights, t=via_t).to(dtype)
         res.via_error = torch.nan_to_num((q_v - via_q).abs(), nan=0.0).flatten(1).amax(-1)
         res.feasible = res.feasible & (res.via_error <= _boundary_tol(dtype))
+    if vel:
+        v_err = torch.zeros(B, dtype=dtype, device=device)
+        for t, v in vel:
+            got = basis.trajectory(weights, t=torch.tensor([float(t)], dtype=dtype), derivative=1)[:, 0].to(dtype)
+            v_err = torch.maximum(v_err, torch.nan_to_num((got - v).abs(), nan=0.0).amax(-1))
+        res.velocity_error = v_err
+        res.feasible = res.feasible & (v_err <= _boundary_tol(dtype))
+    if hand_t is not None:
+        q_h = basis.trajectory(weights, t=hand_t).to(dtype)
+        dist = torch.zeros(B, hand_t.shape[0], dtype=dtype, device=device)
+        for rb, gi in groups:
+            dist[gi] = (rb.fk(q_h[gi]) - hand_x[gi]).norm(dim=-1)
+        res.via_hand_error = dist.amax(-1)
+        res.feasible = res.feasible & (dist <= hand_tol).all(-1)
     res.converged = success.to(device)
     res.request_steps = nit.to(device)
     res.steps = int(nit.max()) if B else 0

@@ -53,7 +53,8 @@ def _bad(option: str, what: str, expected: str) -> UsageError:
 # ------------------------------------------------------------------------------------------- value types
 _NUMBER_START = re.compile(r"^-(\d|\.\d|nan\b|inf)", re.IGNORECASE)
 # options whose value may start with "-" (a negative number or a list starting with one)
-_NUMERIC_OPTIONS = {"--start", "--goal", "--via", "--elbow-limit", "--delta"}
+_NUMERIC_OPTIONS = {"--start", "--goal", "--via", "--via-hand", "--elbow-limit", "--delta"}
+VIA_HAND_TOL = 0.01   # default tolerance of --via-hand (m)
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:
@@ -107,6 +108,30 @@ def via_point(text: str) -> tuple[float, list[float]]:
     if all(math.isnan(v) for v in q):
         raise argparse.ArgumentTypeError(f"{text!r} fixes no joint; expected {expected}, at least one value given")
     return t, q
+
+
+def via_hand_point(text: str) -> tuple[float, list[float], float]:
+    """``"0.5:0.1,-0.2,0.3:0.02"`` -> (0.5, [0.1, -0.2, 0.3], 0.02): normalised time, hand position (m)
+    relative to the shoulder in the robot's base frame, tolerance (m; default :data:`VIA_HAND_TOL`)."""
+    expected = (f"T:X,Y,Z[:TOL] with 0 < T < 1 (normalised time), the hand position X,Y,Z in metres relative "
+                f"to the shoulder (robot base frame) and an optional tolerance TOL > 0 in metres (default "
+                f"{VIA_HAND_TOL:g})")
+    parts = text.split(":")
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"{text!r} is not of the form T:X,Y,Z[:TOL]; expected {expected}")
+    t = _number(parts[0], "a normalised time 0 < T < 1")
+    if not 0.0 < t < 1.0:
+        raise argparse.ArgumentTypeError(f"time {t} is outside (0, 1); expected {expected}")
+    xyz = parts[1].replace(" ", "").split(",")
+    if len(xyz) != 3 or any(c == "" for c in xyz):
+        raise argparse.ArgumentTypeError(f"{parts[1]!r} is not three coordinates; expected {expected}")
+    x = [_number(c, "finite hand coordinates in metres") for c in xyz]
+    tol = VIA_HAND_TOL
+    if len(parts) == 3:
+        tol = _number(parts[2], "a tolerance > 0 in metres")
+        if not tol > 0:
+            raise argparse.ArgumentTypeError(f"tolerance {tol} is not > 0; expected {expected}")
+    return t, x, tol
 
 
 def radians_limit(text: str) -> float:
@@ -596,6 +621,11 @@ def _generate_kwargs(args, prim, generate) -> dict:
                 raise _bad("--via", f"{len(vals)} value(s) at t = {t:g}", f"{J} values, one per joint "
                            f"({', '.join(prim.joint_names)}), nan or empty for a free joint")
         kwargs["via"] = [(t, torch.tensor(vals, dtype=prim.dtype)) for t, vals in args.via]
+    if args.via_hand:
+        if "via_hand" not in params:
+            raise _bad("--via-hand", "not supported by this build of torchmove (generate has no via_hand= argument)",
+                       "a build with task-space via-points")
+        kwargs["via_hand"] = [(t, torch.tensor(x, dtype=prim.dtype), tol) for t, x, tol in args.via_hand]
     if args.strict_box:
         if "strict_box" not in params:
             raise _bad("--strict-box", "not supported by this build of torchmove (generate has no strict_box=)",
@@ -788,6 +818,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--via", type=via_point, action="append", default=None, metavar="T:Q1,Q2,...",
                    help="a joint-space via-point at normalised time 0 < T < 1, values in radians (nan or empty: "
                         "free joint); repeatable")
+    g.add_argument("--via-hand", type=via_hand_point, action="append", default=None, metavar="T:X,Y,Z[:TOL]",
+                   help="a task-space via-point: at normalised time 0 < T < 1 the hand within TOL metres (default "
+                        f"{VIA_HAND_TOL:g}) of X,Y,Z (metres, relative to the shoulder in the robot's base frame, "
+                        "as Robot.fk); repeatable")
     g.add_argument("--match-from", default=None, metavar="ROBOT",
                    help="--start/--goal (or --requests) are joint values of this robot (bundled name or URDF); "
                         "carry them to --robot by matching the normalised hand position")

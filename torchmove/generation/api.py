@@ -62,8 +62,8 @@ from .objective import fused_objective, gauss_newton_curvature, log_likelihood, 
 from .optim.adam import DEFAULT_LR, DEFAULT_STEPS as DEFAULT_ADAM_STEPS, optimise
 from .optim.quasi_newton import DEFAULT_STEPS as DEFAULT_QN_STEPS, FIRST_STEP, optimise_qn
 from .optim.hand import HandPenalty
-from .problem import build_problem, feasibility_tol, minimal_box_scale
-from .requests import check_options, parse_via, parse_via_hand, prepare
+from .problem import boundary_tol, build_problem, feasibility_tol, minimal_box_scale
+from .requests import check_options, parse_end_velocity, parse_via, parse_via_hand, prepare
 from .result import GenerationResult, assess, explain, merge_histories
 
 __all__ = ["generate", "solve", "METHODS", "DEFAULT_METHOD"]
@@ -75,7 +75,7 @@ DEFAULT_METHOD = "quasi-newton"
 def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
              init="interpolate", tol=1e-6, generator=None, progress=False, method=None,
              fused: Optional[bool] = None, via=None, strict_box: bool = False,
-             via_hand=None) -> GenerationResult:
+             via_hand=None, dq_start=None, dq_goal=None) -> GenerationResult:
     """Natural movements for B requests: the most likely basis combination under the constraints.
 
     Args:
@@ -114,11 +114,17 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
             (:class:`~torchmove.generation.optim.hand.HandPenalty`) drives the hand within tol of xyz at t;
             a request where it ends farther comes back ``feasible=False``, status "via_unreachable"
             (``via_hand_error``: the largest distance, m).
+        dq_start, dq_goal: end velocities (paper eq. 4): None (default: free), a number (every joint),
+            (J,) or (B, J) values of dq/dt at t = 0 / t = 1 with respect to normalised time (rad per unit
+            normalised time: a velocity in rad/s times the primitive's ``duration`` in s), NaN where that
+            joint's velocity is free. Equality rows met exactly like the boundary values (<= 1e-9 in
+            float64; ``velocity_error``), the box widened like for via-points; a joint whose end
+            velocities no weights meet is left free there and reported ("velocity_unreachable").
 
     Returns:
         :class:`GenerationResult` with q (B, M, J), weights (B, J, p + 1), log_likelihood (B,),
         boundary_error (B,), limit_violation (B,), feasible (B,), converged (B,), steps, history,
-        via_error (B,), via_hand_error (B,), status and reason (lists of B strings;
+        via_error (B,), via_hand_error (B,), velocity_error (B,), status and reason (lists of B strings;
         :data:`~torchmove.generation.result.STATUSES`), box_scale (B,). A :class:`~torchmove.errors.GenerationWarning` is issued once per call when some
         request's status is not "ok".
 
@@ -128,13 +134,13 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
     """
     return solve(primitive, robot, q_start, q_goal, joint_limits=joint_limits, delta=delta, steps=steps, lr=lr,
                  init=init, tol=tol, generator=generator, progress=progress, method=method, fused=fused, via=via,
-                 strict_box=strict_box, via_hand=via_hand)
+                 strict_box=strict_box, via_hand=via_hand, dq_start=dq_start, dq_goal=dq_goal)
 
 
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
           history="log_likelihood", method=None, fused: Optional[bool] = None, via=None,
-          strict_box: bool = False, via_hand=None) -> GenerationResult:
+          strict_box: bool = False, via_hand=None, dq_start=None, dq_goal=None) -> GenerationResult:
     """:func:`generate` with a pluggable objective.
 
     ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx (A,)) -> (A,)`` (minimised);
@@ -164,6 +170,9 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     dtype, device = qs.dtype, qs.device
     via_t, via_q = parse_via(via, B, J, dtype, device)
     hand_t, hand_x, hand_tol = parse_via_hand(via_hand, B, dtype, device)
+    dq_s = parse_end_velocity(dq_start, "dq_start", B, J, dtype, device)
+    dq_g = parse_end_velocity(dq_goal, "dq_goal", B, J, dtype, device)
+    sel = lambda t, gi: None if t is None else t[gi]  # noqa: E731
     M = int(primitive.M)
     p = int(basis.n_components)
     duration = float(getattr(primitive, "duration", 1.0))
@@ -179,29 +188,33 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                objective=torch.zeros(B, dtype=dtype, device=device),
                via_error=torch.zeros(B, dtype=dtype, device=device),
                via_hand_error=torch.zeros(B, dtype=dtype, device=device),
+               velocity_error=torch.zeros(B, dtype=dtype, device=device),
                box_scale=torch.ones(B, dtype=dtype, device=device))
     status, reason = [""] * B, [""] * B
     histories, n_steps = [], 0
     for rb, gi in groups:
         prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta, via_t,
-                             None if via_q is None else via_q[gi])
+                             None if via_q is None else via_q[gi], sel(dq_s, gi), sel(dq_g, gi))
         if not strict_box:   # the smallest widening of each request's box that meets its equalities
             sj = minimal_box_scale(prob)
             sb = torch.where(torch.isfinite(sj), sj, torch.ones_like(sj)).amax(-1)
             if bool((sb > 1).any()):
                 prob.box_scale = sb
-        if prob.n_via:   # via-points the box cannot meet: that joint is left free there (reported below)
+        if prob.n_via:   # via-points / end velocities the box cannot meet: that joint is left free (reported)
             drop = prob.unreachable_vias()
             if bool(drop.any()):
-                vq = torch.where(drop[:, None, :], torch.full_like(prob.via_q, math.nan), prob.via_q)
+                free_ = lambda v: None if v is None else torch.where(drop, torch.full_like(v, math.nan), v)  # noqa: E731
+                vq = None if prob.via_q is None else torch.where(drop[:, None, :], torch.full_like(prob.via_q,
+                                                                                                   math.nan), prob.via_q)
                 scale_ = prob.box_scale
-                prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta, via_t, vq)
+                prob = build_problem(basis, qs[gi], qg[gi], lim[gi, :, 0], lim[gi, :, 1], delta, via_t, vq,
+                                     free_(prob.dq_start), free_(prob.dq_goal))
                 prob.box_scale = scale_
         if callable(getattr(init, "initial_weights", None)):   # an amortized generator: its weights
             init_g = init.initial_weights(qs[gi], qg[gi], rb).detach().to(dtype=dtype, device=device)
         else:
             init_g = init[gi] if torch.is_tensor(init) else init
-        u0 = _initial(prob, basis, init_g, generator, gi.numel())
+        u0 = _initial(prob, basis, init_g, generator, gi.numel(), sel(dq_s, gi), sel(dq_g, gi))
         objective = factory(primitive, rb)
         hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
         hand = None if hand_t is None else HandPenalty(prob, basis, rb, hand_t, hand_x[gi], hand_tol,
@@ -232,10 +245,19 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                 dist = (rb.fk(q_hand) - hand_x[gi]).norm(dim=-1)                 # (A, V)
                 checks["via_hand_error"] = dist.amax(-1)
                 checks["feasible"] = checks["feasible"] & (dist <= hand_tol).all(-1)
+            vel = None
+            if dq_s is not None or dq_g is not None:   # the end velocities reached
+                got = basis.trajectory(wts, t=torch.tensor([0.0, 1.0], dtype=dtype, device=device),
+                                       derivative=1).to(dtype)                       # (A, 2, J)
+                want = torch.stack([torch.full_like(got[:, 0], math.nan) if v is None else v[gi]
+                                    for v in (dq_s, dq_g)], 1)
+                checks["velocity_error"] = torch.nan_to_num((got - want).abs(), nan=0.0).flatten(1).amax(-1)
+                checks["feasible"] = checks["feasible"] & (checks["velocity_error"] <= boundary_tol(dtype))
+                vel = (want, got)
             bs = torch.ones_like(checks["boundary_error"]) if prob.box_scale is None else prob.box_scale
             st_g, re_g = explain(list(primitive.joint_names), q, prob.q_start, prob.q_goal, lim[gi, :, 0],
                                  lim[gi, :, 1], checks, bs, via_t, None if via_q is None else via_q[gi], q_via,
-                                 hand_t, None if hand_t is None else dist, hand_tol)
+                                 hand_t, None if hand_t is None else dist, hand_tol, vel)
         for i_, b_ in enumerate(gi.tolist()):
             status[b_], reason[b_] = st_g[i_], re_g[i_]
         out["box_scale"][gi] = bs
@@ -258,11 +280,12 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                             reason=reason, **out)
 
 
-def _initial(problem, basis, init, generator, B):
+def _initial(problem, basis, init, generator, B, dq_start=None, dq_goal=None):
     J, p = problem.scale.shape
     dtype, device = problem.scale.dtype, problem.scale.device
-    if init == "interpolate":
-        w = basis.interpolate(problem.q_start, problem.q_goal).to(dtype)
+    if init == "interpolate":   # eq. (4) with the requested end velocities (0 where free or not given)
+        vel = [0.0 if v is None else torch.nan_to_num(v, nan=0.0) for v in (dq_start, dq_goal)]
+        w = basis.interpolate(problem.q_start, problem.q_goal, *vel).to(dtype)
         u0 = w[..., :p] / problem.scale
     elif init == "mean":
         u0 = torch.zeros(B, J, p, dtype=dtype, device=device)

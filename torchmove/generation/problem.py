@@ -15,6 +15,10 @@ basis at the M training instants t_k (Kwon & Park 2008, Sec. III-B):
 * A joint-space via-point ``q_j(t_v) = q_v`` is one more equality row per joint:
   ``(b(t_v) − b(0))·c = q_v − q_s − mean(t_v) + mean(0)`` (a joint left free at t_v, NaN in the request,
   has an all-zero row). Without via-points the goal row alone has the closed-form projection.
+* An end velocity (paper eq. 4: dq/dt given at t = 0 and t = 1, with respect to normalised time) is one
+  more row per joint and end: ``b'(t)·c = dq_t − mean'(t)`` (the offset does not enter; NaN: free, an
+  all-zero row). The rows after the goal row are the via-point rows, then the start and goal velocity rows
+  (``via_E`` / ``via_e`` hold them all; :attr:`Problem.n_via` counts them).
 * The joint limits at the M instants (linear in u) are inequalities handled by the optimisers' penalty
   (:mod:`torchmove.generation.optim.penalty`).
 """
@@ -26,6 +30,7 @@ from typing import Optional
 
 import torch
 
+from .box_scale import min_box_scale
 from .projection import hyperplane_range, project_box_hyperplane_slab, project_box_rows_slab
 
 __all__ = ["Problem", "build_problem", "minimal_box_scale", "feasibility_tol", "boundary_tol"]
@@ -70,6 +75,9 @@ class Problem:
     via_q: Optional[torch.Tensor] = None   # (B, V, J) their joint values (NaN: joint free at that time)
     via_E: Optional[torch.Tensor] = None   # (B, J, V, p) their equality rows in u (zero where free)
     via_e: Optional[torch.Tensor] = None   # (B, J, V) right-hand sides
+    # (via_E / via_e: the via-point rows, then the end-velocity rows when dq_start / dq_goal are given)
+    dq_start: Optional[torch.Tensor] = None   # (B, J) dq/dt at t = 0 (rad per unit normalised time; NaN: free)
+    dq_goal: Optional[torch.Tensor] = None    # (B, J) dq/dt at t = 1
     box_scale: Optional[torch.Tensor] = None   # (B,) factor widening each request's weight box (None: 1)
 
     def box(self, idx: Optional[torch.Tensor] = None):
@@ -81,6 +89,7 @@ class Problem:
 
     @property
     def n_via(self) -> int:
+        """The number of equality rows after the goal row (via-points and end velocities)."""
         return 0 if self.via_E is None else int(self.via_E.shape[-2])
 
     def rows(self, idx: Optional[torch.Tensor] = None):
@@ -147,8 +156,8 @@ class Problem:
         return out
 
     def unreachable_vias(self) -> torch.Tensor:
-        """(B, J) bool: joints whose via-point rows the weight box cannot meet together with the goal and
-        the offset bound, where the goal alone can be met (the set is empty, not the goal's)."""
+        """(B, J) bool: joints whose via-point and end-velocity rows the weight box cannot meet together with
+        the goal and the offset bound, where the goal alone can be met (the set is empty, not the goal's)."""
         if self.n_via == 0:
             return torch.zeros_like(self.r, dtype=torch.bool)
         u = torch.zeros_like(self.D[0]).expand(self.r.shape[0], -1, -1)
@@ -159,7 +168,8 @@ class Problem:
         return both & ~goal
 
     def via_error(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """Max |row residual| (A,) of the via rows at u (A, J, p) (rad; 0 without via-points)."""
+        """Max |row residual| (A,) of the rows after the goal row at u (A, J, p) (via-points: rad; end
+        velocities: rad per unit normalised time; 0 without such rows)."""
         if self.n_via == 0:
             return torch.zeros(u.shape[0], dtype=u.dtype, device=u.device)
         E, e = self.rows(idx)
@@ -184,10 +194,12 @@ class Problem:
 
 
 def build_problem(basis, q_start, q_goal, low, high, delta, via_t: Optional[torch.Tensor] = None,
-                  via_q: Optional[torch.Tensor] = None) -> Problem:
+                  via_q: Optional[torch.Tensor] = None, dq_start: Optional[torch.Tensor] = None,
+                  dq_goal: Optional[torch.Tensor] = None) -> Problem:
     """The :class:`Problem` of requests q_start, q_goal, low, high (B, J) (rad) with the weight box margin
     ``delta``, and optionally via-points at normalised times via_t (V,) with values via_q (B, V, J) (NaN:
-    that joint is free at that time)."""
+    that joint is free at that time) and end velocities dq_start, dq_goal (B, J) (rad per unit normalised
+    time; NaN: free)."""
     mean_t, comp_t = basis.evaluate(None)                     # (M, J), (M, J, p) at the training instants
     lo_w, hi_w = basis.bounds(delta)
     p = comp_t.shape[-1]
@@ -213,28 +225,41 @@ def build_problem(basis, q_start, q_goal, low, high, delta, via_t: Optional[torc
     high_p = torch.maximum(high, torch.maximum(q_start, q_goal))
     a_u = a * scale
     N = _tangent_basis(a_u, ~masked)
-    vE = ve = None
+    Es, es = [], []
     if via_t is not None and via_t.numel() > 0:
         mean_v, comp_v = basis.evaluate(via_t)                # (V, J), (V, J, p)
         mean_v, comp_v = mean_v.to(dtype), comp_v.to(dtype)
-        on = torch.isfinite(via_q).transpose(1, 2)            # (B, J, V)
-        rows = ((comp_v - comp0) * scale).transpose(0, 1)     # (J, V, p)
-        vE = torch.where(on[..., None], rows, torch.zeros_like(rows))
         rhs = via_q - q_start[:, None, :] - (mean_v - mean0)  # (B, V, J)
+        Es.append(((comp_v - comp0) * scale).transpose(0, 1))  # (J, V, p)
+        es.append((via_q, rhs))                             # (B, V, J) each: values, right-hand sides
+    for t_end, dq in ((0.0, dq_start), (1.0, dq_goal)):
+        if dq is not None:
+            mean_d, comp_d = basis.evaluate(torch.tensor([t_end], dtype=basis.dtype, device=basis.device),
+                                            derivative=1)     # (1, J), (1, J, p)
+            Es.append((comp_d.to(dtype) * scale).transpose(0, 1))            # (J, 1, p)
+            es.append((dq[:, None, :], dq[:, None, :] - mean_d.to(dtype)))    # (B, 1, J) each
+    vE = ve = None
+    if Es:
+        rows = torch.cat(Es, 1)                               # (J, k - 1, p)
+        val = torch.cat([v for v, _ in es], 1)                # (B, k - 1, J): the requested values
+        rhs = torch.cat([r_ for _, r_ in es], 1)
+        on = torch.isfinite(val).transpose(1, 2)              # (B, J, k - 1)
+        vE = torch.where(on[..., None], rows, torch.zeros_like(rows))
         ve = torch.where(on, rhs.transpose(1, 2), torch.zeros_like(on, dtype=dtype))
         N = _row_projector(torch.cat([a_u[None, :, None, :].expand(vE.shape[0], -1, 1, -1), vE], -2), ~masked)
     return Problem(q_start=q_start, q_goal=q_goal, low=low_p, high=high_p, base=base, D=D, scale=scale,
                    lo_u=lo_u, hi_u=hi_u, a_u=a_u, g_u=comp0 * scale, r=r, s_lo=s_lo, s_hi=s_hi,
-                   mean0=mean0, comp0=comp0, N=N, via_t=via_t, via_q=via_q, via_E=vE, via_e=ve)
+                   mean0=mean0, comp0=comp0, N=N, via_t=via_t, via_q=via_q, via_E=vE, via_e=ve,
+                   dq_start=dq_start, dq_goal=dq_goal)
 
 
 def minimal_box_scale(problem: Problem) -> torch.Tensor:
     """(B, J): per request and joint the smallest factor s >= 1 such that the weight box scaled by s (about
     0) meets the joint's equality rows (goal, via-points) and offset bound; 1 where the box already does,
     inf where no box does. One goal row has the closed form ``s = r / max_box(a·u)`` (or ``r / min_box``
-    for r < 0); where the offset bound or via rows make that factor too small, the small linear program
-    ``min s  s.t.  E u = e, s_lo <= g·u <= s_hi, s lo <= u <= s hi`` is solved (scipy HiGHS; a few rows
-    per call, during validation)."""
+    for r < 0); where the offset bound or more rows make that factor too small, the small linear program
+    ``min s  s.t.  E u = e, s_lo <= g·u <= s_hi, s lo <= u <= s hi`` is solved exactly, batched over those
+    (request, joint) pairs (:func:`~torchmove.generation.box_scale.min_box_scale`)."""
     lo, hi = problem.lo_u, problem.hi_u
     B, J = problem.r.shape
     dtype = problem.r.dtype
@@ -262,35 +287,10 @@ def minimal_box_scale(problem: Problem) -> torch.Tensor:
     still = empty_at(torch.where(torch.isfinite(s1), s1, ones)) & empty
     if bool(still.any()):
         s1 = s1.clone()
-        for b, j in still.nonzero().tolist():
-            s1[b, j] = _box_scale_lp(E[b, j], e[b, j], problem.g_u[j], problem.s_lo[b, j], problem.s_hi[b, j],
-                                     lo[j], hi[j]) * (1 + 1e-9)
+        b, j = still.nonzero().unbind(-1)
+        lp = min_box_scale(E[b, j], e[b, j], problem.g_u[j], problem.s_lo[b, j], problem.s_hi[b, j], lo[j], hi[j])
+        s1[b, j] = lp.clamp(min=1.0) * (1 + 1e-9)
     return torch.where(empty, s1, ones)
-
-
-def _box_scale_lp(E, e, g, s_lo, s_hi, lo, hi) -> float:
-    """The linear program of :func:`minimal_box_scale` for one request and joint (inf when infeasible)."""
-    import numpy as np
-    from scipy.optimize import linprog
-
-    E, e, g, lo, hi = (x.detach().double().cpu().numpy() for x in (E, e, g, lo, hi))
-    p = lo.shape[0]
-    keep = np.abs(E).sum(-1) > 0
-    A_eq = np.hstack([E[keep], np.zeros((int(keep.sum()), 1))])
-    rows, rhs = [np.append(np.eye(p)[i], -hi[i]) for i in range(p)], [0.0] * p
-    rows += [np.append(-np.eye(p)[i], lo[i]) for i in range(p)]
-    rhs += [0.0] * p
-    if np.isfinite(float(s_hi)):
-        rows.append(np.append(g, 0.0))
-        rhs.append(float(s_hi))
-    if np.isfinite(float(s_lo)):
-        rows.append(np.append(-g, 0.0))
-        rhs.append(-float(s_lo))
-    c = np.zeros(p + 1)
-    c[-1] = 1.0
-    res = linprog(c, A_ub=np.array(rows), b_ub=np.array(rhs), A_eq=A_eq, b_eq=e[keep],
-                  bounds=[(None, None)] * p + [(1.0, None)], method="highs")
-    return float(res.x[-1]) if res.status == 0 else math.inf
 
 
 def _tangent_basis(a: torch.Tensor, free: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ import torch
 
 from ..errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError, require_finite
 
-__all__ = ["prepare", "check_options", "parse_via", "parse_via_hand", "MAX_DELTA"]
+__all__ = ["prepare", "check_options", "parse_via", "parse_via_hand", "parse_end_velocity", "MAX_DELTA"]
 
 MAX_DELTA = 1e3   # largest weight-box margin accepted
 
@@ -166,6 +166,29 @@ def parse_via_hand(via_hand, B: int, dtype, device):
         tols.append(float(tol))
     return (torch.tensor(times, dtype=dtype, device=device), torch.stack(targets, 1).contiguous(),
             torch.tensor(tols, dtype=dtype, device=device))
+
+
+def parse_end_velocity(dq, name: str, B: int, J: int, dtype, device) -> Optional[torch.Tensor]:
+    """An end velocity ``dq_start`` / ``dq_goal`` -> (B, J) (NaN: that joint's velocity is free), or None.
+    dq: None (not constrained), a number (every joint), (J,) or (B, J): dq/dt with respect to normalised
+    time (rad per unit normalised time; a velocity in rad/s times the movement's duration in s)."""
+    if dq is None:
+        return None
+    if isinstance(dq, bool) or isinstance(dq, (str, bytes)):
+        raise ParameterError(f"{name} is {dq!r}; expected None, a number or ({J},) / ({B}, {J}) velocities "
+                             f"(rad per unit normalised time, NaN = free)")
+    v = _as_tensor(dq, name, dtype, device)
+    if v.dim() == 0:
+        v = v.expand(J)
+    if v.dim() == 1:
+        v = v[None]
+    if v.dim() != 2 or v.shape[-1] != J or v.shape[0] not in (1, B):
+        raise ShapeError(f"{name} has shape {tuple(v.shape)}; expected a number, ({J},) or ({B}, {J}) joint "
+                         f"velocities (rad per unit normalised time, NaN = free)")
+    if bool(torch.isinf(v).any()):
+        raise NonFiniteError(f"{name} contains inf; expected finite velocities (rad per unit normalised time, "
+                             f"NaN = free)")
+    return v.expand(B, J).contiguous()
 
 
 def check_options(method, steps, lr, tol, init, generator, methods) -> None:

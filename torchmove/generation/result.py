@@ -22,6 +22,8 @@ STATUSES = {
     "goal_outside_limits": "a goal value lies outside its joint limits (the movement ends there anyway)",
     "via_unreachable": "a via-point cannot be met by any weights (that joint was left free at that time), or "
                        "the hand ends farther than tol from a task-space via-point (via_hand)",
+    "velocity_unreachable": "an end velocity (dq_start / dq_goal) cannot be met by any weights (that joint's "
+                            "velocity was left free)",
     "goal_unreachable": "strict_box=True and the goal cannot be reached inside the weight box",
     "not_finite": "the movement or its log-likelihood is not finite",
 }
@@ -47,11 +49,13 @@ class GenerationResult:
         request_steps: (B,) iterations each request ran before it was frozen.
         objective: (B,) final objective value (−log_likelihood / M for :func:`generate`).
         via_error: (B,) max |q(t_v) − q_v| over the joint-space via-points (rad; 0 without via-points).
+        velocity_error: (B,) max |dq/dt(0) − dq_start|, |dq/dt(1) − dq_goal| (rad per unit normalised time;
+            0 without end velocities).
         via_hand_error: (B,) max over the task-space via-points of the distance ‖fk(q(t)) − xyz‖ (m; 0
             without them). A request whose distance exceeds a via-point's tol is infeasible.
         status: list of B strings from :data:`STATUSES` (the first that applies, in that order of
             severity: "not_finite", "start_outside_limits", "goal_outside_limits", "via_unreachable",
-            "goal_unreachable", "limits_violated", "box_widened", "ok").
+            "velocity_unreachable", "goal_unreachable", "limits_violated", "box_widened", "ok").
         reason: list of B sentences naming the joint, the value and the limit ("" for "ok").
         box_scale: (B,) factor by which each request's weight box was widened (1.0 = not widened).
     """
@@ -72,6 +76,7 @@ class GenerationResult:
     reason: Optional[list] = None
     box_scale: Optional[torch.Tensor] = None
     via_hand_error: Optional[torch.Tensor] = None
+    velocity_error: Optional[torch.Tensor] = None
 
     def __len__(self) -> int:
         return int(self.q.shape[0])
@@ -123,10 +128,12 @@ def merge_histories(histories: list, n_steps: int) -> list:
 def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale: torch.Tensor,
             via_t: Optional[torch.Tensor] = None, via_q: Optional[torch.Tensor] = None,
             q_via: Optional[torch.Tensor] = None, hand_t: Optional[torch.Tensor] = None,
-            hand_dist: Optional[torch.Tensor] = None, hand_tol: Optional[torch.Tensor] = None) -> tuple:
+            hand_dist: Optional[torch.Tensor] = None, hand_tol: Optional[torch.Tensor] = None,
+            velocities: Optional[tuple] = None) -> tuple:
     """Per-request (status, reason) lists for B requests (see :data:`STATUSES`), from the trajectories q
     (B, M, J), the requests (B, J), the checks of :func:`assess` and the box factors (B,); for task-space
-    via-points their times hand_t (V,), the distances hand_dist (B, V) and tolerances hand_tol (V,) (m)."""
+    via-points their times hand_t (V,), the distances hand_dist (B, V) and tolerances hand_tol (V,) (m);
+    for end velocities (requested (B, 2, J), NaN = free; reached (B, 2, J)) at t = 0, 1."""
     dtype = q.dtype
     B = q.shape[0]
     finite = torch.isfinite(q).flatten(1).all(-1) & torch.isfinite(checks["log_likelihood"])
@@ -139,6 +146,7 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
     widened = box_scale > 1
     hand_bad = (torch.zeros(B, dtype=torch.bool, device=q.device) if hand_t is None
                 else (hand_dist > hand_tol).any(-1))
+    vel_bad = checks.get("velocity_error", torch.zeros(B, dtype=dtype)) > btol
     status, reason = [], []
     for b in range(B):
         if not bool(finite[b]):
@@ -164,6 +172,14 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
             why = (f"task-space via-point via_hand[{v_}] at t = {float(hand_t[v_]):.4g}: the hand ends "
                    f"{float(hand_dist[b, v_]):.4g} m from its target, more than the tolerance "
                    f"{float(hand_tol[v_]):.4g} m")
+        elif bool(vel_bad[b]) and velocities is not None:
+            want, got = velocities
+            err = torch.nan_to_num((got[b] - want[b]).abs(), nan=0.0)           # (2, J)
+            end, j = divmod(int(err.argmax()), err.shape[-1])
+            st = "velocity_unreachable"
+            why = (f"{'start' if end == 0 else 'goal'} velocity of joint {joint_names[j]!r} should be "
+                   f"{float(want[b, end, j]):.4g} rad per unit normalised time but no weights reach it (it is "
+                   f"{float(got[b, end, j]):.4g})")
         elif bool(goal_bad[b]):
             e_ = (q[b, -1] - q_goal[b]).abs()
             j = int(e_.argmax())
@@ -183,7 +199,8 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
         elif bool(widened[b]):
             st = "box_widened"
             why = (f"the weight box was widened {float(box_scale[b]):.4g}x to meet the boundary values"
-                   f"{' and via-points' if via_t is not None else ''} exactly")
+                   f"{' and via-points' if via_t is not None else ''}"
+                   f"{' and end velocities' if velocities is not None else ''} exactly")
         else:
             st, why = "ok", ""
         status.append(st)
