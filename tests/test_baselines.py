@@ -147,10 +147,15 @@ def test_criteria_meet_a_hand_via_point(hand_raise, name):
     target = _hand_targets(prim, robot, free.weights, 0.4, 0.03, seed=1)
     res = baselines.CRITERIA[name](prim, robot, qs, qg, joint_limits=lim, via_hand=[(0.4, target, 0.01)])
     dist = _distance(prim, robot, res.weights, 0.4, target)
-    assert (dist <= 0.01).all() and res.feasible.all(), (dist, res.status)
+    # met on most requests (a target the box and limits cannot reach, SLSQP neither, is reported)
+    met = dist <= 0.01
+    assert int(met.sum()) >= 2 and res.feasible.tolist() == met.tolist(), (dist, res.status)
+    assert [s == "ok" for s in res.status] == met.tolist()
+    assert [s == "via_unreachable" for s in res.status] == (~met).tolist()
+    torch.testing.assert_close(res.via_hand_error, dist, atol=1e-12, rtol=0)
     assert res.boundary_error.max() <= 1e-9
     # the criterion pays for it
-    assert (res.objective >= free.objective * (1 - 1e-9)).all()
+    assert (res.objective[met] >= free.objective[met] * (1 - 1e-9)).all()
 
 
 def test_criteria_meet_end_velocities(hand_raise):

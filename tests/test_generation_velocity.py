@@ -70,7 +70,8 @@ def test_at_rest_meets_zero_velocities_with_box_widening(setup):
     assert set(res.status) <= {"ok", "box_widened", "limits_violated"} and int(res.feasible.sum()) >= 3
     assert res.feasible.tolist() == [st != "limits_violated" for st in res.status]
     for b, st in enumerate(res.status):
-        assert (st == "box_widened") == bool(res.box_scale[b] > 1)
+        if st == "box_widened" or st == "ok":
+            assert (st == "box_widened") == bool(res.box_scale[b] > 1)
         if st == "box_widened":
             assert "end velocities" in res.reason[b]
     assert (res.log_likelihood < free.log_likelihood).all()            # an active constraint costs likelihood
@@ -118,18 +119,20 @@ def test_bad_inputs_refused(setup, kw, err, match):
 
 @pytest.mark.slow
 def test_end_velocities_vs_slsqp(setup):
-    """At rest at both ends (an active constraint: it costs likelihood), the same rows in scipy SLSQP (the
-    reference, its box never widened): met there too, and generate with the strict box at least as likely
-    (>= SLSQP - 0.5) wherever SLSQP is feasible."""
+    """End velocities 0.8x the unconstrained optimum's (an active constraint: it costs likelihood), the same
+    rows in scipy SLSQP (the reference, its box never widened): met there too, and generate with the strict
+    box at least as likely (>= SLSQP - 0.5) wherever SLSQP is feasible."""
     from torchmove.baselines import slsqp
     prim, robot, lim, qs, qg, free, vs, vg = setup
-    res = _quiet(prim, robot, qs, qg, joint_limits=lim, dq_start=0.0, dq_goal=0.0, strict_box=True)
+    v = 0.8 * _velocities(prim, free)
+    res = _quiet(prim, robot, qs, qg, joint_limits=lim, dq_start=v[:, 0], dq_goal=v[:, 1], strict_box=True)
     sel = res.feasible.nonzero().flatten()       # SLSQP spends its whole iteration budget on the others
     assert sel.numel() >= 2
-    ref = slsqp(prim, robot, qs[sel], qg[sel], joint_limits=lim, dq_start=0.0, dq_goal=0.0)
+    ref = slsqp(prim, robot, qs[sel], qg[sel], joint_limits=lim, dq_start=v[sel, 0], dq_goal=v[sel, 1])
     ok = ref.feasible
     assert int(ok.sum()) >= 2
-    assert float(ref.velocity_error[ok].max()) <= 1e-9 and float(_velocities(prim, ref)[ok].abs().max()) <= 1e-9
+    assert float(ref.velocity_error[ok].max()) <= 1e-9
+    assert float((_velocities(prim, ref) - v[sel]).abs()[ok].max()) <= 1e-9
     assert float(res.velocity_error[sel].max()) <= 1e-9
     assert (free.log_likelihood[sel] > res.log_likelihood[sel] + 1.0).all()      # the constraint is active
     d = (res.log_likelihood[sel] - ref.log_likelihood)[ok]

@@ -110,5 +110,9 @@ def _null_vectors(N: torch.Tensor) -> torch.Tensor:
     r = N.shape[-2]
     if r == 0:
         return torch.ones(*N.shape[:-2], 1, dtype=N.dtype, device=N.device)
+    if r == 1:
+        return torch.stack([N[..., 0, 1], -N[..., 0, 0]], -1)
+    if r == 2:
+        return torch.linalg.cross(N[..., 0, :], N[..., 1, :])
     cols = [torch.linalg.det(torch.cat([N[..., :j], N[..., j + 1:]], -1)) * (-1) ** j for j in range(r + 1)]
     return torch.stack(cols, -1)

@@ -24,7 +24,6 @@ basis at the M training instants t_k (Kwon & Park 2008, Sec. III-B):
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -256,24 +255,26 @@ def build_problem(basis, q_start, q_goal, low, high, delta, via_t: Optional[torc
 def minimal_box_scale(problem: Problem) -> torch.Tensor:
     """(B, J): per request and joint the smallest factor s >= 1 such that the weight box scaled by s (about
     0) meets the joint's equality rows (goal, via-points) and offset bound; 1 where the box already does,
-    inf where no box does. One goal row has the closed form ``s = r / max_box(a·u)`` (or ``r / min_box``
-    for r < 0); where the offset bound or more rows make that factor too small, the small linear program
-    ``min s  s.t.  E u = e, s_lo <= g·u <= s_hi, s lo <= u <= s hi`` is solved exactly, batched over those
+    inf where no box does (a factor above 1 carries a 1e-9 relative margin). One goal row has the closed
+    form ``s = r / max_box(a·u)`` (or ``r / min_box`` for r < 0); where the offset bound makes that factor
+    too small, and wherever there are more rows (via-points, end velocities), the small linear program
+    ``min s  s.t.  E u = e, s_lo <= g·u <= s_hi, s lo <= u <= s hi`` is solved exactly, batched over the
     (request, joint) pairs (:func:`~torchmove.generation.box_scale.min_box_scale`)."""
     lo, hi = problem.lo_u, problem.hi_u
     B, J = problem.r.shape
     dtype = problem.r.dtype
-    u0 = torch.zeros(B, J, lo.shape[-1], dtype=dtype, device=lo.device)
+    ones = torch.ones(B, J, dtype=dtype, device=lo.device)
     E, e = problem.rows()
+    if problem.n_via > 0:   # more rows than the goal's: the LP for every (request, joint) at once
+        s = min_box_scale(E, e, problem.g_u, problem.s_lo, problem.s_hi, lo, hi)
+        return torch.where(s > 1, s * (1 + 1e-9), ones)
+    u0 = torch.zeros(B, J, lo.shape[-1], dtype=dtype, device=lo.device)
 
     def empty_at(scale):
         sc = scale[..., None]
-        if problem.n_via == 0:
-            return project_box_hyperplane_slab(u0, problem.a_u, problem.r, problem.g_u, problem.s_lo,
-                                               problem.s_hi, lo * sc, hi * sc).empty
-        return project_box_rows_slab(u0, E, e, problem.g_u, problem.s_lo, problem.s_hi, lo * sc, hi * sc).empty
+        return project_box_hyperplane_slab(u0, problem.a_u, problem.r, problem.g_u, problem.s_lo,
+                                           problem.s_hi, lo * sc, hi * sc).empty
 
-    ones = torch.ones(B, J, dtype=dtype, device=lo.device)
     empty = empty_at(ones)
     if not bool(empty.any()):
         return ones
