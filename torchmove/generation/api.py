@@ -17,6 +17,9 @@ Formulation (per request, per joint j; ``mean``, ``b`` the basis at the M traini
 * Both optimisers work in box-normalised weights ``u = c / h`` (h the half-width of the box, 1 for
   masked slots, whose bounds are [0, 0]), and keep every iterate exactly on box ∩ hyperplane ∩ slab
   (:mod:`torchmove.generation.projection`): equalities, box and offset bound hold at every iterate to rounding.
+* Joint-space via-points (``via``) and end velocities (``dq_start`` / ``dq_goal``, eq. 4) are more linear
+  equality rows per joint (:mod:`torchmove.generation.problem`), kept exactly like the goal row;
+  task-space via-points (``via_hand``) are a penalty term (:mod:`torchmove.generation.optim.hand`).
 * Joint limits (at the M instants; linear in u) enter through an augmented Lagrangian (PHR) term
   ``w_b/(2M) Σ [max(0, ν/w_b + g)² − (ν/w_b)²]`` with g = q − high and low − q: when a request's inner
   iteration has converged its multipliers ν are updated, and while its violation exceeds half the

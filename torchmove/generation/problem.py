@@ -121,7 +121,7 @@ class Problem:
         self._D_jmp = self.D.permute(1, 0, 2).contiguous()   # (J, M, p)
         self._base_T = self.base.t().unsqueeze(-1).contiguous()   # (J, M, 1)
 
-    # batch-last layout (J, M, A) of the fused objective (:mod:`torchmove._batch_last`)
+    # batch-last layout (J, M, A) of the fused objective (:class:`torchmove.generation.objective.FusedObjective`)
     def q_T(self, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """:meth:`q` in the layout (J, M, A)."""
         return self.q_start[idx].t().unsqueeze(1) + self._base_T + torch.bmm(self._D_jmp, u.permute(1, 2, 0))
