@@ -93,7 +93,9 @@ def test_alone_equals_in_batch_and_unreachable_reported(setup):
         torch.testing.assert_close(one.q[0], res.q[b], atol=1e-10, rtol=0)
     # by default the box of that request is widened until the velocity is met
     wide = _quiet(prim, robot, qs, qg, joint_limits=lim, dq_start=vs_bad, dq_goal=vg)
-    assert wide.status[3] == "box_widened" and float(wide.velocity_error[3]) <= 1e-9
+    # (a velocity that large may then cross a joint limit: reported as such)
+    assert wide.status[3] in ("box_widened", "limits_violated") and float(wide.box_scale[3]) > 1
+    assert float(wide.velocity_error[3]) <= 1e-9
 
 
 def test_without_velocities_unchanged(setup):
