@@ -54,6 +54,15 @@ __all__ = ["MovementPrimitive", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "torchmove.MovementPrimitive"
 FORMAT_VERSION = 2
+MAX_M = 2000   # time samples per movement: the basis fit holds (M, M) matrices
+
+
+def _as_path(path: Any, name: str) -> Path:
+    if isinstance(path, bytes):
+        path = path.decode(errors="replace")
+    if not isinstance(path, (str, Path)) or str(path) == "":
+        raise ParameterError(f"{name} is {path!r}; expected a file name (str or pathlib.Path)")
+    return Path(path)
 
 
 def _load_robot(robot: Any):
@@ -414,8 +423,9 @@ class MovementPrimitive(nn.Module):
             min_components = defaults.N_COMPONENTS
         if isinstance(min_components, bool) or not isinstance(min_components, Integral) or min_components < 1:
             raise ParameterError(f"min_components is {min_components!r}; expected an integer >= 1")
-        if isinstance(M, bool) or not isinstance(M, Integral) or M < 3:
-            raise ParameterError(f"M is {M!r}; expected an integer >= 3 (time samples per demonstration)")
+        if isinstance(M, bool) or not isinstance(M, Integral) or not 3 <= M <= MAX_M:
+            raise ParameterError(f"M is {M!r}; expected an integer in [3, {MAX_M}] (time samples per demonstration; "
+                                 f"the paper uses 100)")
         M = int(M)
         if isinstance(n_states, bool) or not isinstance(n_states, Integral) or not 1 <= n_states <= M:
             raise ParameterError(f"n_states is {n_states!r}; expected an integer in [1, M={M}]")
@@ -479,9 +489,20 @@ class MovementPrimitive(nn.Module):
         return prim
 
     def to(self, *args, **kwargs) -> "MovementPrimitive":
-        """nn.Module.to; also moves the demonstrator robot (if any) to the new dtype/device."""
+        """nn.Module.to; also moves the demonstrator robot (if any) to the new dtype/device.
+        Only float32 and float64 are supported (the HMM's Cholesky factors need them)."""
+        try:
+            device, dtype, _, _ = torch._C._nn._parse_to(*args, **kwargs)
+        except (TypeError, RuntimeError) as exc:
+            raise ParameterError(f"MovementPrimitive.to{args!r}: {exc}; expected a device such as 'cpu' and/or "
+                                 f"torch.float32 / torch.float64") from exc
+        if dtype is not None and dtype not in (torch.float32, torch.float64):
+            raise ParameterError(f"MovementPrimitive.to: dtype {dtype} is not supported; expected torch.float32 or "
+                                 f"torch.float64")
+        if device is not None and device.type == "cuda" and not torch.cuda.is_available():
+            raise IncompatibleError(f"MovementPrimitive.to: device {str(device)!r}, but this torch build has no "
+                                    f"usable CUDA device; expected 'cpu'")
         out = super().to(*args, **kwargs)
-        device, dtype, _, _ = torch._C._nn._parse_to(*args, **kwargs)
         if self.demonstrator is not None and (device is not None or dtype is not None):
             self.demonstrator = self.demonstrator.to(
                 dtype=dtype if dtype is not None and dtype.is_floating_point else None, device=device)
@@ -535,7 +556,11 @@ class MovementPrimitive(nn.Module):
                                     f"primitive's joints {self.joint_names}; expected the same names in the "
                                     f"same order")
         if not isinstance(q, torch.Tensor):
-            q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+            try:
+                q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise ShapeError(f"q could not be read as joint trajectories ({exc}); expected (..., {self.M}, "
+                                 f"{self.n_joints}) joint values (rad)") from exc
         if q.dim() < 2 or tuple(q.shape[-2:]) != (self.M, self.n_joints):
             raise ShapeError(f"q has shape {tuple(q.shape)}; expected (..., {self.M}, {self.n_joints}) = "
                              f"(..., M time samples, joints): resample to the primitive's M={self.M}")
@@ -678,7 +703,7 @@ class MovementPrimitive(nn.Module):
         """Write the primitive to one file (see the module docstring for the format); returns the path."""
         import os
 
-        path = Path(path)
+        path = _as_path(path, "path")
         parent = path.parent if str(path.parent) else Path(".")
         if path.is_dir():
             raise ParameterError(f"path {str(path)!r} is a folder; expected a file name such as "
@@ -701,7 +726,7 @@ class MovementPrimitive(nn.Module):
         Raises:
             DataFormatError: missing / truncated / foreign file, newer format version, checksum mismatch.
         """
-        path = Path(path)
+        path = _as_path(path, "path")
         if map_location is not None:
             try:
                 dev = torch.device(map_location) if isinstance(map_location, (str, torch.device)) else None
@@ -714,6 +739,9 @@ class MovementPrimitive(nn.Module):
             if dev.type == "cuda" and not torch.cuda.is_available():
                 raise IncompatibleError(f"map_location={map_location!r}, but this torch build has no usable CUDA "
                                         f"device; load with map_location='cpu' (the default)")
+        if path.is_dir():
+            raise DataFormatError(f"primitive file {str(path)!r} is a folder; expected a file written by "
+                                  f"MovementPrimitive.save")
         if not path.is_file():
             raise DataFormatError(f"primitive file {str(path)!r} does not exist; expected a file written by "
                                   f"MovementPrimitive.save")

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import torch
 
-from .errors import ParameterError, ShapeError
+from .errors import ParameterError, ShapeError, require_finite
 
 __all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective"]
 
@@ -87,11 +87,24 @@ def _boundary_rows(basis: Any) -> torch.Tensor:
     return torch.cat([comp, one], -1).to(torch.float64)
 
 
+def _boundary_values(v: Any, name: str, J: int) -> torch.Tensor:
+    """(B, J) float64 joint values from (B, J) or (J,) input, refused with ``name`` when malformed."""
+    try:
+        t = torch.as_tensor(v, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ShapeError(f"{name} could not be read as joint values ({exc}); expected (B, {J}) or ({J},) rad") from exc
+    if t.dim() not in (1, 2) or t.shape[-1] != J:
+        raise ShapeError(f"{name} has shape {tuple(t.shape)}; expected (B, {J}) or ({J},) joint values (rad)")
+    require_finite(t, name)
+    return t.reshape(-1, J)
+
+
 def conditioned_weights(basis: Any, prior: WeightPrior, q_start: Any, q_goal: Any) -> torch.Tensor:
     """ProMP-style conditioned mean: weights (B, J, p + 1) of the prior conditioned on q(0) = q_start and
     q(1) = q_goal exactly (q_start, q_goal (B, J) or (J,), rad)."""
-    qs = torch.as_tensor(q_start, dtype=torch.float64).reshape(-1, basis.n_joints)
-    qg = torch.as_tensor(q_goal, dtype=torch.float64).reshape(-1, basis.n_joints)
+    qs, qg = (_boundary_values(v, n, basis.n_joints) for v, n in ((q_start, "q_start"), (q_goal, "q_goal")))
+    if qs.shape[0] != qg.shape[0] and 1 not in (qs.shape[0], qg.shape[0]):
+        raise ShapeError(f"q_start has {qs.shape[0]} requests but q_goal has {qg.shape[0]}; expected the same B")
     J, P = prior.shape
     rows = _boundary_rows(basis)                                          # (2, J, P)
     A = torch.zeros(2 * J, J * P, dtype=torch.float64)

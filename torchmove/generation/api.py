@@ -281,4 +281,6 @@ def _initial(problem, basis, init, generator, B):
         raise ParameterError(f"init is {init!r}; expected 'interpolate', 'mean', 'random' or a (B, J, p+1) "
                              f"weight tensor")
     u0 = torch.where(problem.hi_u > problem.lo_u, u0, torch.zeros_like(u0))
-    return torch.nan_to_num(u0, nan=0.0, posinf=0.0, neginf=0.0)
+    # a far-away start (box-normalised weights of 1e300) would overflow the projection; any point this far
+    # outside the box [-1, 1] projects like one on its bounds' side
+    return torch.nan_to_num(u0, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e6, 1e6)

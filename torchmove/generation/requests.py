@@ -13,6 +13,7 @@ from ..errors import IncompatibleError, NonFiniteError, ParameterError, ShapeErr
 __all__ = ["prepare", "check_options", "parse_via", "parse_via_hand", "MAX_DELTA"]
 
 MAX_DELTA = 1e3   # largest weight-box margin accepted
+MAX_HAND_DISTANCE = 1e3   # m: a task-space via-point farther from the shoulder is a unit error, not an arm
 
 
 def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
@@ -23,6 +24,10 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
         raise ParameterError(f"delta is {delta!r}; expected at most {MAX_DELTA:g} (the paper uses 0.3): a box that "
                              f"wide no longer keeps the search near the demonstrations and costs precision "
                              f"(requests the box cannot meet are widened for that request only anyway)")
+    if not all(hasattr(primitive, a) for a in ("basis", "hmm", "joint_names", "M", "dtype")):
+        hint = " (a file name? load it with MovementPrimitive.load(path))" if isinstance(primitive, str) else ""
+        raise ParameterError(f"primitive is {type(primitive).__name__}{hint}; expected a torchmove.MovementPrimitive "
+                             f"(from MovementPrimitive.learn or MovementPrimitive.load)")
     dtype, device = primitive.dtype, primitive.device
     J = len(primitive.joint_names)
     qs = _as_tensor(q_start, "q_start", dtype, device)
@@ -36,7 +41,7 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
         raise ShapeError(f"q_start has {qs.shape[0]} requests but q_goal has {qg.shape[0]}; expected the same B")
     robots_seq = None
     if isinstance(robot, (list, tuple)):
-        robots_seq = list(robot)
+        robots_seq = [_as_robot(rb, f"robot[{i}]") for i, rb in enumerate(robot)]
         if len(robots_seq) == 0:
             raise ShapeError("robot is an empty sequence; expected a Robot or one Robot per request")
     B = max(qs.shape[0] if qs.dim() == 2 else 1, qg.shape[0] if qg.dim() == 2 else 1)
@@ -49,6 +54,7 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
         for i, rb in enumerate(robots_seq):
             _check_compatible(primitive, rb, i)
     else:
+        robot = _as_robot(robot, "robot")
         _check_compatible(primitive, robot)
     qs = qs.expand(B, J) if qs.dim() == 1 or qs.shape[0] == 1 else qs
     qg = qg.expand(B, J) if qg.dim() == 1 or qg.shape[0] == 1 else qg
@@ -161,6 +167,10 @@ def parse_via_hand(via_hand, B: int, dtype, device):
                              f"hand positions (m) relative to the shoulder, base frame")
         if not bool(torch.isfinite(x).all()):
             raise NonFiniteError(f"via_hand[{i}] position contains NaN or inf; expected finite coordinates (m)")
+        if float(x.abs().max()) > MAX_HAND_DISTANCE:
+            raise ParameterError(f"via_hand[{i}] position has a coordinate of {float(x.abs().max()):g} m; expected a "
+                                 f"hand position relative to the shoulder within {MAX_HAND_DISTANCE:g} m (metres, "
+                                 f"not millimetres?)")
         times.append(float(t))
         targets.append(x.expand(B, 3))
         tols.append(float(tol))
@@ -176,8 +186,10 @@ def check_options(method, steps, lr, tol, init, generator, methods) -> None:
         raise ParameterError(f"steps is {steps!r}; expected a positive integer")
     if isinstance(lr, bool) or not isinstance(lr, Real) or not (float(lr) > 0) or not math.isfinite(float(lr)):
         raise ParameterError(f"lr is {lr!r}; expected a finite number > 0")
-    if isinstance(tol, bool) or not isinstance(tol, Real) or not (float(tol) >= 0):
-        raise ParameterError(f"tol is {tol!r}; expected a number >= 0")
+    if isinstance(tol, bool) or not isinstance(tol, Real) or not (float(tol) >= 0) or not math.isfinite(float(tol)):
+        raise ParameterError(f"tol is {tol!r}; expected a finite number >= 0 (a relative improvement, e.g. 1e-6)")
+    if torch.is_tensor(init):
+        require_finite(init, "init")
     if isinstance(init, str) and init not in ("interpolate", "mean", "random"):
         raise ParameterError(f"init is {init!r}; expected 'interpolate', 'mean', 'random' or a weight tensor")
     if generator is not None and not isinstance(generator, torch.Generator):
@@ -192,7 +204,21 @@ def _robot_key(robot) -> Any:
         return ("id", id(robot))
 
 
+def _as_robot(robot: Any, name: str):
+    """A Robot, or a bundled robot's name loaded; anything else is refused naming ``name``."""
+    if isinstance(robot, str):
+        from .. import robots
+        return robots.load(robot)
+    if not all(hasattr(robot, a) for a in ("joint_names", "joint_limits", "fk", "task_features")):
+        raise ParameterError(f"{name} is {type(robot).__name__}; expected a torchmove.Robot (Robot.from_urdf(...) or "
+                             f"tm.robots.load(name)) or a bundled robot's name such as 'humanoid2'")
+    return robot
+
+
 def _as_tensor(x: Any, name: str, dtype, device) -> torch.Tensor:
+    kind = str(getattr(x, "dtype", ""))
+    if kind.endswith("bool") or "complex" in kind:
+        raise ParameterError(f"{name} has dtype {x.dtype}; expected real numbers (rad)")
     if torch.is_tensor(x):
         if x.device != torch.device(device) and not (x.device.type == torch.device(device).type
                                                      and torch.device(device).index is None):

@@ -90,6 +90,17 @@ class AmortizedGenerator(LightningModule):
                  dtype: str = "float64"):
         require_lightning()
         super().__init__()
+        if not (isinstance(primitive, str) or hasattr(primitive, "basis")):
+            raise ParameterError(f"primitive is {type(primitive).__name__}; expected a torchmove.MovementPrimitive or "
+                                 f"a primitive file / 'synthetic:<movement>' spec")
+        for name, v in (("hidden", hidden), ("depth", depth)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ParameterError(f"{name} is {v!r}; expected an integer >= 1")
+        for name, v, lo in (("delta", delta, 0.0), ("lr", lr, None), ("limit_weight", limit_weight, 0.0)):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and \
+                (v > 0 if lo is None else v >= lo)
+            if not ok:
+                raise ParameterError(f"{name} is {v!r}; expected a finite number {'> 0' if lo is None else '>= 0'}")
         ignore = [k for k, v in (("primitive", primitive), ("robot", robot)) if not isinstance(v, (str, type(None)))]
         if robots is not None and not all(isinstance(r, str) for r in robots):
             ignore.append("robots")

@@ -76,6 +76,9 @@ class PrimitiveLearner(LightningModule):
                  output: str = "primitive.pt"):
         require_lightning()
         super().__init__()
+        if not isinstance(demonstrator, str):
+            raise ParameterError(f"demonstrator is {type(demonstrator).__name__}; expected a bundled robot's name "
+                                 f"or a URDF path (str)")
         self.save_hyperparameters()
         self.automatic_optimization = False
         self.__dict__["primitive"] = None   # not a registered submodule: the checkpoint holds its payload

@@ -126,6 +126,8 @@ class ShardWriter(BasePredictionWriter):
     def __init__(self, output_dir: str = "generated", overwrite: bool = False):
         require_lightning()
         super().__init__(write_interval="batch")
+        if not isinstance(output_dir, (str, os.PathLike)) or os.fspath(output_dir) == "":
+            raise ParameterError(f"output_dir is {output_dir!r}; expected a folder name (str or path)")
         self.output_dir = os.fspath(output_dir)
         self.overwrite = bool(overwrite)
 
