@@ -170,6 +170,9 @@ CASES = [
     ("demo-out-file", lambda p: ["demo", "--out", str(p.root / "afile"), "--no-plot"], "--out", "file"),
     ("demo-kind-unknown", lambda p: ["demo", "--kind", "wave"], "--kind"),
     ("generate-many-missing-config", lambda p: ["generate-many", str(p.root / "none.yaml")], "CONFIG"),
+    ("generate-many-binary-config", lambda p: ["generate-many", p.bad_csv], "CONFIG", "YAML"),
+    ("generate-many-text-config", lambda p: ["generate-many", p.notes_txt], "CONFIG", "mapping"),
+    ("generate-many-garbage-config", lambda p: ["generate-many", p.garbage_pt], "CONFIG", "YAML"),
 ]
 
 

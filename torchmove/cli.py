@@ -690,8 +690,25 @@ def _generate_many_entry():
     return None
 
 
+def _yaml_mapping(path) -> None:
+    """Refuse a CONFIG that is not UTF-8 YAML holding a mapping (before Lightning reads it)."""
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = yaml.safe_load(fh)
+    except (UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise _bad("CONFIG", f"{str(path)!r} is not a readable YAML file ({type(exc).__name__}: "
+                   f"{str(exc).splitlines()[0][:120]})", "a YAML configuration file such as "
+                   "train/configs/generate_hand_raise.yaml") from exc
+    if not isinstance(doc, dict):
+        raise _bad("CONFIG", f"{str(path)!r} holds a YAML {type(doc).__name__}, not a mapping",
+                   "a YAML mapping with model:, data: and trainer: sections")
+
+
 def cmd_generate_many(args) -> int:
     _input_file("CONFIG", args.config, "a YAML configuration file for the generation job")
+    _yaml_mapping(args.config)
     entry = _generate_many_entry()
     if entry is None:
         raise _bad("generate-many", "not supported by this build of torchmove (no torchmove.lightning."

@@ -209,7 +209,7 @@ def _as_robot(robot: Any, name: str):
     if isinstance(robot, str):
         from .. import robots
         return robots.load(robot)
-    if not all(hasattr(robot, a) for a in ("joint_names", "joint_limits", "fk", "task_features")):
+    if not all(hasattr(robot, a) for a in ("joint_names", "joint_limits", "task_features")):
         raise ParameterError(f"{name} is {type(robot).__name__}; expected a torchmove.Robot (Robot.from_urdf(...) or "
                              f"tm.robots.load(name)) or a bundled robot's name such as 'humanoid2'")
     return robot
