@@ -150,6 +150,15 @@ def test_generate_with_prior_matches_the_map_objective(map_setup):
     torch.testing.assert_close(zero.q, plain.q, atol=1e-7, rtol=0)
 
 
+def test_adam_with_prior_uses_it_in_the_fused_path(map_setup):
+    robot, prim, pr, qs, qg = map_setup
+    fast = tm.generate(prim, robot, qs, qg, method="adam", prior=pr, prior_weight=5.0)
+    slow = tm.generate(prim, robot, qs, qg, method="adam", prior=pr, prior_weight=5.0, fused=False)
+    plain = tm.generate(prim, robot, qs, qg, method="adam")
+    torch.testing.assert_close(fast.q, slow.q, atol=1e-6, rtol=0)
+    assert float((fast.q - plain.q).abs().max()) > 1e-3   # the prior changed the movement
+
+
 def test_generate_prior_bad_inputs(map_setup, basis):
     robot, prim, pr, qs, qg = map_setup
     with pytest.raises(ParameterError, match="prior is"):
