@@ -100,10 +100,9 @@ def _boundary_rows(basis: Any) -> torch.Tensor:
 
 def _boundary_values(v: Any, name: str, J: int) -> torch.Tensor:
     """(B, J) float64 joint values from (B, J) or (J,) input, refused with ``name`` when malformed."""
-    try:
-        t = torch.as_tensor(v, dtype=torch.float64)
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise ShapeError(f"{name} could not be read as joint values ({exc}); expected (B, {J}) or ({J},) rad") from exc
+    from .basis import _as_tensor
+
+    t = _as_tensor(v, name, torch.float64, None)
     if t.dim() not in (1, 2) or t.shape[-1] != J:
         raise ShapeError(f"{name} has shape {tuple(t.shape)}; expected (B, {J}) or ({J},) joint values (rad)")
     require_finite(t, name)
@@ -247,8 +246,9 @@ def check_prior(prior: Any, weight: Any, basis: Any) -> float:
     """Validate ``generate(prior=..., prior_weight=...)``: a :class:`WeightPrior` of this basis's weight
     shape and a finite weight >= 0; returns the weight as a float."""
     if not isinstance(prior, WeightPrior):
-        raise ParameterError(f"prior is {type(prior).__name__}; expected a torchmove.prior.WeightPrior "
-                             f"(torchmove.prior.weight_prior(basis, demonstrations)) or None")
+        hint = " (call it: prim.weight_prior())" if callable(prior) else ""
+        raise ParameterError(f"prior is {type(prior).__name__}{hint}; expected a torchmove.prior.WeightPrior "
+                             f"(prim.weight_prior() or torchmove.prior.weight_prior(basis, demonstrations)) or None")
     want = (int(basis.n_joints), int(basis.n_components) + 1)
     if tuple(prior.shape) != want:
         raise ShapeError(f"prior has weight shape {tuple(prior.shape)}; the primitive's basis has {want} "
