@@ -124,6 +124,8 @@ CASES = [
      ParameterError, r"via_hand\[0\]"),
     ("via_hand position mm", _gen(via_hand=[(0.5, torch.tensor([300.0, 0.0, -5000.0]), 0.01)]), ParameterError,
      r"via_hand\[0\].*metres"),
+    ("via_hand position in millimetres", _gen(via_hand=[(0.5, torch.tensor([100.0, -250.0, 300.0]), 0.01)]),
+     ParameterError, "via_hand.*millimetres"),
     ("via_hand position (4,)", _gen(via_hand=[(0.5, torch.zeros(4), 0.01)]), ShapeError, r"via_hand\[0\]"),
     ("via_hand pair", _gen(via_hand=[(0.5, torch.zeros(3))]), ParameterError, r"via_hand\[0\]"),
     ("via_hand t 2", _gen(via_hand=[(2.0, torch.zeros(3), 0.01)]), ParameterError, r"via_hand\[0\]"),

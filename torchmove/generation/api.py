@@ -235,6 +235,8 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
         if prior is not None:   # --- weight prior: the generic objective
             objective = _prior.with_prior(objective, basis, prior, prior_weight)
         hist_fn = (lambda o: -o.mean() * M) if history == "log_likelihood" else None
+        if hand_t is not None:
+            _check_hand_targets(hand_x[gi], rb)
         hand = None if hand_t is None else HandPenalty(prob, basis, rb, hand_t, hand_x[gi], hand_tol,
                                                        feasibility_tol(dtype))
         paper = objective_factory is None
@@ -302,6 +304,19 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                       stacklevel=3)
     return GenerationResult(steps=n_steps, history=merge_histories(histories, n_steps), status=status,
                             reason=reason, **out)
+
+
+def _check_hand_targets(x: torch.Tensor, robot) -> None:
+    """Refuse task-space via-points (A, V, 3) farther than 100 reaches from the shoulder: no arm gets there,
+    so it is a unit mistake (millimetres for metres), not a request to report as unreachable."""
+    reach = getattr(robot, "reach", None)
+    if reach is None or x.numel() == 0:
+        return
+    far = float(x.norm(dim=-1).max())
+    if far > 100 * float(reach):
+        raise ParameterError(f"via_hand has a target {far:.4g} m from the shoulder, more than 100 times the reach "
+                             f"{float(reach):.3g} m of robot {getattr(robot, 'name', '?')!r}; expected metres "
+                             f"relative to the shoulder (millimetres?)")
 
 
 def _initial(problem, basis, init, generator, B, dq_start=None, dq_goal=None):
