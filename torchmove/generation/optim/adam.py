@@ -45,18 +45,17 @@ __all__ = ["optimise", "whitening", "DEFAULT_STEPS", "DEFAULT_LR"]
 
 DEFAULT_STEPS = 1500
 DEFAULT_LR = 0.5            # in box-normalised weights (the box is [-1, 1]): large first steps find the
-                            # better basins, then halved on stalls
+                            # better basins; the step control shortens them where they stop decreasing
 BETAS = (0.9, 0.99)
 ADAM_EPS = 1e-12
 EIG_FLOOR = 0.2             # (x the largest) floor of the curvature's eigenvalues in the whitening
-PATIENCE = 15               # steps without relative improvement > tol before the lr is halved
-LR_MIN_FACTOR = 1e-3        # polish starts once lr <= lr0 * LR_MIN_FACTOR
-LR_INFEASIBLE_FLOOR = 0.02  # (x lr0) lower bound of the step size while the joint limits are violated
-POLISH_STEPS = 300          # at most this many isotropic (projected-gradient-like) steps end every request
-POLISH_LR = 1e-2            # (x lr0) their initial step, halved on stalls like Adam's
-POLISH_LR_END = 1e-5        # (x lr0) polish ends when the step is this small
-POLISH_IN_WEIGHTS = True    # polish in the orthonormal tangent basis (not whitened): its projected fixed
-                            # points are the constrained optimum's also where box bounds are active
+LR_GROW = 1.2               # step growth after an accepted step (at most lr0)
+LR_SHRINK = 0.5             # step factor after a rejected one
+MOMENTUM_RESET = True       # after a rejection, the trial direction is the gradient's (no momentum)
+WINDOW = 10                 # evaluations over which the relative decrease is measured
+STOP_FACTOR = 10.0          # (x tol) relative decrease over WINDOW below which a (sub)problem is solved
+LR_END = 1e-4               # (x lr0) a step this short that still does not decrease: solved
+LR_RESTART = 0.05           # (x lr0) smallest step after a penalty update
 
 
 def whitening(problem, curvature, u0: torch.Tensor) -> torch.Tensor:
@@ -101,19 +100,22 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
              u0: torch.Tensor, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, tol: float = 1e-6,
              feas_tol: Optional[float] = None, progress: bool = False, history_fn=None,
              hand=None, curvature=None, fused=None) -> OptimiseOutput:
-    """Projected Adam (tangent coordinates) with an augmented-Lagrangian joint-limit term, per request.
+    """Projected Adam (tangent coordinates) with per-request step control and an augmented-Lagrangian
+    joint-limit term.
 
     Args:
         problem: the constraint description (:class:`Problem`).
         objective: ``objective(q, idx) -> (A,)`` cost to minimise for trajectories q (A, M, J) of the
             requests idx (A,) (indices into the batch); must be row-independent and differentiable.
         u0: (B, J, p) initial normalised weights (projected here).
-        steps: maximum number of iterations. lr: initial step size (tangent coordinates).
-        tol: relative improvement below which a step counts as "no progress" (for the lr decay).
+        steps: maximum number of objective evaluations per request. lr: initial and largest step size
+            (tangent coordinates).
+        tol: a request's (sub)problem counts as solved when the relative decrease of its penalised
+            objective over the last ``WINDOW`` evaluations is below ``STOP_FACTOR · tol``.
         feas_tol: joint-limit tolerance (rad); default 1e-4 (float64) / 1e-3 (float32).
         history_fn: maps the (B,) current objective to the value logged per step (default: its mean).
         hand: a :class:`~torchmove.generation.optim.hand.HandPenalty` (task-space via-points) or None: its
-            term shares the limit penalty's weight and plateau updates.
+            term shares the limit penalty's weight and update points.
         curvature: ``(u (B, J, p), idx) -> (B, n, n)``, the matrix the coordinates are whitened by (e.g.
             :func:`~torchmove.generation.objective.gauss_newton_curvature`), or None (orthonormal).
         fused: a :class:`~torchmove.generation.objective.FusedObjective` computing ``objective``'s value and
@@ -122,33 +124,33 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
     B, J, p = u0.shape
     n = J * p
     dtype, device = u0.dtype, u0.device
-    M = problem.base.shape[0]
     feas_tol = feasibility_tol(dtype) if feas_tol is None else feas_tol
     target = 0.5 * feas_tol
     b1, b2 = BETAS
+    lr0 = float(lr)
     proj = problem.project(u0)
-    u = proj.x.clone()
+    u = proj.x.clone()                                               # accepted iterate
+    x = u.clone()                                                    # trial point, evaluated next
     empty = proj.empty.any(-1)
     T = whitening(problem, curvature, u)
-    Tp = T if curvature is None or not POLISH_IN_WEIGHTS else whitening(problem, None, u)   # polish coordinates
-    t_b = torch.zeros(B, dtype=dtype, device=device)                 # per-request Adam step (bias correction)
     D_jpm = problem.D.permute(1, 2, 0).contiguous()                  # (J, p, M)
+    t_b = torch.zeros(B, dtype=dtype, device=device)                 # accepted steps (bias correction)
     m = torch.zeros(B, n, dtype=dtype, device=device)
     v = torch.zeros(B, n, dtype=dtype, device=device)
-    lr_b = torch.full((B,), float(lr), dtype=dtype, device=device)
+    g_acc = torch.zeros(B, n, dtype=dtype, device=device)            # tangent gradient at the accepted iterate
+    f_acc = torch.full((B,), math.inf, dtype=dtype, device=device)   # penalised objective there
+    v_acc = torch.full((B,), math.inf, dtype=dtype, device=device)   # limit violation there
+    f_win = torch.full((B, WINDOW), math.inf, dtype=dtype, device=device)   # f_acc after the last WINDOW evaluations
+    lr_b = torch.full((B,), lr0, dtype=dtype, device=device)
     pen = LimitPenalty(problem, B)
     w, nu, last_viol = pen.w, pen.nu, pen.last_viol
-    ref = torch.full((B,), math.inf, dtype=dtype, device=device)
-    stall = torch.zeros(B, dtype=torch.long, device=device)
     best = BestIterate(u, feas_tol)
     cur_obj = torch.zeros(B, dtype=dtype, device=device)
     converged = torch.zeros(B, dtype=torch.bool, device=device)
     req_steps = torch.zeros(B, dtype=torch.long, device=device)
-    polish = torch.zeros(B, dtype=torch.bool, device=device)
-    pol_steps = torch.zeros(B, dtype=torch.long, device=device)
     idx = torch.arange(B, device=device)
     history = []
-    lr_min = float(lr) * LR_MIN_FACTOR
+    stop_tol = STOP_FACTOR * float(tol)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -158,88 +160,82 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
         if idx.numel() == 0:
             k -= 1
             break
-        ua = u[idx]
+        xa = x[idx]
         wa, nua = w[idx], nu[idx]
-        obj, total, grad_u, gcon, viol = _evaluate(problem, objective, fused, pen, D_jpm, ua, idx, wa, nua)
+        obj, total, grad_u, _, viol = _evaluate(problem, objective, fused, pen, D_jpm, xa, idx, wa, nua)
         with torch.no_grad():
             if hand is not None:   # task-space via-points: closed-form term, same weight and update points
-                hv, hg, hviol = hand.evaluate(ua, idx, wa)
+                hv, hg, hviol = hand.evaluate(xa, idx, wa)
                 total = total + hv
                 grad_u = grad_u + hg.reshape(grad_u.shape)
                 viol = torch.maximum(viol, hviol)
-            pol = polish[idx]
             Ta = _rows(T, idx)
-            if Tp is not T:
-                Ta = torch.where(pol[:, None, None], _rows(Tp, idx), Ta)
             grad = _apply(Ta.transpose(1, 2), grad_u.reshape(-1, n))       # tangent coordinates
-            best.update(idx, ua, obj, viol)
+            best.update(idx, xa, obj, viol)
             cur_obj[idx] = obj
             req_steps[idx] += 1
-            # --- Adam step (per element; every active request started at step 1)
-            ta = t_b[idx] + 1
+            # --- accept the trial point where it does not increase the penalised objective (then Adam's
+            # moments take its gradient and the step grows), else shorten the step along the same direction
+            acc = total <= f_acc[idx]
+            acc2 = acc[:, None]
+            ua = torch.where(acc[:, None, None], xa, u[idx])
+            fa = torch.where(acc, total, f_acc[idx])
+            va_ = torch.where(acc, viol, v_acc[idx])
+            ga = torch.where(acc2, grad, g_acc[idx])
+            ta = t_b[idx] + acc.to(dtype)
+            ma = torch.where(acc2, b1 * m[idx] + (1 - b1) * grad, m[idx])
+            va = torch.where(acc2, b2 * v[idx] + (1 - b2) * grad * grad, v[idx])
+            lra = torch.where(acc, (lr_b[idx] * LR_GROW).clamp(max=lr0), lr_b[idx] * LR_SHRINK)
+            if MOMENTUM_RESET:   # after a rejected momentum step the next trial follows the gradient itself
+                ma = torch.where(acc2, ma, ga * (1 - b1 ** ta)[:, None])
+            # --- solved: the relative decrease over the last WINDOW evaluations is below stop_tol, or the
+            # step along Adam's direction has shrunk below LR_END
+            fw = torch.cat([f_win[idx][:, 1:], fa[:, None]], 1)
+            dec = (fw[:, 0] - fa) / (1 + fa.abs())
+            solved = (dec < stop_tol) | (lra < LR_END * lr0)
+            infeas = va_ > target
+            finished = solved & ~infeas
+            give_up = solved & infeas & (wa >= PENALTY_MAX)
+            # --- solved but infeasible: PHR multiplier update at the accepted iterate, weight growth when the
+            # violation did not shrink 4x; the penalised objective changes, so the next trial is accepted
+            upd = solved & infeas & ~give_up
+            if bool(upd.any()):
+                ev = upd.nonzero().flatten()
+                ie = idx[ev]
+                gcon = problem.constraint(_trajectories(problem, ua[ev], ie), ie)
+                nu[ie] = pen.updated_multipliers(gcon, wa[ev], nua[ev])
+                if hand is not None:
+                    hand.update_multipliers(ua[ev], ie, wa[ev])
+                grow = va_[ev] > 0.25 * last_viol[ie]
+                w[ie] = pen.grown(wa[ev], grow)
+                last_viol[ie] = va_[ev]
+                fa[ev] = math.inf
+                fw[ev] = math.inf
+                lra[ev] = lra[ev].clamp(min=LR_RESTART * lr0)
+            u[idx] = ua
+            f_acc[idx] = fa
+            v_acc[idx] = va_
+            g_acc[idx] = ga
             t_b[idx] = ta
-            ma = b1 * m[idx] + (1 - b1) * grad
-            va = b2 * v[idx] + (1 - b2) * grad * grad
-            mhat = ma / (1 - b1 ** ta)[:, None]
-            vhat = va / (1 - b2 ** ta)[:, None]
-            lra = lr_b[idx]
-            # --- polish: the same momentum step normalised by one scalar per request (the RMS of its second
-            # moments): the step is then along the (momentum) gradient, whose projected fixed points are the
-            # constrained optimum's. No data-dependent step length rule (such as Barzilai-Borwein, which
-            # amplifies rounding differences chaotically).
-            rms = vhat.mean(-1, keepdim=True).sqrt()
-            denom = torch.where(pol[:, None], rms, vhat.sqrt())
-            step = lra[:, None] * mhat / (denom + ADAM_EPS)
-            pol_steps[idx] += pol.long()
-            pa = problem.project(ua - _apply(Ta, step).reshape(ua.shape), idx)
-            u[idx] = pa.x
             m[idx] = ma
             v[idx] = va
-            # --- plateau events of the penalised objective
-            r_ = ref[idx]
-            improved = total < r_ - tol * (1 + total.abs())
-            ref_new = torch.where(improved, total, torch.minimum(r_, total))
-            st = torch.where(improved, torch.zeros_like(stall[idx]), stall[idx] + 1)
-            event = st >= PATIENCE
-            infeas = viol > target
-            # infeasible at a plateau: multiplier update, penalty growth when the violation did not
-            # shrink enough; feasible (or penalty exhausted): halve the step size
-            upd = event & infeas
-            # PHR multiplier update at every plateau (also shrinks the multipliers of inactive limits)
-            nu[idx] = torch.where(event[:, None, None, None], pen.updated_multipliers(gcon, wa, nua), nua)
-            if hand is not None and bool(event.any()):
-                ev = event.nonzero().flatten()
-                hand.update_multipliers(ua[ev], idx[ev], wa[ev])
-            grow = upd & (viol > 0.25 * last_viol[idx]) & (wa < PENALTY_MAX)
-            w[idx] = pen.grown(wa, grow)
-            last_viol[idx] = torch.where(upd, viol, last_viol[idx])
-            halve = event & (~infeas | (wa >= PENALTY_MAX))
-            lr_new = torch.where(halve, 0.5 * lra, lra)
-            # a stall while infeasible also means the step is too long for the current subproblem
-            lr_new = torch.where(upd & ~halve, torch.maximum(0.5 * lra, torch.full_like(lra, LR_INFEASIBLE_FLOOR * lr)),
-                                 lr_new)
-            ref[idx] = torch.where(event, torch.full_like(r_, math.inf), ref_new)
-            stall[idx] = torch.where(event, torch.zeros_like(st), st)
-            lr_small = lr_new <= lr_min
-            give_up = lr_small & infeas & (w[idx] >= PENALTY_MAX)
-            entering = lr_small & ~give_up & ~pol
-            polish[idx] = pol | entering
-            if Tp is not T:   # new coordinates: the moments start again
-                m[idx] = torch.where(entering[:, None], torch.zeros_like(ma), ma)
-                v[idx] = torch.where(entering[:, None], torch.zeros_like(va), va)
-                t_b[idx] = torch.where(entering, torch.zeros_like(ta), ta)
-            lr_new = torch.where(entering, torch.full_like(lra, POLISH_LR * lr), lr_new)
-            lr_b[idx] = lr_new
-            finished = polish[idx] & ((pol_steps[idx] >= POLISH_STEPS) | (lr_new <= POLISH_LR_END * lr))
-            converged[idx] = finished & ~infeas
+            f_win[idx] = fw
+            lr_b[idx] = lra
+            converged[idx] = finished
             history.append(history_fn(cur_obj) if history_fn is not None else cur_obj.mean())
             if bar is not None:
                 bar.update(1)
             done = finished | give_up | empty[idx]
             if bool(done.any()):                  # a request leaves the computation the step it finishes
-                idx = idx[~done]
+                keep = ~done
+                idx, ua, ma, va, ta, lra = idx[keep], ua[keep], ma[keep], va[keep], ta[keep], lra[keep]
                 if bar is not None:
                     bar.set_postfix(active=int(idx.numel()))
+            # --- the next trial point: Adam's step from the accepted iterate, projected
+            mhat = ma / (1 - b1 ** ta)[:, None]
+            vhat = va / (1 - b2 ** ta)[:, None]
+            step = lra[:, None] * mhat / (vhat.sqrt() + ADAM_EPS)
+            x[idx] = problem.project(ua - _apply(_rows(T, idx), step).reshape(ua.shape), idx).x
     if bar is not None:
         bar.close()
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
