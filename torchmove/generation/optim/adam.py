@@ -54,6 +54,8 @@ LR_SHRINK = 0.5             # step factor after a rejected one
 MOMENTUM_RESET = True       # after a rejection, the trial direction is the gradient's (no momentum)
 WINDOW = 10                 # evaluations over which the relative decrease is measured
 STOP_FACTOR = 10.0          # (x tol) relative decrease over WINDOW below which a (sub)problem is solved
+STOP_FACTOR_LIMITS = 1.0    # (x tol) the same for a request whose joint-limit multipliers are active: the
+                            # penalised subproblem converges more slowly, so its decrease must be smaller
 LR_END = 1e-4               # (x lr0) a step this short that still does not decrease: solved
 LR_RESTART = 0.05           # (x lr0) smallest step after a penalty update
 
@@ -133,6 +135,8 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
     x = u.clone()                                                    # trial point, evaluated next
     empty = proj.empty.any(-1)
     T = whitening(problem, curvature, u)
+    To = T if curvature is None else whitening(problem, None, u)   # the orthonormal basis of the last phase
+    last = torch.full((B,), curvature is None, dtype=torch.bool, device=device)   # in the last phase
     D_jpm = problem.D.permute(1, 2, 0).contiguous()                  # (J, p, M)
     t_b = torch.zeros(B, dtype=dtype, device=device)                 # accepted steps (bias correction)
     m = torch.zeros(B, n, dtype=dtype, device=device)
@@ -169,7 +173,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
                 total = total + hv
                 grad_u = grad_u + hg.reshape(grad_u.shape)
                 viol = torch.maximum(viol, hviol)
-            Ta = _rows(T, idx)
+            Ta = _rows(T, idx) if To is T else torch.where(last[idx, None, None], _rows(To, idx), _rows(T, idx))
             grad = _apply(Ta.transpose(1, 2), grad_u.reshape(-1, n))       # tangent coordinates
             best.update(idx, xa, obj, viol)
             cur_obj[idx] = obj
@@ -192,9 +196,11 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             # step along Adam's direction has shrunk below LR_END
             fw = torch.cat([f_win[idx][:, 1:], fa[:, None]], 1)
             dec = (fw[:, 0] - fa) / (1 + fa.abs())
-            solved = (dec < stop_tol) | (lra < LR_END * lr0)
+            tol_a = torch.where(pen.nu_any[idx], stop_tol * STOP_FACTOR_LIMITS / STOP_FACTOR, stop_tol)
+            solved = (dec < tol_a) | (lra < LR_END * lr0)
             infeas = va_ > target
-            finished = solved & ~infeas
+            switch = solved & ~infeas & ~last[idx]
+            finished = solved & ~infeas & last[idx]
             give_up = solved & infeas & (wa >= PENALTY_MAX)
             # --- solved but infeasible: PHR multiplier update at the accepted iterate, weight growth when the
             # violation did not shrink 4x; the penalised objective changes, so the next trial is accepted
@@ -203,7 +209,9 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
                 ev = upd.nonzero().flatten()
                 ie = idx[ev]
                 gcon = problem.constraint(_trajectories(problem, ua[ev], ie), ie)
-                nu[ie] = pen.updated_multipliers(gcon, wa[ev], nua[ev])
+                nu_e = pen.updated_multipliers(gcon, wa[ev], nua[ev])
+                nu[ie] = nu_e
+                pen.nu_any[ie] = (nu_e > 0).flatten(1).any(-1)
                 if hand is not None:
                     hand.update_multipliers(ua[ev], ie, wa[ev])
                 grow = va_[ev] > 0.25 * last_viol[ie]
@@ -212,6 +220,18 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
                 fa[ev] = math.inf
                 fw[ev] = math.inf
                 lra[ev] = lra[ev].clamp(min=LR_RESTART * lr0)
+            restart = torch.zeros_like(acc)
+            if bool(switch.any()):   # whitened phase solved: on to the orthonormal coordinates, whose projected
+                # fixed points are the constrained optimum's also where box bounds are active; the accepted
+                # iterate is evaluated again there and Adam's moments start afresh
+                last[idx] = last[idx] | switch
+                restart = switch
+                fa = torch.where(switch, torch.full_like(fa, math.inf), fa)
+                fw = torch.where(switch[:, None], torch.full_like(fw, math.inf), fw)
+                ma = torch.where(switch[:, None], torch.zeros_like(ma), ma)
+                va = torch.where(switch[:, None], torch.zeros_like(va), va)
+                ta = torch.where(switch, torch.zeros_like(ta), ta)
+                lra = torch.where(switch, lra.clamp(min=LR_RESTART * lr0), lra)
             u[idx] = ua
             f_acc[idx] = fa
             v_acc[idx] = va_
@@ -229,13 +249,16 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             if bool(done.any()):                  # a request leaves the computation the step it finishes
                 keep = ~done
                 idx, ua, ma, va, ta, lra = idx[keep], ua[keep], ma[keep], va[keep], ta[keep], lra[keep]
+                restart = restart[keep]
                 if bar is not None:
                     bar.set_postfix(active=int(idx.numel()))
             # --- the next trial point: Adam's step from the accepted iterate, projected
             mhat = ma / (1 - b1 ** ta)[:, None]
             vhat = va / (1 - b2 ** ta)[:, None]
             step = lra[:, None] * mhat / (vhat.sqrt() + ADAM_EPS)
-            x[idx] = problem.project(ua - _apply(_rows(T, idx), step).reshape(ua.shape), idx).x
+            step = torch.where(restart[:, None], torch.zeros_like(step), torch.nan_to_num(step))
+            Tn = _rows(T, idx) if To is T else torch.where(last[idx, None, None], _rows(To, idx), _rows(T, idx))
+            x[idx] = problem.project(ua - _apply(Tn, step).reshape(ua.shape), idx).x
     if bar is not None:
         bar.close()
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
