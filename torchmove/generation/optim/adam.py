@@ -4,25 +4,30 @@ Coordinates. Adam runs in tangent coordinates z: a step dz moves the normalised 
 T (n, n) with columns spanning each joint's goal-hyperplane directions (``Problem.N``; a per-coordinate
 Adam step taken directly in the weights would mostly point across the hyperplane and be undone by the
 projection). ``generate`` uses the orthonormal tangent basis (T = N). Optionally (``curvature``) the
-coordinates are whitened, ``Tᵀ C T = I`` on the tangent space for a matrix C such as the Gauss-Newton /
-Fisher matrix of the HMM objective at the primitive's mean movement
-(:func:`~torchmove.generation.objective.gauss_newton_curvature`), its eigenvalues floored at
-``EIG_FLOOR`` times the largest, with the polish in the orthonormal basis. Measured on the hand-raising
-requests it does not pay with this step schedule (fewer steps only with a shorter schedule, and then
-worse optima; see the README), so ``generate`` does not pass it.
+coordinates are first whitened, ``Tᵀ C T = I`` on the tangent space for a matrix C shared by all requests
+such as the Gauss-Newton / Fisher matrix of the HMM objective at the primitive's mean movement
+(:func:`~torchmove.generation.objective.gauss_newton_curvature`; eigenvalues floored at ``EIG_FLOOR`` times
+the largest), and once that phase is solved the request goes on in the orthonormal basis (a whitened step
+followed by the Euclidean projection has fixed points off the constrained optimum where box bounds are
+active: without that last phase the whitened iteration stops early there). On the hand-raising requests it
+takes fewer steps but does worse against a tight joint limit (see the README), so ``generate`` does not
+pass it.
 
-Iteration (per request): Adam's first and second moments of the z-gradient (per coordinate, bias
-corrected), step ``lr · m̂ / (√v̂ + ε)``, then the Euclidean projection onto box ∩ hyperplanes ∩ slab.
-``lr`` is halved after ``PATIENCE`` steps without relative improvement ``tol`` of the penalised objective;
-once it is below ``LR_MIN_FACTOR · lr0`` a polish follows in which the momentum step is normalised by one
-scalar per request (the RMS of its second moments: Adam's per-coordinate normalisation followed by a
-projection does not stop exactly at the constrained optimum when bounds are active), halved on stalls
-like Adam's, until it is below ``POLISH_LR_END · lr0`` (or ``POLISH_STEPS`` steps). The joint limits
-enter through the shared augmented Lagrangian (:class:`~torchmove.generation.optim.penalty.LimitPenalty`),
-whose multipliers are updated at every plateau and whose weight grows while the violation does not shrink.
+Iteration (per request): every evaluation is at a trial point. Where it does not increase the penalised
+objective it is accepted: Adam's first and second moments take its z-gradient (per coordinate, bias
+corrected) and the step size grows ``LR_GROW``-fold (at most lr0); otherwise the step is halved and the
+next trial is along the accepted iterate's gradient (no momentum). The trial point is
+``P(u − lr · T m̂ / (√v̂ + ε))``, P the Euclidean projection onto box ∩ hyperplanes ∩ slab, so the iterates
+meet the equality constraints and the box exactly. A (sub)problem is solved when the penalised objective
+decreased by less than ``STOP_FACTOR · tol`` (relative) over the last ``WINDOW`` evaluations
+(``STOP_FACTOR_LIMITS · tol`` once joint-limit multipliers are active) or the step fell below
+``LR_END · lr0``. The joint limits enter through the shared augmented Lagrangian
+(:class:`~torchmove.generation.optim.penalty.LimitPenalty`): a solved but infeasible request updates its
+multipliers, grows its weight when the violation did not shrink 4x, and goes on; a solved feasible one
+finishes.
 
 Batch independence. Everything is per request: moments, step size, plateau counter, penalty weight and
-multipliers, polish and stopping; a request is dropped the step it finishes. Every contraction is an
+multipliers, step control and stopping; a request is dropped the step it finishes. Every contraction is an
 element-wise product followed by a sum over the contiguous last dimension (trajectories: an explicit sum
 over the p components; gradients: over the M instants; the whitening: over n), whose reduction order
 does not depend on how many rows there are (BLAS products such as ``bmm`` choose kernels, and so the
@@ -53,7 +58,7 @@ LR_GROW = 1.2               # step growth after an accepted step (at most lr0)
 LR_SHRINK = 0.5             # step factor after a rejected one
 MOMENTUM_RESET = True       # after a rejection, the trial direction is the gradient's (no momentum)
 WINDOW = 10                 # evaluations over which the relative decrease is measured
-STOP_FACTOR = 10.0          # (x tol) relative decrease over WINDOW below which a (sub)problem is solved
+STOP_FACTOR = 3.0           # (x tol) relative decrease over WINDOW below which a (sub)problem is solved
 STOP_FACTOR_LIMITS = 1.0    # (x tol) the same for a request whose joint-limit multipliers are active: the
                             # penalised subproblem converges more slowly, so its decrease must be smaller
 LR_END = 1e-4               # (x lr0) a step this short that still does not decrease: solved
