@@ -10,6 +10,7 @@ requests the quasi-Newton method solves feasibly where Adam is feasible with LL 
 95 %), the paired differences' quantiles.
 
 Usage: ``OMP_NUM_THREADS=1 python benchmarks/adam_bench.py [--B 1000] [--dtype float64] [--tight]``
+(``--B 1000 --tight``: about 2-3 min on a quiet machine; ``--B 200 --tight`` about 1 min).
 """
 from __future__ import annotations
 
