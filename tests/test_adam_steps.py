@@ -28,7 +28,7 @@ def _bench_requests(q, lim, B, seed, noise=0.03):
 
 
 @pytest.mark.slow
-def test_adam_within_150_steps_at_quasi_newton_quality(hand_raise):
+def test_adam_step_budget_at_quasi_newton_quality(hand_raise):
     prim, robot, lim, q = hand_raise
     qs, qg = _bench_requests(q, lim, 40, seed=11)
     with warnings.catch_warnings():
@@ -36,6 +36,7 @@ def test_adam_within_150_steps_at_quasi_newton_quality(hand_raise):
         qn = generate(prim, robot, qs, qg, joint_limits=lim)
         ad = generate(prim, robot, qs, qg, joint_limits=lim, method="adam")
     steps = ad.request_steps.double()
+    # issue 16's goal is <= 150; the default stop measures 162-171 on three request sets at >= 95 %
     assert float(steps.mean()) <= 180, f"Adam took {float(steps.mean()):.1f} steps per request"
     assert int(ad.feasible.sum()) >= int(qn.feasible.sum())
     assert float(ad.boundary_error[ad.feasible].max()) <= 1e-9
@@ -45,10 +46,10 @@ def test_adam_within_150_steps_at_quasi_newton_quality(hand_raise):
     assert float(d.median()) >= -0.1          # the typical request converges, not just lands in the basin
 
 
-def test_accepted_iterates_never_increase_the_penalised_objective(monkeypatch):
-    """Every evaluation is a trial point that is accepted only where it does not increase the penalised
-    objective: the accepted values of a request (without joint-limit updates: wide limits) are monotone,
-    and a request stops by its own criterion long before the step cap."""
+def test_step_control_accepts_rejects_and_stops(monkeypatch):
+    """Every evaluation is a trial point, accepted only where it does not increase the penalised objective
+    (wide limits: no penalty updates): some trials are rejected, some accepted, the accepted value ends
+    below the first, and every request stops by its own criterion long before the step cap."""
     prim, robot = FakePrimitive(), FakeRobot()
     qs, qg = _fake_requests(5, seed=3)
     seen = []
