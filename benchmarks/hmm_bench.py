@@ -5,6 +5,9 @@ Workload: 10,000 sequences x T = 100 x D = 6, K = 7 left-right, full covariance.
     DenseHMM ``log_probability`` (float64, subset);
   - log_prob float32 vs dynamax ``hmm_filter`` (jitted, vmapped, float32, compile excluded);
   - log_prob + backward to the observations (float32) vs ``jax.grad`` of the dynamax filter;
+  - torchmove's default path (the fused C++ kernel, torchmove/hmm/_fused.cpp, where it builds) and its
+    eager PyTorch path (``fused.eager_only()``) side by side in the same process, with the floor
+    ratio and log_prob+grad / log_prob of each;
   - fit: 50 x 100 x 6, K = 7 full, 100 EM iterations from the same start vs hmmlearn.
 Each thread setting runs in its own process (the peers read their thread settings from the
 environment at import): torch.set_num_threads(n) and OMP/MKL/OPENBLAS_NUM_THREADS=n,
@@ -132,26 +135,47 @@ def child(threads: int, quick: bool, part: str) -> dict:
             res[f"floor_{name}_detail"] = dict(gflop=fl / 1e9, mbytes=nbytes / 1e6,
                                                peak_gflops=pf / 1e9, bw_gbs=bw / 1e9,
                                                gemm_gflops=_emission_gemm_rate(torch, dt) / 1e9)
-        with torch.no_grad():
-            rows["log_prob f64"] = {"torchmove": _time(lambda: m64.log_prob(x64), rep)}
-            rows["log_prob f32"] = {"torchmove": _time(lambda: m32.log_prob(x32), rep)}
-        for p in m32.parameters():
+        # the default path (the fused C++ kernel where it is built) and the eager PyTorch path, timed
+        # alternately in this process
+        from torchmove.hmm import _ext, fused
+        res["kernel"] = "loaded" if _ext.get() is not None else _ext.status()
+        for p in list(m32.parameters()) + list(m64.parameters()):
             p.requires_grad_(False)
         xg = x32.clone().requires_grad_(True)
+        xg64 = x64.clone().requires_grad_(True)
 
         def grad32():
             xg.grad = None
             m32.log_prob(xg).sum().backward()
-        rows["log_prob+grad f32"] = {"torchmove": _time(grad32, rep)}
-        assert torch.isfinite(xg.grad).all()
-        for p in m64.parameters():
-            p.requires_grad_(False)
-        xg64 = x64.clone().requires_grad_(True)
 
         def grad64():
             xg64.grad = None
             m64.log_prob(xg64).sum().backward()
-        rows["log_prob+grad f64"] = {"torchmove": _time(grad64, rep)}
+
+        def lp64():
+            with torch.no_grad():
+                m64.log_prob(x64)
+
+        def lp32():
+            with torch.no_grad():
+                m32.log_prob(x32)
+
+        def eager(fn):
+            def run():
+                with fused.eager_only():
+                    fn()
+            return run
+        for name, fn in (("log_prob f64", lp64), ("log_prob f32", lp32),
+                         ("log_prob+grad f32", grad32), ("log_prob+grad f64", grad64)):
+            rows[name] = {"torchmove": _time(fn, rep)}
+            rows[name + " eager"] = {"torchmove": _time(eager(fn), rep)}
+        assert torch.isfinite(xg.grad).all() and torch.isfinite(xg64.grad).all()
+        with torch.no_grad():
+            a = m64.log_prob(x64)
+            with fused.eager_only():
+                b = m64.log_prob(x64)
+        res["notes"].append(f"kernel vs eager log_prob f64 max rel diff: "
+                            f"{float(((a - b).abs() / b.abs()).max()):.1e}")
         sd = start.state_dict()
 
         def ours():
@@ -262,14 +286,20 @@ def report(results, cmd):
                 print(f"{wl:<20} {p:<12} {tw * 1e3:>13.1f} {pw * 1e3:>10.1f} {pw / tw:>6.1f}x"
                       f" {tc * 1e3:>9.1f}/{pc * 1e3:<10.1f} {pc / tc:>8.1f}x"
                       f" {('>=' + str(tgt) + 'x') if tgt else '':>7}")
+        print(f"fused C++ kernel: {r.get('kernel', 'not measured')} (rows without 'eager': the default "
+              f"path; 'eager': fused.eager_only(), same process)")
         for name in ("float64", "float32"):
             fl = r[f"floor_{name}"]
             det = r[f"floor_{name}_detail"]
             key = "log_prob f64" if name == "float64" else "log_prob f32"
             tw = r["rows"][key]["torchmove"][0]
+            ew = r["rows"].get(key + " eager", {}).get("torchmove", (float("nan"),))[0]
+            tc = r["rows"][key]["torchmove"][1]
+            ec = r["rows"].get(key + " eager", {}).get("torchmove", (0, float("nan")))[1]
             print(f"floor {name}: {fl * 1e3:.2f} ms ({det['gflop']:.2f} GFLOP at "
                   f"{det['peak_gflops']:.1f} GFLOP/s, {det['mbytes']:.0f} MB at {det['bw_gbs']:.1f} GB/s)"
-                  f"; torchmove log_prob {name} = {tw / fl:.1f}x the floor")
+                  f"; torchmove log_prob {name} = {tw / fl:.1f}x the floor (eager path {ew / fl:.1f}x; "
+                  f"target <= 6x); kernel / eager {tw / ew:.2f} wall, {tc / ec:.2f} cpu")
         rd = r.get("rounds", {}).get("log_prob f64", {})
         if len(rd.get("pomegranate", [])) > 1 and len(rd.get("torchmove", [])) > 1:
             pairs = list(zip(rd["torchmove"], rd["pomegranate"]))
@@ -279,11 +309,12 @@ def report(results, cmd):
                   + f"; torchmove ms {', '.join(f'{t[0] * 1e3:.1f}' for t, _ in pairs)}, "
                   f"pomegranate ms {', '.join(f'{p[0] * 1e3:.1f}' for _, p in pairs)}")
         for name in ("f32", "f64"):
-            g = r["rows"].get(f"log_prob+grad {name}", {}).get("torchmove")
-            lp = r["rows"].get(f"log_prob {name}", {}).get("torchmove")
-            if g and lp:
-                print(f"log_prob+grad / log_prob {name}: {g[0] / lp[0]:.2f}x wall, "
-                      f"{g[1] / lp[1]:.2f}x cpu (target <= 2.5x)")
+            for sfx in ("", " eager"):
+                g = r["rows"].get(f"log_prob+grad {name}{sfx}", {}).get("torchmove")
+                lp = r["rows"].get(f"log_prob {name}{sfx}", {}).get("torchmove")
+                if g and lp:
+                    print(f"log_prob+grad / log_prob {name}{sfx or ' (default path)'}: "
+                          f"{g[0] / lp[0]:.2f}x wall, {g[1] / lp[1]:.2f}x cpu (target <= 2.5x)")
         N_, T_, K_, D_ = r["N"], r["T"], r["K"], r["D"]
         dense = 2 * N_ * T_ * K_ * D_ * D_ + 2 * N_ * T_ * K_ * K_
         minimal = N_ * T_ * K_ * (D_ * (D_ + 1) + 2 * D_) + N_ * T_ * (4 * K_ + 2 * K_)

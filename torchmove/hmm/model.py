@@ -21,6 +21,7 @@ from torch import nn
 
 from ..errors import (IncompatibleError, ModelFormatError, NonFiniteError, ParameterError,
                       ShapeError, require_finite)
+from . import fused as _fused
 from . import inference as inf
 from .emissions import (gaussian_log_density, gaussian_log_density_stepper_natural, gaussian_mstep,
                         gaussian_statistics, precision_cholesky)
@@ -469,9 +470,17 @@ class GaussianHMM(nn.Module):
         obs and every parameter; the backward pass is the beta recursion.
         """
         self._check_parameters()
-        needs_grad = torch.is_grad_enabled() and (
-            (torch.is_tensor(obs) and obs.requires_grad)
-            or any(p.requires_grad for p in self.parameters()))
+        params_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+        needs_grad = params_grad or (torch.is_grad_enabled() and torch.is_tensor(obs)
+                                     and obs.requires_grad)
+        if not params_grad and self._M == 1 and _fused.available(self.means, self._K, self._D):
+            xf, lengths, batch = self._prepare_natural(obs, lengths)
+            if xf.shape[0] > 0:
+                res = self._log_prob_kernel(xf, lengths)
+                if not bool(torch.isfinite(res.detach()).all()):
+                    xt, _, _, _ = self._prepare(xf.detach(), lengths)
+                    self._check_result(res.detach(), xt)
+                return res.reshape(batch)
         if not needs_grad and self._M == 1:
             xf, lengths, batch = self._prepare_natural(obs, lengths)
             if xf.shape[0] == 0:                   # an empty batch: an empty result
@@ -506,6 +515,39 @@ class GaussianHMM(nn.Module):
         def full(idx):
             return gaussian_log_density(inf.transpose_to_internal(xf[idx]), means, U, const)
         return inf.log_normalizer_stepped(lp, lA, step, xf.shape[1], self._K, lengths, full)
+
+    def _log_prob_kernel(self, xf, lengths):
+        """log P (N,) of x (N, T, D) (any strides) by the fused C++ kernel, differentiable w.r.t. x
+        (the parameters are constants here); sequences the kernel flags go through the eager path."""
+        D = self._D
+        with torch.no_grad():
+            covars = self.covars.reshape(-1, D, D) if self.covariance_type == "full" \
+                else self.covars.reshape(-1, D)
+            U, const = precision_cholesky(covars, self.covariance_type)
+            means = self.means.detach().reshape(-1, D)
+            lp, lA = (t.detach() for t in self.log_params())
+        T = xf.shape[1]
+
+        def eager(idx, xs=None):
+            xt = inf.transpose_to_internal(xf[idx].detach() if xs is None else xs)
+            li = lengths[idx]
+            if bool((li < T).any()):
+                xt = xt.masked_fill(~inf.valid_mask(li, T).unsqueeze(1), 0.0)
+            logB = gaussian_log_density(xt, means, U, const)
+            return inf.forward_time_major(lp, lA, logB, li)
+        return _fused.log_prob_fused(xf, lengths, means, U, const, lp.exp(), lA.exp(), eager)
+
+    def log_prob_time_major(self, xt: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """log P (N,) of observations already in the internal layout xt (T, D, N) with lengths (N,)
+        long (no input checks; what the generation objective uses). Differentiable w.r.t. xt and the
+        parameters; the fused C++ kernel serves it when no parameter needs a gradient."""
+        params_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+        if not params_grad and self._M == 1 and _fused.available(xt, self._K, self._D) \
+                and xt.shape[-1] > 0:
+            return self._log_prob_kernel(xt.permute(2, 0, 1), lengths)
+        logB = self.emission_log_likelihood(xt)
+        lp, lA = self.log_params()
+        return inf.forward_time_major(lp, lA, logB, lengths)
 
     def forward(self, obs, lengths=None) -> torch.Tensor:
         return self.log_prob(obs, lengths)

@@ -1,0 +1,219 @@
+"""The fused C++ HMM kernel (torchmove.hmm._fused.cpp) against the eager PyTorch path: values and
+gradients w.r.t. the observations, ragged lengths, sequences far from every state (flagged and redone
+by the eager path), the internal layout used by generation, and the fallback when the kernel is
+disabled or cannot be built."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from torchmove.errors import TorchmoveWarning
+from torchmove.hmm import _ext, fused, inference
+from test_hmm_common import hmmlearn, random_model
+
+needs_ext = pytest.mark.skipif(_ext.get() is None, reason=f"fused kernel unavailable: {_ext.status()}")
+
+
+def _frozen(m):
+    for p in m.parameters():
+        p.requires_grad_(False)
+    return m
+
+
+def _eager(m, x, lengths):
+    """The eager path: emissions in the internal layout + the scaled recursion (differentiable)."""
+    xt, L, _, _ = m._prepare(x, lengths)
+    lp, lA = m.log_params()
+    return inference.forward_time_major(lp, lA, m.emission_log_likelihood(xt), L)
+
+
+def _batch(m, N, T, seed, far=True):
+    g = torch.Generator().manual_seed(seed)
+    x, _ = m.sample(N, T, generator=g)
+    x = x.to(torch.float64)
+    if far and N >= 4:
+        x[1] += 40.0                                  # every frame far from every state
+        x[2, T // 2] += 1e3                           # one frame very far
+        x[3, :, 0] = torch.linspace(-30, 30, T, dtype=torch.float64)
+    L = torch.randint(1, T + 1, (N,), generator=g)
+    L[0] = T
+    return x.to(m.dtype), L
+
+
+def _rel(a, b):
+    return float(((a - b).abs() / b.abs().clamp_min(1.0)).max())
+
+
+def _check_against_eager(m, x, L, rtol_v, rtol_g):
+    xa = x.clone().requires_grad_(True)
+    xb = x.clone().requires_grad_(True)
+    a = m.log_prob(xa, L)
+    b = _eager(m, xb, L)
+    assert a.dtype == m.dtype and torch.isfinite(a).all()
+    assert _rel(a.detach(), b.detach()) <= rtol_v
+    w = torch.linspace(-1.0, 2.0, x.shape[0], dtype=m.dtype)
+    (ga,) = torch.autograd.grad((a * w).sum(), xa)
+    (gb,) = torch.autograd.grad((b * w).sum(), xb)
+    assert torch.isfinite(ga).all()
+    assert float((ga - gb).abs().max()) <= rtol_g * max(float(gb.abs().max()), 1.0)
+    # past each end the gradient is exactly 0
+    T = x.shape[1]
+    past = torch.arange(T)[None, :] >= L[:, None]
+    assert float(ga[past].abs().max()) == 0.0 if bool(past.any()) else True
+    with torch.no_grad():
+        c = m.log_prob(x, L)
+    assert _rel(c, b.detach()) <= rtol_v
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("K", [1, 2, 4, 7])
+@pytest.mark.parametrize("D,ctype,topology", [(6, "full", "left-right"), (3, "full", "ergodic"),
+                                               (2, "diag", "left-right-skip"), (5, "full", "ergodic")])
+def test_kernel_matches_eager(dtype, K, D, ctype, topology):
+    m = _frozen(random_model(K, D, topology, ctype, seed=K + D, dtype=dtype))
+    x, L = _batch(m, 21, 17, seed=K)
+    if dtype == torch.float64:
+        _check_against_eager(m, x, L, 1e-12, 1e-12)
+    else:
+        _check_against_eager(m, x, L, 1e-5, 1e-5)
+
+
+@needs_ext
+def test_kernel_gradcheck():
+    """The kernel's own backward against central differences (float64)."""
+    m = _frozen(random_model(3, 2, "left-right", "full", seed=1, spread=1.0))
+    x = (torch.randn(5, 6, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+         * 1.5).requires_grad_(True)
+    L = torch.tensor([6, 4, 1, 6, 2])
+    assert torch.autograd.gradcheck(lambda a: m.log_prob(a, L), (x,))
+
+
+@needs_ext
+@pytest.mark.skipif(hmmlearn is None, reason="hmmlearn (test extra) not installed")
+def test_kernel_underflow_and_far_sequences_match_hmmlearn():
+    """Sequences whose scales underflow are flagged by the kernel and redone by the eager path's exact
+    log-space recursion: values agree with hmmlearn, gradients with the eager path."""
+    m = _frozen(random_model(5, 2, "left-right", "diag", seed=5))
+    m.means_ = torch.tensor([[0.0, 0.0], [1, 1], [2, 2], [3, 3], [500.0, 500.0]])
+    m.covars_ = torch.full((5, 2), 0.01)
+    _frozen(m)
+    h = m.to_hmmlearn()
+    x = torch.full((4, 20, 2), 500.0, dtype=torch.float64)
+    x[1] = torch.linspace(0, 3, 20)[:, None].expand(20, 2)
+    x[2, :5] = 0.0
+    x[3] = torch.linspace(0, 3, 20)[:, None].expand(20, 2) + 0.05
+    L = torch.tensor([20, 20, 9, 13])
+    raw = _ext.get().hmm_forward(x, L, m.means.detach(), *_factors(m), m.startprob_, m.transmat_,
+                                 -700.0, 1e-60)
+    assert bool(raw[1][0]) and bool(raw[1][2]) and not bool(raw[1][1])   # the kernel flags them
+    ref = np.array([h.score(s.numpy()[:int(n)]) for s, n in zip(x, L)])
+    with torch.no_grad():
+        np.testing.assert_allclose(m.log_prob(x, L).numpy(), ref, rtol=1e-9)
+    _check_against_eager(m, x, L, 1e-12, 1e-12)
+
+
+def _factors(m):
+    from torchmove.hmm.emissions import precision_cholesky
+    return precision_cholesky(m.covars.detach(), m.covariance_type)
+
+
+@needs_ext
+def test_internal_layout_and_threads():
+    """log_prob_time_major (what generation calls) on a (T, D, N) tensor: same values and gradients as
+    the eager path; the result does not depend on the thread count."""
+    m = _frozen(random_model(7, 6, "left-right", "full", seed=3))
+    x, _ = _batch(m, 37, 12, seed=3)
+    L = torch.full((37,), 12, dtype=torch.long)
+    xt = inference.transpose_to_internal(x).requires_grad_(True)
+    a = m.log_prob_time_major(xt, L)
+    (ga,) = torch.autograd.grad(a.sum(), xt)
+    assert ga.shape == xt.shape
+    xe = inference.transpose_to_internal(x).requires_grad_(True)
+    lp, lA = m.log_params()
+    b = inference.forward_time_major(lp, lA, m.emission_log_likelihood(xe), L)
+    (gb,) = torch.autograd.grad(b.sum(), xe)
+    assert _rel(a.detach(), b.detach()) <= 1e-12
+    assert float((ga - gb).abs().max()) <= 1e-12 * float(gb.abs().max())
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with torch.no_grad():
+            c = m.log_prob(x, L)
+    finally:
+        torch.set_num_threads(n)
+    with torch.no_grad():
+        assert torch.equal(c, m.log_prob(x, L))
+
+
+def test_parameter_gradients_use_the_eager_path():
+    """With parameters that need gradients the eager path runs (the kernel differentiates x only)."""
+    m = random_model(3, 2, "left-right", "full", seed=2)
+    x, L = _batch(m, 5, 8, seed=2, far=False)
+    lp = m.log_prob(x, L).sum()
+    lp.backward()
+    assert m.means.grad is not None and torch.isfinite(m.means.grad).all()
+    assert float(m.means.grad.abs().sum()) > 0
+
+
+@pytest.fixture
+def fresh_ext():
+    _ext.reset()
+    yield
+    _ext.reset()
+
+
+def test_disabled_kernel_falls_back_with_one_warning(monkeypatch, fresh_ext):
+    m = _frozen(random_model(4, 3, "left-right", "full", seed=4))
+    x, L = _batch(m, 9, 10, seed=4)
+    with torch.no_grad():
+        want = _eager(m, x, L)
+        on = m.log_prob(x, L) if _ext.get() is not None else want
+    _ext.reset()
+    monkeypatch.setenv("TORCHMOVE_NO_EXT", "1")
+    with pytest.warns(TorchmoveWarning, match="TORCHMOVE_NO_EXT"):
+        assert not fused.available(x, 4, 3)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")             # only once per process
+        with torch.no_grad():
+            off = m.log_prob(x, L)
+        xg = x.clone().requires_grad_(True)
+        m.log_prob(xg, L).sum().backward()
+    assert _ext.status() == "disabled by TORCHMOVE_NO_EXT"
+    assert _rel(off, want) <= 1e-12
+    assert _rel(off, on) <= 1e-12
+    assert torch.isfinite(xg.grad).all()
+
+
+def test_build_failure_falls_back(monkeypatch, fresh_ext):
+    def broken():
+        raise RuntimeError("Ninja is required to load C++ extensions")
+    monkeypatch.setattr(_ext, "_build", broken)
+    with pytest.warns(TorchmoveWarning, match="Ninja is required"):
+        assert _ext.get() is None
+    m = _frozen(random_model(2, 2, "left-right", "diag", seed=6))
+    x, L = _batch(m, 4, 5, seed=6)
+    with torch.no_grad():
+        assert _rel(m.log_prob(x, L), _eager(m, x, L)) <= 1e-12
+
+
+def test_cuda_or_meta_tensors_keep_the_eager_path():
+    assert not fused.available(torch.zeros(1, device="meta"), 2, 2)
+    assert not fused.available(torch.zeros(1, dtype=torch.float16), 2, 2)
+    assert not fused.available(torch.zeros(1), 40, 2)
+
+
+@needs_ext
+@settings(max_examples=25, deadline=None)
+@given(K=st.integers(1, 6), D=st.integers(1, 4), T=st.integers(1, 9), N=st.integers(1, 11),
+       seed=st.integers(0, 10_000), topology=st.sampled_from(["left-right", "ergodic"]),
+       shift=st.floats(0.0, 60.0))
+def test_property_kernel_equals_eager(K, D, T, N, seed, topology, shift):
+    m = _frozen(random_model(K, D, topology, "full", seed=seed))
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(N, T, D, generator=g, dtype=torch.float64) * 2.0 + shift
+    L = torch.randint(1, T + 1, (N,), generator=g)
+    _check_against_eager(m, x, L, 1e-12, 1e-10)

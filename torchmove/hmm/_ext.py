@@ -1,0 +1,87 @@
+"""Lazy loader of the optional fused C++ HMM kernel (``_fused.cpp`` + ``_fused_core.h``).
+
+The kernel is compiled with ``torch.utils.cpp_extension.load`` on first use (never at import), once per
+process under a lock; the build is cached by torch (``TORCH_EXTENSIONS_DIR``, by default
+``~/.cache/torch_extensions``) under a name that includes a hash of the source and the flags, so an
+edited source or another instruction set gets its own build. The vector code targets AVX2 + FMA when
+the running CPU has them (the name records it) and SSE2 otherwise; no ``-march=native``.
+
+If the extension is disabled (environment ``TORCHMOVE_NO_EXT=1``) or cannot be built (no compiler, no
+ninja, a build error), :func:`get` returns None, a :class:`~torchmove.errors.TorchmoveWarning` says why
+once per process, and callers use the eager PyTorch path.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+import warnings
+
+from ..errors import TorchmoveWarning
+
+__all__ = ["get", "status", "reset"]
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+_SRC = os.path.join(_HERE, "_fused.cpp")
+_CORE = os.path.join(_HERE, "_fused_core.h")
+_LOCK = threading.Lock()
+_STATE = {"tried": False, "module": None, "why": None}
+
+
+def _flags():
+    import torch
+    try:
+        cap = torch.backends.cpu.get_cpu_capability()
+    except Exception:                       # noqa: BLE001 - an old torch: stay with the baseline ISA
+        cap = "DEFAULT"
+    flags = ["-O3", "-std=c++17", "-fno-math-errno"]
+    if cap in ("AVX2", "AVX512"):
+        flags += ["-mavx2", "-mfma"]
+    return flags
+
+
+def _build():
+    if os.environ.get("TORCHMOVE_NO_EXT", "") not in ("", "0"):
+        raise RuntimeError("disabled by TORCHMOVE_NO_EXT")
+    import torch
+    from torch.utils import cpp_extension
+    cpp_extension.verify_ninja_availability()          # raises RuntimeError naming ninja
+    src = b""
+    for p in (_SRC, _CORE):
+        with open(p, "rb") as f:
+            src += f.read()
+    flags = _flags()
+    tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()).hexdigest()[:12]
+    return cpp_extension.load(name=f"torchmove_hmm_{tag}", sources=[_SRC], extra_cflags=flags,
+                              verbose=False)
+
+
+def get():
+    """The compiled extension module, or None (eager path) with a one-time warning naming why."""
+    if _STATE["tried"]:
+        return _STATE["module"]
+    with _LOCK:
+        if not _STATE["tried"]:
+            try:
+                _STATE["module"] = _build()
+            except Exception as e:          # noqa: BLE001 - any build failure means: use eager
+                why = str(e).strip().splitlines()
+                _STATE["why"] = why[-1] if why else type(e).__name__
+                warnings.warn(f"torchmove: the fused C++ HMM kernel is not available "
+                              f"({_STATE['why']}); using the eager PyTorch path (same results, "
+                              f"slower)", TorchmoveWarning, stacklevel=3)
+            _STATE["tried"] = True
+    return _STATE["module"]
+
+
+def status() -> str:
+    """'loaded', 'not tried' or the reason it is unavailable."""
+    if not _STATE["tried"]:
+        return "not tried"
+    return "loaded" if _STATE["module"] is not None else _STATE["why"]
+
+
+def reset():
+    """Forget the outcome so that the next :func:`get` tries again (tests)."""
+    with _LOCK:
+        _STATE.update(tried=False, module=None, why=None)

@@ -1,0 +1,156 @@
+// PyTorch binding of the fused Gaussian-HMM kernel (the math is in _fused_core.h).
+// ATen + the pybind11 tensor casters only (torch/extension.h takes minutes to compile under load)
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
+
+#include "_fused_core.h"
+
+namespace {
+using namespace tmhmm;
+
+template <typename S>
+Model<S> model_of(const at::Tensor& means, const at::Tensor& U, const at::Tensor& cst,
+                  const at::Tensor& pi, const at::Tensor& A, double floor, double thresh) {
+    auto mu_ = means.contiguous(); auto U_ = U.contiguous(); auto c_ = cst.contiguous();
+    auto p_ = pi.contiguous(); auto A_ = A.contiguous();
+    return make_model<S>((int)means.size(0), (int)means.size(1), mu_.data_ptr<S>(), U_.data_ptr<S>(),
+                         c_.data_ptr<S>(), p_.data_ptr<S>(), A_.data_ptr<S>(), floor, thresh);
+}
+
+void check_inputs(const at::Tensor& x, const at::Tensor& lengths, const at::Tensor& means,
+                  const at::Tensor& U) {
+    TORCH_CHECK(x.device().is_cpu(), "x must be a CPU tensor");
+    TORCH_CHECK(x.dim() == 3, "x must be (N, T, D)");
+    TORCH_CHECK(lengths.scalar_type() == at::kLong && lengths.dim() == 1 &&
+                lengths.size(0) == x.size(0), "lengths must be (N,) int64");
+    TORCH_CHECK(means.dim() == 2 && means.size(1) == x.size(2), "means must be (K, D)");
+    TORCH_CHECK(means.size(0) <= KMAX && means.size(1) <= DMAX, "K or D too large");
+    TORCH_CHECK(U.dim() == 3, "U must be (K, D, D)");
+}
+
+template <typename S, int DC>
+std::vector<at::Tensor> forward_impl(const at::Tensor& x, const at::Tensor& lengths_,
+                                     const Model<S>& md) {
+    constexpr int W = VT<S>::W;
+    const int64_t N = x.size(0);
+    const int T = (int)x.size(1), D = (int)x.size(2);
+    auto lengths = lengths_.contiguous();
+    const int64_t* len = lengths.data_ptr<int64_t>();
+    const int64_t nb = (N + W - 1) / W;
+    auto opt = x.options();
+    at::Tensor ln = at::empty({N}, opt);
+    at::Tensor flag = at::zeros({N}, opt.dtype(at::kByte));
+    const S* xp = x.data_ptr<S>();
+    const int64_t sN = x.stride(0), sT = x.stride(1), sD = x.stride(2);
+    S* lnp = ln.data_ptr<S>();
+    uint8_t* fp = flag.data_ptr<uint8_t>();
+    at::parallel_for(0, nb, 8, [&](int64_t b0, int64_t b1) {
+        FtzGuard ftz;
+        std::vector<typename VT<S>::V> buf((size_t)T * D);
+        for (int64_t b = b0; b < b1; ++b) {
+            pack_block<S>(xp, sN, sT, sD, b * W, N, T, D, len, buf.data());
+            forward_block<S, DC, 0>(md, buf.data(), T, len, b * W, N, lnp, fp, nullptr, nullptr);
+        }
+    });
+    return {ln, flag};
+}
+
+template <typename S, int DC>
+std::vector<at::Tensor> forward_grad_impl(const at::Tensor& x, const at::Tensor& lengths_,
+                                          const Model<S>& md) {
+    constexpr int W = VT<S>::W;
+    const int64_t N = x.size(0);
+    const int T = (int)x.size(1), D = (int)x.size(2), K = md.K;
+    auto lengths = lengths_.contiguous();
+    const int64_t* len = lengths.data_ptr<int64_t>();
+    const int64_t nb = (N + W - 1) / W;
+    at::Tensor ln = at::empty({N}, x.options());
+    at::Tensor flag = at::zeros({N}, x.options().dtype(at::kByte));
+    at::Tensor gx = at::empty_like(x);
+    const S* xp = x.data_ptr<S>();
+    const int64_t sN = x.stride(0), sT = x.stride(1), sD = x.stride(2);
+    S* gp = gx.data_ptr<S>();
+    const int64_t gN = gx.stride(0), gT = gx.stride(1), gD = gx.stride(2);
+    S* lnp = ln.data_ptr<S>();
+    uint8_t* fp = flag.data_ptr<uint8_t>();
+    at::parallel_for(0, nb, 8, [&](int64_t b0, int64_t b1) {
+        FtzGuard ftz;
+        std::vector<typename VT<S>::V> buf((size_t)T * D), gbuf((size_t)T * D);
+        std::vector<S> alpha((size_t)T * K * W), c((size_t)T * W);
+        for (int64_t b = b0; b < b1; ++b) {
+            const int64_t n0 = b * W;
+            pack_block<S>(xp, sN, sT, sD, n0, N, T, D, len, buf.data());
+            forward_block<S, DC, 0>(md, buf.data(), T, len, n0, N, lnp, fp, alpha.data(), c.data());
+            backward_block<S, DC, 0>(md, buf.data(), T, len, n0, N, nullptr, alpha.data(), c.data(),
+                                     gbuf.data(), fp);
+            const S* gb = reinterpret_cast<const S*>(gbuf.data());
+            for (int l = 0; l < W; ++l) {
+                int64_t n = n0 + l;
+                if (n >= N) break;
+                S* gn = gp + n * gN;
+                for (int t = 0; t < T; ++t)
+                    for (int d = 0; d < D; ++d)
+                        gn[t * gT + d * gD] = gb[((size_t)t * D + d) * W + l];
+            }
+        }
+    });
+    return {ln, flag, gx};
+}
+
+template <typename S>
+std::vector<at::Tensor> forward_grad_t(const at::Tensor& x, const at::Tensor& lengths,
+                                       const at::Tensor& means, const at::Tensor& U,
+                                       const at::Tensor& cst, const at::Tensor& pi,
+                                       const at::Tensor& A, double floor, double thresh) {
+    Model<S> md = model_of<S>(means, U, cst, pi, A, floor, thresh);
+    if (md.D == 6) return forward_grad_impl<S, 6>(x, lengths, md);
+    if (md.D == 3) return forward_grad_impl<S, 3>(x, lengths, md);
+    return forward_grad_impl<S, 0>(x, lengths, md);
+}
+
+template <typename S>
+std::vector<at::Tensor> forward_t(const at::Tensor& x, const at::Tensor& lengths,
+                                  const at::Tensor& means, const at::Tensor& U, const at::Tensor& cst,
+                                  const at::Tensor& pi, const at::Tensor& A, double floor,
+                                  double thresh) {
+    Model<S> md = model_of<S>(means, U, cst, pi, A, floor, thresh);
+    if (md.D == 6) return forward_impl<S, 6>(x, lengths, md);
+    if (md.D == 3) return forward_impl<S, 3>(x, lengths, md);
+    return forward_impl<S, 0>(x, lengths, md);
+}
+
+}  // namespace
+
+// x (N, T, D) any strides; lengths (N,) int64 in [1, T]; means (K, D); U (K, D, D) upper triangular
+// precision factors; cst (K,) log-normalising constants; pi (K,) start probabilities; A (K, K)
+// transition probabilities (all in x's dtype). Returns [log P (N,), flag (N,) uint8 (1 = recompute
+// that sequence: a scale below thresh, or non-finite values)].
+std::vector<at::Tensor> hmm_forward(const at::Tensor& x, const at::Tensor& lengths,
+                                    const at::Tensor& means, const at::Tensor& U,
+                                    const at::Tensor& cst, const at::Tensor& pi, const at::Tensor& A,
+                                    double floor, double thresh) {
+    check_inputs(x, lengths, means, U);
+    if (x.scalar_type() == at::kDouble)
+        return forward_t<double>(x, lengths, means, U, cst, pi, A, floor, thresh);
+    TORCH_CHECK(x.scalar_type() == at::kFloat, "x must be float32 or float64");
+    return forward_t<float>(x, lengths, means, U, cst, pi, A, floor, thresh);
+}
+
+// log P (N,), flag (N,) uint8 (1 = recompute that sequence: underflow or non-finite values or
+// posteriors) and d log P_n / dx_n (same shape and strides as x), in one pass per block.
+std::vector<at::Tensor> hmm_forward_grad(const at::Tensor& x, const at::Tensor& lengths,
+                                         const at::Tensor& means, const at::Tensor& U,
+                                         const at::Tensor& cst, const at::Tensor& pi,
+                                         const at::Tensor& A, double floor, double thresh) {
+    check_inputs(x, lengths, means, U);
+    if (x.scalar_type() == at::kDouble)
+        return forward_grad_t<double>(x, lengths, means, U, cst, pi, A, floor, thresh);
+    TORCH_CHECK(x.scalar_type() == at::kFloat, "x must be float32 or float64");
+    return forward_grad_t<float>(x, lengths, means, U, cst, pi, A, floor, thresh);
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+    m.def("hmm_forward", &hmm_forward, "fused Gaussian-HMM log normaliser");
+    m.def("hmm_forward_grad", &hmm_forward_grad, "log normaliser and its gradient in one pass");
+}

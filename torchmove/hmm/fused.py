@@ -1,0 +1,105 @@
+"""Differentiable Gaussian-HMM log normaliser through the fused C++ kernel (see ``_fused.cpp``).
+
+:func:`log_prob_fused` returns log P(x) (N,) of observations x (N, T, D) (any strides, e.g. a permuted
+view of the internal (T, D, N) layout) for a single-Gaussian-per-state model given by its means (K, D),
+precision Cholesky factors U (K, D, D), log-normalising constants (K,), start and transition
+probabilities; its backward gives the gradient w.r.t. x only (the parameters are treated as constants).
+
+Sequences the kernel flags (a scale below the underflow threshold, non-finite inputs, non-finite
+posteriors) are recomputed by ``eager(idx)``, the eager PyTorch path on that subset (with its exact
+log-space redo), values and gradients both, so the result is the eager one wherever the kernel
+cannot vouch for its own.
+
+:func:`available` says whether the kernel applies to given tensors (CPU, float32/float64, K and D at
+most 32) and is built (compiling it on first use, see :mod:`torchmove.hmm._ext`).
+"""
+from __future__ import annotations
+
+import contextlib
+import threading
+from typing import Callable
+
+import torch
+
+from . import _ext
+from .inference import _exp_floor, _underflow_threshold
+
+__all__ = ["available", "log_prob_fused", "eager_only"]
+
+_MAX_KD = 32
+_FORCE_EAGER = threading.local()
+
+
+@contextlib.contextmanager
+def eager_only():
+    """Within this block (this thread) the eager PyTorch path runs even where the kernel applies
+    (benchmarks, comparisons)."""
+    prev = getattr(_FORCE_EAGER, "on", False)
+    _FORCE_EAGER.on = True
+    try:
+        yield
+    finally:
+        _FORCE_EAGER.on = prev
+
+
+def available(x: torch.Tensor, K: int, D: int) -> bool:
+    """True when the fused kernel can evaluate observations of x's dtype and device for K states and D
+    features (and is built)."""
+    if getattr(_FORCE_EAGER, "on", False):
+        return False
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return False
+    if K > _MAX_KD or D > _MAX_KD:
+        return False
+    return _ext.get() is not None
+
+
+class _FusedLogProb(torch.autograd.Function):
+    """log P (N,); when x needs a gradient the kernel forms d log P_n / dx_n in the same pass (each
+    sequence's log P depends on its own x only), and the backward scales it by the upstream gradient."""
+
+    @staticmethod
+    def forward(ctx, x, lengths, params, eager):
+        ext = _ext.get()
+        means, U, const, pi, A = params
+        dt = x.dtype
+        consts = (_exp_floor(dt), _underflow_threshold(dt))
+        if ctx.needs_input_grad[0]:
+            ln, flag, gx = ext.hmm_forward_grad(x, lengths, means, U, const, pi, A, *consts)
+        else:
+            (ln, flag), gx = ext.hmm_forward(x, lengths, means, U, const, pi, A, *consts), None
+        bad = flag.bool()
+        idx = bad.nonzero().squeeze(-1) if bool(bad.any()) else None
+        if idx is not None:
+            with torch.no_grad():
+                ln[idx] = eager(idx).to(dt)
+        ctx.gx, ctx.idx, ctx.eager = gx, idx, eager
+        if gx is not None:
+            ctx.save_for_backward(x)
+        return ln
+
+    @staticmethod
+    def backward(ctx, g):
+        gx = ctx.gx
+        (x,) = ctx.saved_tensors
+        shape = (-1,) + (1,) * (gx.dim() - 1)
+        if not bool((g == 1).all()):
+            gx = gx * g.reshape(shape)
+        if ctx.idx is not None:
+            idx = ctx.idx
+            with torch.enable_grad():
+                xs = x[idx].detach().requires_grad_(True)
+                ll = ctx.eager(idx, xs)
+                (gs,) = torch.autograd.grad(ll, xs, g[idx])
+            gx = gx.clone() if gx is ctx.gx else gx
+            gx[idx] = gs.to(gx.dtype)
+        return gx, None, None, None
+
+
+def log_prob_fused(x: torch.Tensor, lengths: torch.Tensor, means, U, const, startprob, transmat,
+                   eager: Callable) -> torch.Tensor:
+    """log P (N,) of x (N, T, D) (padding past ``lengths`` (N,) long is ignored), differentiable
+    w.r.t. x. ``eager(idx, xs=None)`` returns the eager log P (len(idx),) of the sequences ``idx``
+    (of ``xs`` (len(idx), T, D) when given, differentiably). All parameters in x's dtype, detached."""
+    params = tuple(p.detach().to(x.dtype).contiguous() for p in (means, U, const, startprob, transmat))
+    return _FusedLogProb.apply(x, lengths.contiguous(), params, eager)
