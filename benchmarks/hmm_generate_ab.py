@@ -17,6 +17,7 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))   # this checkout first
 
 
 def main(argv=None):
@@ -52,10 +53,15 @@ def main(argv=None):
           f"{med['eager'][0] / med['kernel'][0]:.2f}x wall, {medc['eager'] / medc['kernel']:.2f}x cpu "
           f"({a.rounds} alternating rounds; all: {times})")
     k, e = res["kernel"], res["eager"]
-    print(f"max |dq| {float((k.q - e.q).abs().max()):.3g} rad, max |dLL| "
-          f"{float((k.log_likelihood - e.log_likelihood).abs().max()):.3g} nats, same steps "
-          f"{bool(torch.equal(k.request_steps, e.request_steps))}, same feasible "
-          f"{bool(torch.equal(k.feasible, e.feasible))}")
+    d = k.log_likelihood - e.log_likelihood
+    dq = (k.q - e.q).abs().flatten(1).amax(1)
+    print(f"max |dq| {float(dq.max()):.3g} rad, max |dLL| {float(d.abs().max()):.3g} nats, "
+          f"same steps {bool(torch.equal(k.request_steps, e.request_steps))}, same feasible "
+          f"{bool(torch.equal(k.feasible, e.feasible))}; requests with |dq| > 1e-9: "
+          f"{int((dq > 1e-9).sum())} of {dq.numel()}; LL kernel - eager: mean {float(d.mean()):.3g}, "
+          f"median {float(d.median()):.3g}, min {float(d.min()):.3g}, max {float(d.max()):.3g} nats; "
+          f"quality (median LL) kernel {float(k.log_likelihood.median()):.4f}, eager "
+          f"{float(e.log_likelihood.median()):.4f}")
 
 
 if __name__ == "__main__":

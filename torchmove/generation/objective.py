@@ -84,9 +84,12 @@ class FusedObjective:
         lengths = torch.full((A,), M, dtype=torch.long, device=qT.device)
         with torch.enable_grad():
             x = xt.requires_grad_(True)
-            logB = hmm.emission_log_likelihood(x)
-            lp, lA = hmm.log_params()
-            ll = _inf.forward_time_major(lp.detach(), lA.detach(), logB, lengths)
+            if hasattr(hmm, "log_prob_time_major"):      # the fused HMM kernel where it applies
+                ll = hmm.log_prob_time_major(x, lengths)
+            else:
+                logB = hmm.emission_log_likelihood(x)
+                lp, lA = hmm.log_params()
+                ll = _inf.forward_time_major(lp.detach(), lA.detach(), logB, lengths)
             (gx,) = torch.autograd.grad(ll.sum(), x)
         with torch.no_grad():
             f = ll.detach() * (-1.0 / M)
