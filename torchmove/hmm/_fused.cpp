@@ -78,12 +78,14 @@ std::vector<at::Tensor> forward_grad_impl(const at::Tensor& x, const at::Tensor&
         FtzGuard ftz;
         std::vector<typename VT<S>::V> buf((size_t)T * D), gbuf((size_t)T * D);
         std::vector<S> alpha((size_t)T * K * W), c((size_t)T * W);
+        std::vector<typename VT<S>::V> zs((size_t)T * K * D), es((size_t)T * K);
         for (int64_t b = b0; b < b1; ++b) {
             const int64_t n0 = b * W;
             pack_block<S>(xp, sN, sT, sD, n0, N, T, D, len, buf.data());
-            forward_block<S, DC, 0>(md, buf.data(), T, len, n0, N, lnp, fp, alpha.data(), c.data());
+            forward_block<S, DC, 0>(md, buf.data(), T, len, n0, N, lnp, fp, alpha.data(), c.data(),
+                                    zs.data(), es.data());
             backward_block<S, DC, 0>(md, buf.data(), T, len, n0, N, nullptr, alpha.data(), c.data(),
-                                     gbuf.data(), fp);
+                                     gbuf.data(), fp, zs.data(), es.data());
             const S* gb = reinterpret_cast<const S*>(gbuf.data());
             for (int l = 0; l < W; ++l) {
                 int64_t n = n0 + l;

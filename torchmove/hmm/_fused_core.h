@@ -17,7 +17,8 @@
 // sequence are kept from the forward pass.
 //
 // With g = 1 (a null g) the backward gives d log P_n / dx_n itself: the binding runs it right after the
-// forward pass of each block, with ahat and c in a block-sized buffer that stays in cache.
+// forward pass of each block, with ahat, c, the whitened residuals z and the shifted emissions E of
+// the block in buffers that stay in cache (so the backward does not recompute the emissions).
 //
 // Flags (per sequence, uint8): forward 1 = some scale c_t below `thresh` or not a number (underflow,
 // non-finite inputs); backward sets 1 for a non-finite gamma. The Python side recomputes flagged sequences with
@@ -214,7 +215,8 @@ inline typename VT<S>::V emission(const Model<S>& md, int k, int Dr, const typen
 
 template <typename S, int DC, int KC>
 void forward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, const int64_t* len,
-                   int64_t n0, int64_t N, S* out_ln, uint8_t* out_flag, S* alpha_blk, S* c_blk) {
+                   int64_t n0, int64_t N, S* out_ln, uint8_t* out_flag, S* alpha_blk, S* c_blk,
+                   typename VT<S>::V* zsave = nullptr, typename VT<S>::V* esave = nullptr) {
     typedef typename VT<S>::V V;
     typedef typename VT<S>::I I;
     constexpr int W = VT<S>::W;
@@ -233,13 +235,14 @@ void forward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, cons
         I valid = (V{} + S(t)) < lenv;
         V m = V{} - INFINITY;
         for (int k = 0; k < K; ++k) {
-            lb[k] = emission<S, DC>(md, k, D, xv, z);
+            lb[k] = emission<S, DC>(md, k, D, xv, zsave ? zsave + ((size_t)t * K + k) * D : z);
             m = lb[k] > m ? lb[k] : m;
         }
         for (int k = 0; k < K; ++k) {
             V v = lb[k] - m;
             v = v < floorv ? floorv : v;          // NaN stays NaN (and flags the sequence)
             lb[k] = vexp(v) - md.efloor;
+            if (esave) esave[(size_t)t * K + k] = lb[k];
         }
         V c = V{};
         if (t == 0) {
@@ -279,7 +282,8 @@ void forward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, cons
 template <typename S, int DC, int KC>
 void backward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, const int64_t* len,
                     int64_t n0, int64_t N, const S* g, const S* alpha_blk, const S* c_blk,
-                    typename VT<S>::V* gbuf, uint8_t* out_flag) {
+                    typename VT<S>::V* gbuf, uint8_t* out_flag,
+                    const typename VT<S>::V* zsave = nullptr, const typename VT<S>::V* esave = nullptr) {
     typedef typename VT<S>::V V;
     typedef typename VT<S>::I I;
     constexpr int W = VT<S>::W;
@@ -300,24 +304,33 @@ void backward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, con
         for (int d = 0; d < D; ++d) gx[d] = V{};
         V m = V{} - INFINITY;
         for (int k = 0; k < K; ++k) {
-            lb[k] = emission<S, DC>(md, k, D, xv, z);
-            m = lb[k] > m ? lb[k] : m;
+            const V* zk = z;
+            if (zsave) {
+                zk = zsave + ((size_t)t * K + k) * D;
+            } else {
+                lb[k] = emission<S, DC>(md, k, D, xv, z);
+                m = lb[k] > m ? lb[k] : m;
+            }
             V gam = vload<V>(alpha_blk + ((size_t)t * K + k) * W) * beta[k] * gv;
             gam = valid ? gam : V{};
             gsum += gam;
             // d logB_k / dx = -U_k z
             const S* U = &md.U[(size_t)k * D * D];
             for (int e = 0; e < D; ++e) {
-                V y = gam * z[e];
+                V y = gam * zk[e];
                 for (int d = 0; d <= e; ++d) gx[d] -= y * U[d * D + e];
             }
         }
         for (int d = 0; d < D; ++d) gbuf[(size_t)t * D + d] = gx[d];
         if (t == 0) break;
         for (int k = 0; k < K; ++k) {
-            V v = lb[k] - m;
-            v = v < floorv ? floorv : v;
-            lb[k] = (vexp(v) - md.efloor) * beta[k];
+            if (esave) {
+                lb[k] = esave[(size_t)t * K + k] * beta[k];
+            } else {
+                V v = lb[k] - m;
+                v = v < floorv ? floorv : v;
+                lb[k] = (vexp(v) - md.efloor) * beta[k];
+            }
         }
         V inv = S(1) / vload<V>(c_blk + (size_t)t * W);
         for (int i = 0; i < K; ++i) {
