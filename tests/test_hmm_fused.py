@@ -165,7 +165,7 @@ def fresh_ext():
     _ext.reset()
 
 
-def test_disabled_kernel_falls_back_with_one_warning(monkeypatch, fresh_ext):
+def test_disabled_kernel_falls_back_silently(monkeypatch, fresh_ext):
     m = _frozen(random_model(4, 3, "left-right", "full", seed=4))
     x, L = _batch(m, 9, 10, seed=4)
     with torch.no_grad():
@@ -173,11 +173,10 @@ def test_disabled_kernel_falls_back_with_one_warning(monkeypatch, fresh_ext):
         on = m.log_prob(x, L) if _ext.get() is not None else want
     _ext.reset()
     monkeypatch.setenv("TORCHMOVE_NO_EXT", "1")
-    with pytest.warns(TorchmoveWarning, match="TORCHMOVE_NO_EXT"):
-        assert not fused.available(x, 4, 3)
     import warnings
     with warnings.catch_warnings():
-        warnings.simplefilter("error")             # only once per process
+        warnings.simplefilter("error")             # the user's own opt-out: no warning
+        assert not fused.available(x, 4, 3)
         with torch.no_grad():
             off = m.log_prob(x, L)
         xg = x.clone().requires_grad_(True)
@@ -193,6 +192,10 @@ def test_build_failure_falls_back(monkeypatch, fresh_ext):
         raise RuntimeError("Ninja is required to load C++ extensions")
     monkeypatch.setattr(_ext, "_build", broken)
     with pytest.warns(TorchmoveWarning, match="Ninja is required"):
+        assert _ext.get() is None
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")             # once per process
         assert _ext.get() is None
     m = _frozen(random_model(2, 2, "left-right", "diag", seed=6))
     x, L = _batch(m, 4, 5, seed=6)

@@ -7,13 +7,15 @@ edited source or another instruction set gets its own build. The vector code tar
 the running CPU has them (the name records it) and SSE2 otherwise; no ``-march=native``.
 
 If the extension is disabled (environment ``TORCHMOVE_NO_EXT=1``) or cannot be built (no compiler, no
-ninja, a build error), :func:`get` returns None, a :class:`~torchmove.errors.TorchmoveWarning` says why
-once per process, and callers use the eager PyTorch path.
+ninja, a build error), :func:`get` returns None and callers use the eager PyTorch path; a build that
+fails is reported once per process by a :class:`~torchmove.errors.TorchmoveWarning` naming why (the
+explicit opt-out is not). A first, uncached build prints a one-line notice to stderr.
 """
 from __future__ import annotations
 
 import hashlib
 import os
+import sys
 import threading
 import warnings
 
@@ -40,8 +42,12 @@ def _flags():
     return flags
 
 
+def _disabled() -> bool:
+    return os.environ.get("TORCHMOVE_NO_EXT", "") not in ("", "0")
+
+
 def _build():
-    if os.environ.get("TORCHMOVE_NO_EXT", "") not in ("", "0"):
+    if _disabled():
         raise RuntimeError("disabled by TORCHMOVE_NO_EXT")
     import torch
     from torch.utils import cpp_extension
@@ -52,8 +58,20 @@ def _build():
             src += f.read()
     flags = _flags()
     tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()).hexdigest()[:12]
-    return cpp_extension.load(name=f"torchmove_hmm_{tag}", sources=[_SRC], extra_cflags=flags,
-                              verbose=False)
+    name = f"torchmove_hmm_{tag}"
+    if not _cached(cpp_extension, name):
+        print("torchmove: compiling the fused C++ HMM kernel (once per machine and torch version, about a "
+              "minute; TORCHMOVE_NO_EXT=1 skips it)", file=sys.stderr, flush=True)
+    return cpp_extension.load(name=name, sources=[_SRC], extra_cflags=flags, verbose=False)
+
+
+def _cached(cpp_extension, name: str) -> bool:
+    """Whether torch's extension cache already holds a build of ``name`` (best effort: False if unknown)."""
+    try:
+        root = cpp_extension._get_build_directory(name, verbose=False)
+        return any(f.endswith((".so", ".pyd")) for f in os.listdir(root))
+    except Exception:                       # noqa: BLE001 - a private helper of torch; a notice is all it guards
+        return False
 
 
 def get():
@@ -67,9 +85,10 @@ def get():
             except Exception as e:          # noqa: BLE001 - any build failure means: use eager
                 why = str(e).strip().splitlines()
                 _STATE["why"] = why[-1] if why else type(e).__name__
-                warnings.warn(f"torchmove: the fused C++ HMM kernel is not available "
-                              f"({_STATE['why']}); using the eager PyTorch path (same results, "
-                              f"slower)", TorchmoveWarning, stacklevel=3)
+                if not _disabled():         # asked for by the user: nothing to warn about
+                        warnings.warn(f"torchmove: the fused C++ HMM kernel is not available "
+                                  f"({_STATE['why']}); using the eager PyTorch path (same results, "
+                                  f"slower; TORCHMOVE_NO_EXT=1 silences this)", TorchmoveWarning, stacklevel=3)
             _STATE["tried"] = True
     return _STATE["module"]
 
