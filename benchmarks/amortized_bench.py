@@ -11,8 +11,8 @@ Requests: ``--n`` (1,000) per robot, sampled by torchmove.lightning.sample_reque
 Timing protocol (:func:`time_amortized`): ``torch.set_num_threads(--threads)`` (1), the requests already
 on the device, 3 warm-up calls, then the median (and min) wall time and the median thread CPU time of ``--repeat`` calls of
 ``AmortizedGenerator.initial_weights`` (the whole path: interpolation, network, exact projection, offsets),
-and separately of the network forward alone and of the projection alone (on cuda each call is
-synchronised). Quality and warm start, per robot, on the same requests: torchmove.generate (cold: its
+and separately of the network forward alone (with the interpolation, standardisation and tangent map folded
+into its first and last layers) and of the projection alone (on cuda each call is synchronised). Quality and warm start, per robot, on the same requests: torchmove.generate (cold: its
 default init), the network alone (median log-likelihood, paired gap, boundary error, weight box, limit
 violations), and generate warm-started from the network (``init=model``, so its time includes the
 network) with its default steps, with ``steps`` = half of ``--cold-reference`` (28, the issue's
@@ -69,18 +69,17 @@ def time_amortized(model, n=1000, device="cpu", repeat=50, seed=10_000, robot=No
     now = _clock(device)
     out = {"n": n, "device": str(device), "threads": torch.get_num_threads()}
     out["initial_weights"] = _repeat_ms(lambda: model.initial_weights(qs, qg, rb), repeat, now)
-    net = model._inference_net()
     with torch.no_grad():
-        x = model._features(qs, qg, rb).to(next(net.parameters()).dtype)
-        out["network_forward"] = _repeat_ms(lambda: net(x), repeat, now)
-        y = model._unprojected(qs, qg, rb, net=net)
-        out["projection"] = _repeat_ms(lambda: model._project_requests(y, qs, qg), repeat, now)
+        # the network with eq. (4)'s interpolation, the tangent map and the standardisation folded in
+        out["network_forward"] = _repeat_ms(lambda: model._fused_unprojected(qs, qg, rb), repeat, now)
+        y = model._fused_unprojected(qs, qg, rb)
+        out["projection"] = _repeat_ms(lambda: model._project_requests(y, qs, qg, masked=True), repeat, now)
         st = model._statics(qs.dtype, qs.device)
         lo, hi, a = st["lo_u"], st["hi_u"], st["a_u"]
         aa = (a * a).sum(-1)
         x_h = y - (((a * y).sum(-1) - (qg - qs - st["dmean"])) / aa)[..., None] * a
         out["box_active_fraction"] = float(((x_h < lo) | (x_h > hi)).any(-1).double().mean())
-    out["network_dtype"] = str(next(net.parameters()).dtype).replace("torch.", "")
+    out["network_dtype"] = str(model.inference_dtype).replace("torch.", "")
     return out
 
 
@@ -90,11 +89,37 @@ def _timed(fn):
     return out, time.perf_counter() - t
 
 
-def quality(model, robot, n, seed, cold_reference, warm=True, refine=()) -> dict:
+class _Cold:
+    """The fields of a cold GenerationResult the comparison needs (also as read from --cold-cache)."""
+
+    def __init__(self, d):
+        self.log_likelihood, self.request_steps, self.feasible = d["log_likelihood"], d["request_steps"], d["feasible"]
+        self.limit_violation = d["limit_violation"]
+
+
+def _cold(model, robot, qs, qg, cache, key):
+    """generate's optima for the requests (cold: its default init) and their seconds; from/to ``cache``."""
+    store = torch.load(cache, weights_only=True) if cache and os.path.exists(cache) else {}
+    if key in store and torch.equal(store[key]["q_start"], qs) and torch.equal(store[key]["q_goal"], qg):
+        d = store[key]
+        return _Cold(d), float(d["seconds"]), True
+    res, t = _timed(lambda: tm.generate(model.primitive, robot, qs, qg, delta=model.delta))
+    lim = robot.joint_limits.to(res.q)
+    viol = torch.maximum((res.q - lim[:, 1]).clamp(min=0), (lim[:, 0] - res.q).clamp(min=0)).amax((-2, -1))
+    d = {"q_start": qs, "q_goal": qg, "log_likelihood": res.log_likelihood, "request_steps": res.request_steps,
+         "feasible": res.feasible, "limit_violation": viol, "seconds": torch.tensor(t)}
+    if cache:
+        store[key] = d
+        torch.save(store, cache)
+    return _Cold(d), t, False
+
+
+def quality(model, robot, n, seed, cold_reference, warm=True, refine=(), cold_cache=None) -> dict:
     """Cold generate, the network alone and warm-started generate on the same n requests for one robot."""
     prim = model.primitive
     qs, qg = sample_requests(prim, n, seed=seed, joint_limits=robot.joint_limits)
-    cold, t_cold = _timed(lambda: tm.generate(prim, robot, qs, qg, delta=model.delta))
+    key = repr((str(model.hparams.get("primitive")), robot.name, n, seed, model.delta))
+    cold, t_cold, cached = _cold(model, robot, qs, qg, cold_cache, key)
     ev = model.evaluate(qs, qg, robot)
     low, high = prim.basis.bounds(model.delta)
     box_excess = torch.maximum((ev["weights"] - high).clamp(min=0), (low - ev["weights"]).clamp(min=0)).amax()
@@ -103,12 +128,14 @@ def quality(model, robot, n, seed, cold_reference, warm=True, refine=()) -> dict
         "robot": robot.name, "n": n,
         "generate": {"median_ll": float(cold.log_likelihood.median()),
                      "mean_evaluations": float(cold.request_steps.float().mean()), "seconds": t_cold,
-                     "feasible": float(cold.feasible.float().mean())},
+                     "seconds_from_cache": cached, "feasible": float(cold.feasible.float().mean()),
+                     "max_limit_violation": float(cold.limit_violation.max())},
         "amortized": {"median_ll": float(ev["log_likelihood"].median()),
                       "median_ll_minus_generate": float(ev["log_likelihood"].median() - cold.log_likelihood.median()),
                       "median_paired_gap": float(gap.median()), "p90_paired_gap": float(gap.quantile(0.9)),
                       "max_boundary_error": float(ev["boundary_error"].max()), "max_box_excess": float(box_excess),
                       "feasible": float(ev["feasible"].float().mean()),
+                      "n_limit_violations_over_1e-4_rad": int((ev["limit_violation"] > 1e-4).sum()),
                       "max_limit_violation": float(ev["limit_violation"].max())},
     }
     cap = max(1, int(cold_reference // 2))
@@ -140,6 +167,9 @@ def main(argv=None) -> dict:
     p.add_argument("--no-warm", action="store_true", help="skip the warm-started generate runs")
     p.add_argument("--refine", default="2,4", help="comma-separated k: generate(init=model, steps=k) (exact refinement)")
     p.add_argument("--json", default=None)
+    p.add_argument("--cold-cache", default=None,
+                   help="a .pt file of generate's cold results per (robot, n, seed): read if there, else written "
+                        "(the cold seconds are then the cached run's)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = AmortizedGenerator.load_from_checkpoint(args.checkpoint, map_location="cpu").eval()
@@ -149,7 +179,7 @@ def main(argv=None) -> dict:
     model = model.to("cpu")
     if not args.timing_only:
         out["quality"] = [quality(model, rb, args.n, args.seed, args.cold_reference, not args.no_warm,
-                                  [int(k) for k in args.refine.split(",") if k]) for rb in robots]
+                                  [int(k) for k in args.refine.split(",") if k], args.cold_cache) for rb in robots]
     print(json.dumps(out, indent=1))
     if args.json:
         with open(args.json, "w") as fh:

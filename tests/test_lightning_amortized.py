@@ -168,3 +168,89 @@ def test_pretraining_epochs_use_the_distillation_loss_alone(prim):
 def test_bad_options_are_refused(prim, kw):
     with pytest.raises(tm.errors.ParameterError):
         AmortizedGenerator(prim, "humanoid2", hidden=8, **kw)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 100_000), p=st.integers(1, 6), zero=st.floats(0.0, 0.5), fixed=st.floats(0.0, 0.3))
+def test_breakpoint_rows_is_the_box_hyperplane_projection(seed, p, zero, fixed):
+    from torchmove.generation.projection import project_box_hyperplane
+    from torchmove.lightning.amortized import _breakpoint_rows
+
+    g = torch.Generator().manual_seed(seed)
+    n, dt = 200, torch.float64
+    a = torch.randn(n, p, generator=g, dtype=dt) * (torch.rand(n, p, generator=g) >= zero)    # zero normals too
+    lo = -2 * torch.rand(n, p, generator=g, dtype=dt)
+    hi = lo + 3 * torch.rand(n, p, generator=g, dtype=dt) * (torch.rand(n, p, generator=g) >= fixed)   # lo == hi too
+    y = 3 * torch.randn(n, p, generator=g, dtype=dt)
+    inside = lo + (hi - lo) * torch.rand(n, p, generator=g, dtype=dt)
+    r = (a * inside).sum(-1) + 5.0 * (torch.rand(n, generator=g) < 0.1)     # some hyperplanes miss the box
+    ref = project_box_hyperplane(y, a, r, lo, hi)
+    inv_a = torch.where(a != 0, 1.0 / torch.where(a != 0, a, 1.0), 0.0)
+    x = _breakpoint_rows(y.t().contiguous(), a.t().contiguous(), inv_a.t().contiguous(), r,
+                         torch.stack([hi.t(), lo.t()]).contiguous()).t()
+    assert torch.isfinite(x).all() and ((x >= lo) & (x <= hi)).all()
+    ok = ~ref.empty
+    torch.testing.assert_close(x[ok], ref.x[ok], atol=1e-12, rtol=0)
+    assert ((a * x).sum(-1) - r)[ok].abs().max() < 1e-12
+
+
+@pytest.mark.parametrize("conditioned,output", [(False, "tangent"), (True, "tangent"), (True, "full")])
+def test_fused_inference_network_is_the_training_network(prim, conditioned, output):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, depth=3, condition_on_robot=conditioned, output=output,
+                               inference_dtype="float64")
+    _randomise(model, 0.5, seed=9)
+    robot = tm.robots.load("kibo")
+    qs, qg = sample_requests(prim, 40, seed=4, joint_limits=robot.joint_limits)
+    with torch.no_grad():
+        ref = model._unprojected(qs, qg, robot) * model._statics(qs.dtype, qs.device)["free_f"]
+        torch.testing.assert_close(model._fused_unprojected(qs, qg, robot), ref, atol=1e-12, rtol=0)
+        if conditioned:   # (B, F) features: the same as the robot's
+            f = robot_features(robot, qs.dtype).expand(40, -1)
+            torch.testing.assert_close(model._fused_unprojected(qs, qg, f), ref, atol=1e-12, rtol=0)
+        w = model.initial_weights(qs, qg, robot)
+        torch.testing.assert_close(w, model.weights_from_normalised(model.normalised_weights(qs, qg, robot), qs),
+                                   atol=1e-12, rtol=0)
+        model.net[0].bias.add_(0.1)      # the folded copy follows the parameters
+    assert not torch.allclose(model.initial_weights(qs, qg, robot), w)
+
+
+def test_amortized_data_cache_is_extended_not_recomputed(prim, tmp_path, monkeypatch):
+    path, cache = tmp_path / "p.pt", str(tmp_path / "c.pt")
+    prim.save(path)
+    AmortizedData(str(path), robots=["humanoid2", "kibo"], n_train=3, n_val=2, cache=cache).setup("fit")
+    solved = []
+    orig = AmortizedData._solve
+    monkeypatch.setattr(AmortizedData, "_solve", lambda self, seed, n, start=0: solved.append((seed, n, start))
+                        or orig(self, seed, n, start))
+    big = AmortizedData(str(path), robots=["humanoid2", "kibo"], n_train=5, n_val=2, cache=cache)
+    big.setup("fit")
+    assert solved == [(0, 5, 3)]          # only requests 3, 4 of each robot (the validation set reused)
+    fresh = AmortizedData(str(path), robots=["humanoid2", "kibo"], n_train=5, n_val=2)
+    fresh.setup("fit")
+    for k in ("q_start", "q_goal", "robot"):
+        assert torch.equal(big._sets["train"][k], fresh._sets["train"][k])
+    torch.testing.assert_close(big._sets["train"]["log_likelihood"], fresh._sets["train"]["log_likelihood"],
+                               atol=1e-6, rtol=0)
+    solved.clear()
+    small = AmortizedData(str(path), robots=["humanoid2", "kibo"], n_train=2, n_val=1, cache=cache)
+    small.setup("fit")                      # a subset: nothing solved, the larger cache kept
+    assert solved == [] and small._sets["train"]["q_start"].shape == (4, 4)
+    assert torch.equal(small._sets["train"]["q_start"][2:], fresh._sets["train"]["q_start"][5:7])
+    assert torch.load(cache, weights_only=True)["train"]["q_start"].shape == (10, 4)
+
+
+def test_init_from_starts_a_fit_from_a_checkpoints_network(prim, tmp_path):
+    src = AmortizedGenerator(prim, "humanoid2", hidden=8)
+    _randomise(src, 0.3, seed=7)
+    ck = tmp_path / "a.ckpt"
+    torch.save({"state_dict": src.state_dict()}, ck)
+    model = AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=str(ck))
+    model.setup("fit")
+    for p_, q_ in zip(model.net.parameters(), src.net.parameters()):
+        assert torch.equal(p_, q_)
+    with pytest.raises(tm.errors.ParameterError, match="init_from"):
+        AmortizedGenerator(prim, "humanoid2", hidden=16, init_from=str(ck)).setup("fit")   # another shape
+    with pytest.raises(tm.errors.ParameterError, match="init_from"):
+        AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=str(tmp_path / "missing.ckpt")).setup("fit")
+    with pytest.raises(tm.errors.ParameterError, match="init_from"):
+        AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=3)

@@ -49,34 +49,72 @@ def robot_features(robot, dtype=None) -> torch.Tensor:
     return f if dtype is None else f.to(dtype)
 
 
-def _project(u, st, r, s_lo, s_hi):
+def _project(u, st, r, s_lo, s_hi, masked: bool = False):
     """Exact projection of u (B, J, p) onto box ∩ hyperplane ∩ slab, per (request, joint).
 
     A convex set's nearest point is also the nearest point of any convex superset containing it, so: the
     closed-form projection onto the hyperplane (masked components held at 0) where it lies in the box;
-    the breakpoint projection onto box ∩ hyperplane (closed form, no iteration) for the (request, joint)
+    the breakpoint projection onto box ∩ hyperplane (:func:`_breakpoint_rows`) for the (request, joint)
     pairs where it does not; and where that point leaves the offset slab (rare: the slab is wide) the
-    iterative :func:`torchmove.generation.projection.project_box_hyperplane_slab`."""
-    a, g, lo, hi = st["a_u"], st["g_u"], st["lo_u"], st["hi_u"]
-    free = hi > lo
-    af = torch.where(free, a, torch.zeros_like(a))
-    y = torch.where(free, u, torch.zeros_like(u))
-    aa = (af * af).sum(-1)                                                  # (J,)
-    x = y - (((af * y).sum(-1) - r) / aa.clamp(min=torch.finfo(u.dtype).tiny))[..., None] * af
-    inbox = ((x >= lo) & (x <= hi)).all(-1) & (aa > 0)
+    iterative :func:`torchmove.generation.projection.project_box_hyperplane_slab`. ``masked``: u is already 0
+    in the masked components (the fused inference network's output)."""
+    a, lo, hi, af = st["a_u"], st["lo_u"], st["hi_u"], st["af_u"]
+    B, J, p = u.shape
+    y = u if masked else u * st["free_f"]
+    coef = ((y.reshape(B, J * p) @ st["af_bd"]) - r) * st["inv_aa"]                 # (B, J): (af·y − r) / |af|²
+    x = torch.addcmul(y, coef[..., None], af, value=-1.0)
+    inbox = ((x >= lo) & (x <= hi)).all(-1) & st["has_a"]
     if not bool(inbox.all()):
-        bi, ji = (~inbox).nonzero(as_tuple=True)
-        xb, _, _ = _project_box_hyperplane(y[bi, ji], a[ji], r[bi, ji], lo[ji], hi[ji])
-        x = x.index_put((bi, ji), xb)
-    gx = (g * x).sum(-1)
+        k = (~inbox).view(-1).nonzero()[:, 0]                                        # flat (request, joint)
+        c = st["bp_t"].index_select(1, k.remainder(J)).view(4, p, -1)               # a, 1/a, hi, lo
+        xb = _breakpoint_rows(y.reshape(B * J, p).index_select(0, k).t().contiguous(), c[0], c[1],
+                              r.reshape(-1).index_select(0, k), c[2:4])
+        x = x.reshape(B * J, p).index_copy(0, k, xb.t()).view(B, J, p)
+    gx = x.reshape(B, J * p) @ st["g_bd"]
     tol = _slab_tol(u.dtype) * (1.0 + s_lo.abs().clamp(max=1e300) + s_hi.abs().clamp(max=1e300))
     ok = (gx >= s_lo - tol) & (gx <= s_hi + tol)
     if bool(ok.all()):
         return x
     bi, ji = (~ok).nonzero(as_tuple=True)
+    g = st["g_u"]
     sub = project_box_hyperplane_slab(y[bi, ji], a[ji], r[bi, ji], g[ji], s_lo[bi, ji], s_hi[bi, ji], lo[ji],
                                       hi[ji]).x
     return x.index_put((bi, ji), sub)
+
+
+def _breakpoint_rows(y, a, inv_a, r, hl):
+    """Projection of n points onto {x : a·x = r, lo <= x <= hi}, in columns (the n axis innermost, so every
+    op runs over it): y, a, inv_a = 1 / a (0 where a = 0) (p, n); r (n,); hl (2, p, n) = (hi, lo).
+
+    x(λ) = clip(y − λ a, lo, hi), and a·x(λ) is non-increasing in λ and linear between the breakpoints
+    (where a coordinate reaches a bound), so λ* interpolates between the largest breakpoint with a·x >= r
+    and the smallest with a·x < r (no sort); where r is outside a·x's range, the nearer end (best effort).
+    Two polish steps spread the rounding residual over the free coordinates. Returns x (p, n)."""
+    p, n = y.shape
+    hi, lo = hl[0], hl[1]
+    b = ((y - hl) * inv_a).reshape(2 * p, n)                                        # breakpoints
+    xs = torch.clamp(y - b[:, None, :] * a, lo, hi)                                 # (2p, p, n): x(b)
+    S = (xs * a).sum(1)                                                             # (2p, n): a·x(b)
+    above = S >= r
+    lam_lo, i_lo = torch.where(above, b, -math.inf).max(0)
+    lam_hi, i_hi = torch.where(above, math.inf, b).min(0)
+    cnt = above.sum(0)
+    has_lo, has_hi = cnt > 0, cnt < 2 * p
+    both = has_lo & has_hi
+    l0 = torch.where(has_lo, lam_lo, lam_hi)
+    l1 = torch.where(has_hi, lam_hi, lam_lo)
+    S_lo, S_hi = S.gather(0, i_lo[None])[0], S.gather(0, i_hi[None])[0]
+    den = torch.where(both, S_lo - S_hi, 1.0)                                       # > 0 where both
+    t = torch.where(both, (S_lo - r) / den, 0.0).clamp(0.0, 1.0)
+    x = torch.clamp(y - torch.lerp(l0, l1, t) * a, lo, hi)
+    tiny = torch.finfo(y.dtype).tiny
+    for _ in range(2):
+        af = a * ((x > lo) & (x < hi))
+        n2 = (af * af).sum(0)
+        ok = n2 > tiny
+        step = torch.where(ok, (r - (a * x).sum(0)) / torch.where(ok, n2, 1.0), 0.0)
+        x = torch.clamp(x + step * af, lo, hi)
+    return x
 
 
 def _slab_tol(dtype) -> float:
@@ -102,15 +140,17 @@ class AmortizedGenerator(LightningModule):
         pretrain_epochs: the first epochs train on the distillation loss alone (squared error of the
             unprojected prediction to the target u: no projection, no likelihood; cheap).
         inference_dtype: the network's dtype in :meth:`initial_weights` / :meth:`evaluate` ("float32": a
-            float32 copy of the trained network; the interpolation, projection and offsets stay in the
-            request's dtype, so the boundary values and the box stay exact).
+            float32 copy of the trained network; the projection and offsets stay in the request's dtype, so
+            the boundary values and the box stay exact).
+        init_from: a checkpoint of a network of the same shape whose weights start this fit (fine-tuning with
+            a new schedule or loss; read in :meth:`setup` of a fit, so a loaded checkpoint never needs it).
     """
 
     def __init__(self, primitive, robot="humanoid2", hidden: int = 128, delta: float = 0.3,
                  limit_weight: float = 100.0, lr: float = 1e-3, depth: int = 2, condition_on_robot: bool = False,
                  distill_weight: float = 0.0, likelihood_weight: float = 1.0, robots: Optional[Sequence] = None,
                  dtype: str = "float64", output: str = "tangent", pretrain_epochs: int = 0,
-                 inference_dtype: str = "float32"):
+                 inference_dtype: str = "float32", init_from: Optional[str] = None):
         require_lightning()
         super().__init__()
         if not (isinstance(primitive, str) or hasattr(primitive, "basis")):
@@ -143,7 +183,11 @@ class AmortizedGenerator(LightningModule):
             raise ParameterError(f"pretrain_epochs is {pretrain_epochs!r}; expected an integer >= 0")
         self.output, self.pretrain_epochs = output, int(pretrain_epochs)
         self.inference_dtype = as_dtype(inference_dtype)
+        if init_from is not None and not isinstance(init_from, (str, os.PathLike)):
+            raise ParameterError(f"init_from is {type(init_from).__name__}; expected a checkpoint path or None")
+        self.init_from = None if init_from is None else str(init_from)
         self._fast = None
+        self._fused = None
         J, p = len(primitive.joint_names), int(primitive.basis.n_components)
         self.J, self.p = J, p
         dt = primitive.dtype
@@ -181,6 +225,17 @@ class AmortizedGenerator(LightningModule):
             w = basis.interpolate(torch.cat([z, one, z]), torch.cat([z, z, one])).to(dtype)[..., : self.p]
             u = torch.where(free, w / P.scale, torch.zeros_like(w))
             st.update(u_c=u[0], u_ks=u[1] - u[0], u_kg=u[2] - u[0])
+            # the projection's per-joint factors
+            a = P.a_u
+            af = torch.where(free, a, torch.zeros_like(a))
+            aa = (af * af).sum(-1)
+            st.update(s_hi_c=st["mean0"] + st["o_hi"], s_lo_c=st["mean0"] + st["o_lo"])
+            bd = lambda v: torch.block_diag(*v[:, :, None])   # noqa: E731  (J, p) -> (J p, J): per-joint dots
+            st.update(free_f=free.to(dtype), af_bd=bd(af), g_bd=bd(P.g_u), a_t=P.a_u.t().contiguous())
+            st.update(free_u=free, af_u=af, has_a=aa > 0, inv_aa=torch.where(aa > 0, 1.0 / aa, torch.zeros_like(aa)),
+                      inv_a_t=torch.where(a != 0, 1.0 / torch.where(a != 0, a, torch.ones_like(a)), torch.zeros_like(a)).t().contiguous())
+            # per joint, in columns, what the breakpoint projection reads: a, 1 / a, hi, lo
+            st["bp_t"] = torch.cat([st["a_t"], st["inv_a_t"], P.hi_u.t(), P.lo_u.t()]).contiguous()
             self._static = (key, st)
         return self._static[1]
 
@@ -213,12 +268,12 @@ class AmortizedGenerator(LightningModule):
             z = (st["N"] * z[..., None, :]).sum(-1)
         return u0 + z
 
-    def _project_requests(self, y, q_start, q_goal):
+    def _project_requests(self, y, q_start, q_goal, masked: bool = False):
         st = self._statics(q_start.dtype, q_start.device)
         r = q_goal - q_start - st["dmean"]
-        s_lo = q_start - st["mean0"] - st["o_hi"]
-        s_hi = q_start - st["mean0"] - st["o_lo"]
-        return _project(y, st, r, s_lo, s_hi)
+        s_lo = q_start - st["s_hi_c"]
+        s_hi = q_start - st["s_lo_c"]
+        return _project(y, st, r, s_lo, s_hi, masked)
 
     def normalised_weights(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None) -> torch.Tensor:
         """u (B, J, p): box-normalised component weights, exactly on box ∩ goal hyperplane ∩ offset slab
@@ -232,8 +287,7 @@ class AmortizedGenerator(LightningModule):
         """The network in ``inference_dtype`` (a copy, remade when the parameters change)."""
         if self.inference_dtype == next(self.net.parameters()).dtype:
             return self.net
-        params = list(self.net.parameters())
-        key = tuple((p_.data_ptr(), p_._version, p_.device) for p_ in params)
+        key = self._param_key()
         if self._fast is None or self._fast[0] != key:
             import copy
 
@@ -242,6 +296,70 @@ class AmortizedGenerator(LightningModule):
                 p_.requires_grad_(False)
             self._fast = (key, fast)
         return self._fast[1]
+
+    def _param_key(self):
+        return tuple((p_.data_ptr(), p_._version, p_.device) for p_ in self.net.parameters())
+
+    @torch.no_grad()
+    def _fused_net(self, dtype, device):
+        """The inference network with its affine neighbours folded in, in ``inference_dtype``:
+        first layer W1 ((x − mean) / std) + b1 on the raw (q_start, q_goal); last layer D (Wo h + bo) with D
+        the tangent basis (block-diagonal; identity for ``output="full"``); and eq. (4)'s interpolation u0 as
+        one matrix on the raw (q_start, q_goal) (in the request's dtype); the masked components' rows zero.
+        Remade when the parameters change."""
+        key = (self._param_key(), dtype, device)
+        if self._fused is not None and self._fused[0] == key:
+            return self._fused[1]
+        st = self._statics(dtype, device)
+        J, p, wdt = self.J, self.p, self.net[0].weight.dtype
+        lin = [m for m in self.net if isinstance(m, nn.Linear)]
+        W1, b1 = lin[0].weight.to(device), lin[0].bias.to(device)
+        mean, std = self.in_mean.to(device, wdt), self.in_std.to(device, wdt)
+        Wq = W1[:, : 2 * J] / std
+        first = (Wq.t(), b1 - Wq @ mean, W1[:, 2 * J:].t() if self.condition_on_robot else None)
+        hidden = [(m.weight.to(device).t(), m.bias.to(device)) for m in lin[1:-1]]
+        Wo, bo = lin[-1].weight.to(device), lin[-1].bias.to(device)
+        eye = torch.eye(p, dtype=wdt, device=device).expand(J, p, p)
+        D = torch.block_diag(*(st["N"].to(wdt) if self.output == "tangent" else eye))
+        keep = st["free_u"].reshape(-1).to(wdt)[:, None]                      # (J p, 1)
+        Wo, bo = keep * (D @ Wo), keep[:, 0] * (D @ bo)
+        S = torch.zeros(2 * J, J * p, dtype=wdt, device=device)
+        for j in range(J):   # u0[j] = u_c[j] + q_start[j] u_ks[j] + q_goal[j] u_kg[j]
+            S[j, j * p:(j + 1) * p] = st["u_ks"][j].to(wdt)
+            S[J + j, j * p:(j + 1) * p] = st["u_kg"][j].to(wdt)
+        idt = self.inference_dtype
+        cast = lambda t: None if t is None else t.to(idt).contiguous()   # noqa: E731
+        # u0 stays in the request's dtype: an untrained network starts exactly where generate does
+        fused = {"first": tuple(cast(t) for t in first), "hidden": [(cast(W), cast(b)) for W, b in hidden],
+                 "out": (cast(Wo.t()), cast(bo)), "skip": (S.to(dtype), st["u_c"].reshape(-1).to(dtype))}
+        self._fused = (key, fused)
+        return fused
+
+    def _fused_unprojected(self, q_start, q_goal, robot=None):
+        """The unprojected prediction (B, J, p) in the request's dtype through :meth:`_fused_net` (no_grad)."""
+        f = self._fused_net(q_start.dtype, q_start.device)
+        idt = self.inference_dtype
+        xq = torch.cat([q_start, q_goal], -1)
+        x = xq.to(idt)
+        Wq, b1, Wf = f["first"]
+        if Wf is not None:
+            rb = robot if robot is not None else self.robot
+            if torch.is_tensor(rb):
+                rf = rb.to(device=x.device, dtype=idt)
+            else:
+                rf = robot_features(rb, idt).to(x.device)
+            if rf.dim() == 1:
+                h = torch.addmm(b1 + rf @ Wf, x, Wq)
+            else:
+                h = torch.addmm(b1, x, Wq).addmm_(rf.expand(x.shape[0], -1), Wf)
+        else:
+            h = torch.addmm(b1, x, Wq)
+        h = nn.functional.silu(h, inplace=True)
+        for W, b in f["hidden"]:
+            h = nn.functional.silu(torch.addmm(b, h, W), inplace=True)
+        Wo, bo = f["out"]
+        S, u_c = f["skip"]
+        return torch.addmm(u_c, xq, S).add_(torch.addmm(bo, h, Wo)).view(-1, self.J, self.p)
 
     def weights_from_normalised(self, u: torch.Tensor, q_start: torch.Tensor) -> torch.Tensor:
         """Full weights (B, J, p + 1): components u h and the offset that makes q(0) = q_start."""
@@ -261,8 +379,8 @@ class AmortizedGenerator(LightningModule):
             qs, qg = qs[None], qg[None]
         self._check_requests(qs, qg)
         with torch.no_grad():   # not inference_mode: the cached constraint data also serve training
-            y = self._unprojected(qs, qg, robot, net=self._inference_net())
-            return self.weights_from_normalised(self._project_requests(y, qs, qg), qs)
+            y = self._fused_unprojected(qs, qg, robot)
+            return self.weights_from_normalised(self._project_requests(y, qs, qg, masked=True), qs)
 
     def forward(self, q_start: torch.Tensor, q_goal: torch.Tensor, robot=None):
         """Trajectories (B, M, J), full weights (B, J, p+1) and the generation problem (limits of ``robot``)."""
@@ -289,6 +407,19 @@ class AmortizedGenerator(LightningModule):
                 "feasible": (viol <= tol) & torch.isfinite(ll), "weights": w}
 
     # ---------------------------------------------------------------- training
+    def setup(self, stage: str) -> None:
+        if stage != "fit" or self.init_from is None:
+            return
+        if not os.path.isfile(self.init_from):
+            raise ParameterError(f"init_from is {self.init_from!r}: no such checkpoint file")
+        state = torch.load(self.init_from, map_location="cpu", weights_only=False)["state_dict"]
+        net = {k[len("net."):]: v for k, v in state.items() if k.startswith("net.")}
+        try:
+            self.net.load_state_dict(net)
+        except RuntimeError as e:
+            raise ParameterError(f"init_from {self.init_from!r}: its network does not match this one's shape "
+                                 f"(hidden, depth, condition_on_robot): {e}") from None
+
     def _loss(self, batch, stage: str):
         if isinstance(batch, (list, tuple)):
             batch = {"q_start": batch[0], "q_goal": batch[1]}
@@ -371,34 +502,59 @@ class AmortizedData(LightningDataModule):
         self.batch_size, self.delta, self.cache, self.dtype = int(batch_size), float(delta), cache, dtype
         self._sets = None
 
-    def _solve(self, seed: int, n: int) -> dict:
+    def _solve(self, seed: int, n: int, start: int = 0) -> dict:
+        """Requests start..n-1 of every robot (request i depends only on (seed, i)), solved by generate."""
         import torchmove as tm
 
         prim = load_primitive(self.primitive_spec, self.dtype)
         parts = []
         for k, name in enumerate(self.robots):
             rb = load_robot(name, self.dtype)
-            qs, qg = sample_requests(prim, n, seed=seed + 1000 * k, spread=self.spread, joint_limits=rb.joint_limits)
+            qs, qg = sample_requests(prim, np.arange(start, n), seed=seed + 1000 * k, spread=self.spread,
+                                     joint_limits=rb.joint_limits)
+            m = n - start
             res = tm.generate(prim, rb, qs, qg, delta=self.delta)
-            P = build_problem(prim.basis, qs, qg, rb.joint_limits[:, 0].expand(n, -1),
-                                 rb.joint_limits[:, 1].expand(n, -1), self.delta)
+            P = build_problem(prim.basis, qs, qg, rb.joint_limits[:, 0].expand(m, -1),
+                              rb.joint_limits[:, 1].expand(m, -1), self.delta)
             u = res.weights[..., :-1] / P.scale
-            parts.append({"q_start": qs, "q_goal": qg, "robot": torch.full((n,), k, dtype=torch.long), "u": u,
+            parts.append({"q_start": qs, "q_goal": qg, "robot": torch.full((m,), k, dtype=torch.long), "u": u,
                           "log_likelihood": res.log_likelihood, "request_steps": res.request_steps})
         return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
+
+    def _extend(self, old: dict, seed: int, n_old: int, n: int) -> dict:
+        """A cached set of n_old requests per robot extended to n (the first n_old kept, the rest solved)."""
+        if n <= n_old:
+            keep = torch.cat([torch.arange(k * n_old, k * n_old + n) for k in range(len(self.robots))])
+            return {key: v[keep] for key, v in old.items()}
+        new = self._solve(seed, n, start=n_old)
+        m = n - n_old
+        return {key: torch.cat([torch.cat([old[key][k * n_old:(k + 1) * n_old], new[key][k * m:(k + 1) * m]])
+                                for k in range(len(self.robots))]) for key in old}
+
+    def _key(self, n_train=None, n_val=None):
+        return repr((str(self.primitive_spec), self.robots, self.n_train if n_train is None else n_train,
+                     self.n_val if n_val is None else n_val, self.seed, self.spread, self.delta, self.dtype))
 
     def setup(self, stage: Optional[str] = None) -> None:
         if self._sets is not None:
             return
-        key = repr((str(self.primitive_spec), self.robots, self.n_train, self.n_val, self.seed, self.spread,
-                    self.delta, self.dtype))
+        key = self._key()
+        sets = None
         if self.cache and os.path.exists(self.cache):
             sets = torch.load(self.cache, weights_only=True)
-            if sets.get("key") == key:   # a cache of other settings is recomputed
+            if sets.get("key") == key:
                 self._sets = sets
                 return
-        self._sets = {"train": self._solve(self.seed, self.n_train), "val": self._solve(self.seed + 1, self.n_val),
-                      "key": key}
+        old = _cached_counts(sets.get("key")) if isinstance(sets, dict) else None
+        if old is not None and sets["key"] == self._key(*old):
+            # the same requests with other counts: reuse the solved prefix, solve only the new requests
+            self._sets = {"train": self._extend(sets["train"], self.seed, old[0], self.n_train),
+                          "val": self._extend(sets["val"], self.seed + 1, old[1], self.n_val), "key": key}
+            if self.n_train <= old[0] and self.n_val <= old[1]:
+                return   # a subset: the larger cache stays as it is
+        else:   # a cache of other settings is recomputed
+            self._sets = {"train": self._solve(self.seed, self.n_train), "val": self._solve(self.seed + 1, self.n_val)}
+        self._sets["key"] = key
         if self.cache:
             os.makedirs(os.path.dirname(os.path.abspath(self.cache)), exist_ok=True)
             torch.save(self._sets, self.cache)
@@ -415,6 +571,17 @@ class AmortizedData(LightningDataModule):
 
     def val_dataloader(self):
         return self._loader("val", False)
+
+
+def _cached_counts(key):
+    """(n_train, n_val) of a cache key (the repr of AmortizedData's settings), or None."""
+    import ast
+
+    try:
+        k = ast.literal_eval(key)
+        return int(k[2]), int(k[3])
+    except (ValueError, SyntaxError, TypeError, IndexError):
+        return None
 
 
 class _DictDataset(torch.utils.data.Dataset):
