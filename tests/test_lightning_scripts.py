@@ -62,6 +62,27 @@ def test_train_amortized_script(kind, tmp_path, primitive_files):
     assert "val/loss" in metrics and "val/gap_median" in metrics
 
 
+@pytest.mark.parametrize("kind", ["hand_raise", "multi_robot"])
+def test_train_amortized_finetune_stage(kind, tmp_path, primitive_files):
+    """Stage 2 (amortized_KIND_finetune.yaml) starts from stage 1's network on the same (extended) cache."""
+    main = _script("train_amortized.py")["main"]
+    common = [f"--data.primitive={primitive_files['hand_raise']}", "--data.n_val=4", "--data.batch_size=6",
+              f"--data.cache={tmp_path / 'c.pt'}", "--trainer.max_epochs=1"]
+    s1, s2 = tmp_path / "s1", tmp_path / "s2"
+    main(["fit", "--config", str(CONFIGS / f"amortized_{kind}.yaml"), "--data.n_train=6", *common,
+          f"--trainer.default_root_dir={s1}", f"--trainer.logger.init_args.save_dir={s1}"])
+    ck1 = next(s1.rglob("*.ckpt"))
+    cli = main(["fit", "--config", str(CONFIGS / f"amortized_{kind}_finetune.yaml"), "--data.n_train=8", *common,
+                f"--model.init_from={ck1}", f"--trainer.default_root_dir={s2}",
+                f"--trainer.logger.init_args.save_dir={s2}"])
+    assert cli.model.init_from == str(ck1) and cli.model.likelihood_weight == 2.0
+    model = tm.lightning.AmortizedGenerator.load_from_checkpoint(str(next(s2.rglob("*.ckpt"))), map_location="cpu")
+    stage1 = tm.lightning.AmortizedGenerator.load_from_checkpoint(str(ck1), map_location="cpu")
+    assert not torch.equal(model.net[0].weight, stage1.net[0].weight)   # trained on from stage 1
+    n_robots = len(model.robots)
+    assert torch.load(tmp_path / "c.pt", weights_only=True)["train"]["q_start"].shape[0] == 8 * n_robots
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_generate_script_config(kind, tmp_path, primitive_files):
     index = tm.lightning.generate_many(CONFIGS / f"generate_{kind}.yaml",
