@@ -32,7 +32,7 @@ from .loss import NaturalnessLoss
 from .requests import sample_requests
 
 from ..generation.problem import build_problem
-from ..generation.projection import _project_box_hyperplane, project_box_hyperplane_slab
+from ..generation.projection import project_box_hyperplane_slab
 
 __all__ = ["AmortizedGenerator", "AmortizedData", "robot_features"]
 
@@ -140,8 +140,9 @@ class AmortizedGenerator(LightningModule):
         pretrain_epochs: the first epochs train on the distillation loss alone (squared error of the
             unprojected prediction to the target u: no projection, no likelihood; cheap).
         inference_dtype: the network's dtype in :meth:`initial_weights` / :meth:`evaluate` ("float32": a
-            float32 copy of the trained network; the projection and offsets stay in the request's dtype, so
-            the boundary values and the box stay exact).
+            float32 copy of the trained network with its affine neighbours folded in, :meth:`_fused_net`;
+            the interpolation, projection and offsets stay in the request's dtype, so the boundary values
+            and the box stay exact).
         init_from: a checkpoint of a network of the same shape whose weights start this fit (fine-tuning with
             a new schedule or loss; read in :meth:`setup` of a fit, so a loaded checkpoint never needs it).
     """
@@ -186,7 +187,6 @@ class AmortizedGenerator(LightningModule):
         if init_from is not None and not isinstance(init_from, (str, os.PathLike)):
             raise ParameterError(f"init_from is {type(init_from).__name__}; expected a checkpoint path or None")
         self.init_from = None if init_from is None else str(init_from)
-        self._fast = None
         self._fused = None
         J, p = len(primitive.joint_names), int(primitive.basis.n_components)
         self.J, self.p = J, p
@@ -232,8 +232,9 @@ class AmortizedGenerator(LightningModule):
             st.update(s_hi_c=st["mean0"] + st["o_hi"], s_lo_c=st["mean0"] + st["o_lo"])
             bd = lambda v: torch.block_diag(*v[:, :, None])   # noqa: E731  (J, p) -> (J p, J): per-joint dots
             st.update(free_f=free.to(dtype), af_bd=bd(af), g_bd=bd(P.g_u), a_t=P.a_u.t().contiguous())
+            inv_a = torch.where(a != 0, 1.0 / torch.where(a != 0, a, torch.ones_like(a)), torch.zeros_like(a))
             st.update(free_u=free, af_u=af, has_a=aa > 0, inv_aa=torch.where(aa > 0, 1.0 / aa, torch.zeros_like(aa)),
-                      inv_a_t=torch.where(a != 0, 1.0 / torch.where(a != 0, a, torch.ones_like(a)), torch.zeros_like(a)).t().contiguous())
+                      inv_a_t=inv_a.t().contiguous())
             # per joint, in columns, what the breakpoint projection reads: a, 1 / a, hi, lo
             st["bp_t"] = torch.cat([st["a_t"], st["inv_a_t"], P.hi_u.t(), P.lo_u.t()]).contiguous()
             self._static = (key, st)
@@ -282,20 +283,6 @@ class AmortizedGenerator(LightningModule):
         ``robot``: a Robot, or (B, 3 J + 1) / (3 J + 1,) :func:`robot_features` (conditioned networks)."""
         self._check_requests(q_start, q_goal)
         return self._project_requests(self._unprojected(q_start, q_goal, robot), q_start, q_goal)
-
-    def _inference_net(self):
-        """The network in ``inference_dtype`` (a copy, remade when the parameters change)."""
-        if self.inference_dtype == next(self.net.parameters()).dtype:
-            return self.net
-        key = self._param_key()
-        if self._fast is None or self._fast[0] != key:
-            import copy
-
-            fast = copy.deepcopy(self.net).to(self.inference_dtype).eval()
-            for p_ in fast.parameters():
-                p_.requires_grad_(False)
-            self._fast = (key, fast)
-        return self._fast[1]
 
     def _param_key(self):
         return tuple((p_.data_ptr(), p_._version, p_.device) for p_ in self.net.parameters())
