@@ -165,7 +165,15 @@ def main(a):
            "quantity (<= 0.02); LL = log-likelihood under the (unchanged) HMM, training range = the human "
            "demonstrations'; p = components per moving joint; overshoot = the largest limit violation of "
            "the demonstrations projected onto the retargeted basis (rad); not ok = the statuses of the "
-           "infeasible or widened requests (count).", ""]
+           "infeasible or widened requests (count); above replay = the fraction of the demonstrations' own "
+           "requests whose generated LL exceeds that demonstration's retargeted replay (paired).", "",
+           "Joint limits are exact: a request that ends past a limit is moved to the nearest point (per joint, "
+           "in the normalised weights) meeting the limits with the box, boundary values and offset bound (a "
+           "small QP, `torchmove.generation.limit_repair`), and optimised on from there inside that set.", "",
+           "Where the human's hand path lies outside what the arm can reach within its limits (floor > 0: "
+           "G1 and iCub hand raise, iCub DHP19), even the retargeted replay scores far below the training "
+           "range under the human's (unchanged) HMM, and no generator can put the median inside it; there "
+           "the bar is the generated LL above the replay.", ""]
     for name, (robot, R) in arms.items():
         Rm = torch.eye(3, dtype=torch.float64) if R is None else R
         rows, rets = [], {}
@@ -187,6 +195,8 @@ def main(a):
                     bad[st] = bad.get(st, 0) + 1
             ll = res.log_likelihood.detach()
             tl = prim.training_log_likelihood
+            n_own = min(replay.numel(), ll.numel())
+            above = (ll[:n_own].double() > replay[:n_own].double()).double().mean()
             rets[mv] = (prim, r, res)
             info = r.info["retarget"]
             rows.append([mv, f"{float(res.feasible.double().mean()) * 100:.1f} %",
@@ -196,14 +206,15 @@ def main(a):
                          f"{float(err.median()):.4f}", f"{float(floor.median()):.4f}",
                          f"{float((err - floor).median()):.4f}",
                          f"{float(tl.min()):.1f} .. {float(tl.max()):.1f}", f"{float(replay.median()):.1f}",
-                         f"{float(ll.median()):.1f}", f"{t_ret:.1f}", f"{1000 * t_gen / qs.shape[0]:.1f}"])
+                         f"{float(ll.median()):.1f}", f"{float(above) * 100:.0f} %",
+                         f"{t_ret:.1f}", f"{1000 * t_gen / qs.shape[0]:.1f}"])
             print(name, rows[-1], flush=True)
         out += [f"## {name}: `{robot.name}`, {robot.dof} joints, reach {robot.reach:.3f} m", "",
                 f"Arm joints (matched): {rt.arm_joints(robot)}; held: "
                 f"{[n for n in robot.joint_names if n not in rt.arm_joints(robot)]}.", "",
                 "| movement | feasible | not ok | p | overshoot (rad) | max boundary err (rad) | max limit viol. (rad) | "
                 "hand error | floor | excess (median) | training LL range | retargeted replay LL (median) | "
-                "generated LL (median) | retarget s | ms / request |", "|" + "---|" * 15]
+                "generated LL (median) | above replay | retarget s | ms / request |", "|" + "---|" * 16]
         out += ["| " + " | ".join(r_) + " |" for r_ in rows]
         fig_path = Path(a.write).parent / f"real_robots_{name}.png"
         fig_path.parent.mkdir(parents=True, exist_ok=True)

@@ -102,11 +102,15 @@ def test_limits_violated_reason_says_no_movement_in_the_box_meets_them():
     assert float(res.limit_violation[1]) >= lv - 1e-9
 
 
-def test_limits_violated_reason_names_a_miss_when_a_movement_in_the_box_meets_them():
-    """Cut the optimiser short (steps=2) on requests the LP says are feasible: the reason says it missed."""
+def test_limits_violated_reason_names_a_miss_when_a_movement_in_the_box_meets_them(monkeypatch):
+    """Cut the optimiser short (steps=2, the exact limit repair switched off) on requests the LP says are
+    feasible: the reason says it missed."""
+    import torchmove.generation.optim.quasi_newton as qn
     prim, robot = FakePrimitive(), FakeRobot()
     _, qs, qg, lim, prob = _fake_problem(11, B=8, width=1.0)
-    res = generate(prim, robot, qs, qg, joint_limits=lim, steps=2)
+    with monkeypatch.context() as mp:
+        mp.setattr(qn, "_repair", lambda *a, **k: None)
+        res = generate(prim, robot, qs, qg, joint_limits=lim, steps=2)
     lv = least_violation(prob).amax(-1)
     bad = [b for b, s in enumerate(res.status) if s == "limits_violated"]
     assert bad, "steps=2 should leave some request violated"
@@ -119,6 +123,11 @@ def test_limits_violated_reason_names_a_miss_when_a_movement_in_the_box_meets_th
     # with its default step cap the optimiser finds them
     full = generate(prim, robot, qs, qg, joint_limits=lim)
     assert bool((full.limit_violation[lv <= 1e-9] <= feasibility_tol(F64)).all())
+    # and with the repair even steps=2 meets them exactly wherever the LP says a movement in the box does
+    short = generate(prim, robot, qs, qg, joint_limits=lim, steps=2)
+    ok = lv <= 1e-9
+    assert bool((short.limit_violation[ok] <= 1e-9).all()), short.limit_violation[ok]
+    assert float(short.boundary_error.max()) <= 1e-9
 
 
 def _requests(q, lim, B, seed, noise):

@@ -79,6 +79,18 @@ class Problem:
     dq_goal: Optional[torch.Tensor] = None    # (B, J) dq/dt at t = 1
     box_scale: Optional[torch.Tensor] = None   # (B,) factor widening each request's weight box (None: 1)
 
+    def rows_of(self, idx: torch.Tensor) -> "Problem":
+        """The problem of the requests idx (A,) alone (every per-request field sliced; shared ones kept)."""
+        B = self.r.shape[0]
+        kw = {}
+        for f in self.__dataclass_fields__:
+            v = getattr(self, f)
+            per_request = torch.is_tensor(v) and v.dim() > 0 and v.shape[0] == B and f not in _SHARED
+            if f == "N":
+                per_request = v.dim() == 4
+            kw[f] = v[idx] if per_request else v
+        return Problem(**kw)
+
     def box(self, idx: Optional[torch.Tensor] = None):
         """The weight box (lo, hi) in u of the requests idx: (J, p) each, or (A, J, p) once widened."""
         if self.box_scale is None:
@@ -190,6 +202,9 @@ class Problem:
         c = u * self.scale
         off = self.q_start - self.mean0 - (c * self.comp0).sum(-1)
         return torch.cat([c, off[..., None]], -1)
+
+
+_SHARED = ("base", "D", "scale", "lo_u", "hi_u", "a_u", "g_u", "mean0", "comp0", "via_t")
 
 
 def build_problem(basis, q_start, q_goal, low, high, delta, via_t: Optional[torch.Tensor] = None,

@@ -60,6 +60,7 @@ from ..problem import feasibility_tol
 from .best import BestIterate, OptimiseOutput
 from .kkt import active_set, newton_step
 from .penalty import PENALTY_MAX, LimitPenalty
+from ..limit_repair import repair_limits
 
 __all__ = ["optimise_qn", "DEFAULT_STEPS", "FIRST_STEP"]
 
@@ -82,6 +83,7 @@ RADIUS_MIN = 1e-3    # smallest radius a shortened step sets
 RADIUS_GROWTH = 4.0  # radius growth after a full step that the radius cut
 FIRST_STEP = 0.5     # max-norm length of the first step without a curvature model (box is [-1, 1])
 AL_STALL = 0.9       # a multiplier update that leaves > this fraction of the violation has stalled
+CONTINUE_STEPS = 40  # evaluations of the continued optimisation after a joint-limit repair
 
 
 class _State:
@@ -117,7 +119,7 @@ class _State:
 def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], u0: torch.Tensor,
                 steps: int = DEFAULT_STEPS, lr: float = FIRST_STEP, tol: float = 1e-6,
                 feas_tol: Optional[float] = None, progress: bool = False, history_fn=None, curvature=None,
-                fused=None, hand=None) -> OptimiseOutput:
+                fused=None, hand=None, repair: bool = True) -> OptimiseOutput:
     """Projected BFGS with the augmented-Lagrangian joint-limit term, per request (see the module doc).
 
     Same arguments and result as :func:`torchmove.generation.optim.adam.optimise`; ``steps`` caps the
@@ -130,6 +132,9 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     ``hand``: a :class:`~torchmove.generation.optim.hand.HandPenalty` (task-space via-points) or None; its
     term shares the limit penalty's weight and multiplier-update points, and its violation (scaled to the
     feasibility tolerance) counts with the limits' one.
+    ``repair``: a request whose best iterate still violates the joint limits by more than the feasibility
+    tolerance is moved, joint by joint, to the nearest point that meets them together with the box, rows
+    and slab (:func:`~torchmove.generation.limit_repair.repair_limits`; not with task-space via-points).
     """
     B, J, p = u0.shape
     n = J * p
@@ -328,10 +333,43 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             idx = idx[~done[idx]]
     if bar is not None:
         bar.close()
+    if repair and hand is None:
+        _repair(problem, objective, fused, pen, best, empty, st.u, curvature)
     # a request that is still running at the step cap keeps its best iterate
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
     return OptimiseOutput(u=best.u, objective=best.objective, violation=best.violation, empty=empty,
                           converged=converged, steps=k, request_steps=req_steps, history=hist)
+
+
+def _repair(problem, objective, fused, pen, best, empty, last, curvature=None, continue_steps=CONTINUE_STEPS):
+    """Exact joint limits for the requests whose best iterate violates them beyond the feasibility
+    tolerance: the nearest point of the whole constraint set (per violating joint) to the last iterate
+    ``last`` (B, J, p) (the optimiser's own end point; the least-violation iterate can be a much worse
+    early one) and to the best iterate, each evaluated once and offered to the best iterate (a feasible
+    point wins over every infeasible one, then the objective)."""
+    rows = (~best.feasible & ~empty).nonzero().flatten()
+    if rows.numel() == 0:
+        return
+    for start in (last[rows], best.u[rows].clone()):
+        u_r, moved = repair_limits(problem, start, rows)
+        sel = moved.any(-1).nonzero().flatten()
+        if sel.numel() == 0:
+            continue
+        ri = rows[sel]
+        obj, _, _, _, viol = _evaluate(problem, objective, fused, pen, u_r[sel], ri, pen.w[ri])
+        best.update(ri, u_r[sel], obj.detach(), viol)
+    # continued optimisation from the repaired points inside the whole set: every trial point is
+    # projected onto it (the nearest point meeting the limits too), so every iterate meets them
+    ri = rows[best.feasible[rows]]
+    if continue_steps <= 0 or ri.numel() == 0:
+        return
+    sub = problem.rows_of(ri)
+    sub.exact_limits = True
+    obj_sub = None if objective is None else (lambda q, i: objective(q, ri[i]))
+    cur_sub = None if curvature is None else (lambda u, i: curvature(u, ri[i]))
+    out = optimise_qn(sub, obj_sub, best.u[ri].clone(), steps=continue_steps, fused=fused, repair=False,
+                      curvature=cur_sub)
+    best.update(ri, out.u, out.objective, out.violation)
 
 
 def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
@@ -459,10 +497,12 @@ def _project_trial(problem, y, idx):
         Ey = E * y[..., None, :]
         ok = ok & ((Ey.sum(-1) - e).abs() <= tol * (Ey.abs().sum(-1) + e.abs() + 1.0)).all(-1)
     rows = (~ok.all(-1)).nonzero().flatten()
-    if rows.numel() == 0:
-        return y
-    out = y.clone()
-    out[rows] = problem.project(y[rows], idx[rows]).x
+    out = y
+    if rows.numel() > 0:
+        out = y.clone()
+        out[rows] = problem.project(y[rows], idx[rows]).x
+    if getattr(problem, "exact_limits", False):   # the continued optimisation after a limit repair
+        out = repair_limits(problem, out, idx)[0]
     return out
 
 
