@@ -846,3 +846,25 @@ def test_generation_through_the_pk_kernel():
     assert out[0].feasible.all() and out[1].feasible.all()
     torch.testing.assert_close(out[1].log_likelihood, out[0].log_likelihood, atol=1e-7, rtol=0)
     torch.testing.assert_close(out[1].q, out[0].q, atol=1e-7, rtol=0)
+
+
+@pytest.mark.parametrize("name", list(REAL))
+def test_fast_kernel_on_the_whole_real_arm_agrees_with_pk(name):
+    """The real arms as benchmarks/real_robots.py builds them (every joint to the end link, wrists included:
+    6-7 joints): they take the fast kernel (no pk fallback), and it agrees with pytorch-kinematics' FK to
+    1e-12 m in float64, gradients through the kernel contract included."""
+    import re
+    path, base, end, _ = real(name)
+    text = path.read_text()
+    if name == "icub":   # pytorch-kinematics trips on its <texture/> (as the benchmark, which strips them)
+        for tag in ("visual", "collision"):
+            text = re.sub(rf"<{tag}>.*?</{tag}>", "", text, flags=re.S)
+        text = re.sub(r"<material.*?</material>", "", text, flags=re.S)
+    fast, pkr = Robot.from_urdf(text, end, base), Robot.from_urdf(text, end, base, kernel="pk")
+    assert not fast.uses_pk and pkr.uses_pk and fast.dof >= 6 and fast.joint_names == pkr.joint_names
+    q = random_q(fast, 200, seed=5)
+    w = torch.randn(200, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    pf, gf = _contract(fast, q, w)
+    pp, gp = _contract(pkr, q, w)
+    assert (pf - pp).abs().max() <= 1e-12
+    assert (gf - gp).abs().max() <= 1e-12

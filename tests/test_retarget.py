@@ -230,8 +230,10 @@ def test_retarget_romeo_hand_raise_is_smooth_within_limits_and_generates(prim):
     floor = rt.hand_floor(prim.demonstrations, prim.demonstrator, robot, base_rotation=R, start=q)
     assert float((err - floor).median()) <= 0.02
     res = tm.generate(r, robot, q[:, 0], q[:, -1])
-    # 16 / 20 feasible (was 3 / 20): the rest end 1e-4..1e-2 rad beyond a limit (the optimiser's penalty)
-    assert float(res.feasible.double().mean()) >= 0.75
+    # limits that bind over most of the movement: the penalty alone left 4 / 20 requests 1e-4..1e-2 rad past
+    # a limit; the exact repair (limit_repair) meets them all
+    assert float(res.feasible.double().mean()) == 1.0, res.status
+    assert float(res.limit_violation.max()) <= 1e-4
     assert float(res.boundary_error.max()) <= 1e-9
     lo_ll = float(prim.training_log_likelihood.min())
     assert float(res.log_likelihood.median()) >= max(lo_ll, float(torch.tensor(info["replay_log_likelihood"]).median()))
