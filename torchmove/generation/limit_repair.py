@@ -22,7 +22,7 @@ import torch
 
 __all__ = ["repair_limits", "qp_box_rows_ineq"]
 
-MAX_ITER = 60
+MAX_ITER = 30          # Mehrotra converges in ~15 here; a row still short of the test at the cap is judged by its violation
 FRACTION = 0.995    # fraction-to-the-boundary of the interior-point step
 TOL = 1e-12         # residuals (rad / normalised weights) and mean complementarity at convergence
 
@@ -71,6 +71,7 @@ def repair_limits(problem, u: torch.Tensor, idx: torch.Tensor, margin: float = 0
     G = G * on[..., None].to(dtype)
     h = torch.where(on, h, torch.ones_like(h))                       # an unused row reads 0 <= 1
     x, ok = qp_box_rows_ineq(x0, E, e, G, h)
+    x = torch.where(torch.isfinite(x).all(-1, keepdim=True), x, x0)   # overflowing data (huge boxes): keep
     # back exactly onto box ∩ rows ∩ slab (a rounding-size move), then keep only what meets the limits
     u_new = u.clone()
     u_new[a_, j_] = x

@@ -234,7 +234,95 @@ def _slab_solve(y, a, r, g, s, sgn, lo, hi, max_iter):
     E = torch.stack([a, g], -2)
     e = torch.stack([r, s], -1)
     x, lam, empty = _project_box_rows(y, E, e, lo, hi, max(int(max_iter), 1))
-    return x, lam[:, 0], lam[:, 1], empty
+    mu = lam[:, 1]
+    lam = lam[:, 0]
+    big = 1e100   # data near the float range: the Newton system's products overflow or lose the solution
+    huge = ((y.abs().amax(-1) > big) | (r.abs() > big) | (s.abs() > big)
+            | (torch.maximum(lo.abs(), hi.abs()).amax(-1) > big))
+    bad = (huge | ~(torch.isfinite(x).all(-1) & torch.isfinite(lam) & torch.isfinite(mu))).nonzero().flatten()
+    if bad.numel() > 0:   # overflow (boxes near the float range): the scalar search on those rows
+        xb, lb, mb, eb = _slab_solve_scalar(y[bad], a[bad], r[bad], g[bad], s[bad], sgn[bad], lo[bad], hi[bad],
+                                            max_iter)
+        x, lam, mu, empty = x.clone(), lam.clone(), mu.clone(), empty.clone()
+        x[bad], lam[bad], mu[bad], empty[bad] = xb, lb, mb, eb
+    return x, lam, mu, empty
+
+
+def _slab_solve_scalar(y, a, r, g, s, sgn, lo, hi, max_iter):
+    """:func:`_slab_solve` by a scalar root search on the slab multiplier (bracketing, Illinois false
+    position, nested box ∩ hyperplane projections): slower, but safe where the two-row Newton iteration
+    overflows (boxes near the float range)."""
+    dtype = y.dtype
+    tiny = torch.finfo(dtype).tiny
+    tol = _tolerance(dtype) * ((g.abs() * torch.maximum(lo.abs(), hi.abs())).sum(-1) + s.abs() + 1.0)
+
+    def h(m):  # m = sgn * μ >= 0; returns sgn*(g·x(μ) − s), non-increasing in m
+        xm, lm, _ = _project_box_hyperplane(y - (sgn * m).unsqueeze(-1) * g, a, r, lo, hi)
+        return sgn * ((g * xm).sum(-1) - s), xm, lm
+
+    m_lo = torch.zeros_like(s)
+    h_lo, _, _ = h(m_lo)                                      # > 0 by construction
+    gg = (g * g).sum(-1).clamp(min=tiny)
+    m_hi = (h_lo.abs() / gg).clamp(min=tiny)
+    h_hi, _, _ = h(m_hi)
+    for _ in range(200):                                      # bracket by doubling
+        grow = h_hi > 0
+        if not bool(grow.any()):
+            break
+        m_lo = torch.where(grow, m_hi, m_lo)
+        h_lo = torch.where(grow, h_hi, h_lo)
+        m_hi = torch.where(grow, 2 * m_hi, m_hi)
+        h_hi_new, _, _ = h(m_hi)
+        h_hi = torch.where(grow, h_hi_new, h_hi)
+        if bool((m_hi > 1e200).all()):
+            break
+    empty = h_hi > tol                                        # slab unreachable on box ∩ hyperplane
+    # Illinois false position on [m_lo, m_hi] with h_lo > 0 >= h_hi
+    side = torch.zeros_like(s)
+    m = m_hi.clone()
+    hm = h_hi.clone()
+    for _ in range(max_iter):
+        done = (hm.abs() <= tol) | empty
+        if bool(done.all()):
+            break
+        den = h_lo - h_hi
+        mid = 0.5 * (m_lo + m_hi)
+        fp = torch.where(den > tiny, m_hi - h_hi * (m_hi - m_lo) / torch.where(den > tiny, den, torch.ones_like(den)), mid)
+        bad = ~torch.isfinite(fp) | (fp <= torch.minimum(m_lo, m_hi)) | (fp >= torch.maximum(m_lo, m_hi))
+        m_new = torch.where(bad, mid, fp)
+        h_new, _, _ = h(m_new)
+        upd = ~done
+        pos = h_new > 0
+        # replace the endpoint of the same sign; Illinois: halve the other's h if the same side repeats
+        m_lo = torch.where(upd & pos, m_new, m_lo)
+        h_lo_new = torch.where(upd & pos, h_new, h_lo)
+        h_hi_new = torch.where(upd & ~pos, h_new, h_hi)
+        m_hi = torch.where(upd & ~pos, m_new, m_hi)
+        h_hi_new = torch.where(upd & pos & (side > 0), 0.5 * h_hi_new, h_hi_new)
+        h_lo_new = torch.where(upd & ~pos & (side < 0), 0.5 * h_lo_new, h_lo_new)
+        side = torch.where(upd, torch.where(pos, torch.ones_like(side), -torch.ones_like(side)), side)
+        h_lo, h_hi = h_lo_new, h_hi_new
+        m = torch.where(upd, m_new, m)
+        hm = torch.where(upd, h_new, hm)
+    _, x, lam = h(m)
+    mu = sgn * m
+    # Polish both equalities on the free coordinates: x_F -= α a_F + β g_F (2x2 normal equations).
+    for _ in range(2):
+        free = (x > lo) & (x < hi)
+        af = torch.where(free, a, torch.zeros_like(a))
+        gf = torch.where(free, g, torch.zeros_like(g))
+        e1 = r - (a * x).sum(-1)
+        e2 = s - (g * x).sum(-1)
+        A11 = (af * af).sum(-1); A12 = (af * gf).sum(-1); A22 = (gf * gf).sum(-1)
+        det = A11 * A22 - A12 * A12
+        okd = (det.abs() > 1e-12 * (A11 * A22).clamp(min=tiny)) & ~empty
+        dsafe = torch.where(okd, det, torch.ones_like(det))
+        al = torch.where(okd, (A22 * e1 - A12 * e2) / dsafe, torch.zeros_like(e1))
+        be = torch.where(okd, (A11 * e2 - A12 * e1) / dsafe, torch.zeros_like(e2))
+        x = _clip(x + al.unsqueeze(-1) * af + be.unsqueeze(-1) * gf, lo, hi)
+    return x, lam, mu, empty
+
+
 
 
 class BoxRowsSlabProjection(NamedTuple):
