@@ -16,10 +16,8 @@ Box ∩ hyperplane
 
 Box ∩ hyperplane ∩ slab
     ``… and s_lo ≤ g·x ≤ s_hi``.  If the box ∩ hyperplane projection violates the slab, the slab is
-    active at the violated side (strict convexity), and ``x(μ) = P_{box∩H}(y − μ g)`` with a second
-    scalar multiplier μ; ``g·x(μ)`` is non-increasing in μ, so μ is bracketed by doubling and found by
-    safeguarded false position (Illinois), then both equalities are polished on the free coordinates.
-    The result is checked at the end (``residual``).
+    active at the violated side (strict convexity) and becomes a second equality row: the two-row case
+    of the semismooth Newton iteration below. The result is checked at the end (``residual``).
 
 Box ∩ k equality rows ∩ slab (:func:`project_box_rows_slab`; the goal and via-points of one joint)
     ``min ½‖x − y‖²  s.t.  E x = e (k rows),  s_lo ≤ g·x ≤ s_hi,  lo ≤ x ≤ hi``. With the slab left
@@ -174,7 +172,7 @@ def project_box_hyperplane_slab(y: torch.Tensor, a: torch.Tensor, r: torch.Tenso
 
     Args:
         y, a, g, lo, hi: (..., p) (broadcastable). r, s_lo, s_hi: (...,). ``s_lo <= s_hi`` required.
-        max_iter: cap on the false-position iterations for the slab multiplier (rarely more than ~10).
+        max_iter: cap on the semismooth Newton iterations of the slab case (a handful suffice).
     Returns:
         ``BoxHyperplaneSlabProjection(x, lam, mu, empty, residual)``; ``residual`` is the final check
         (max of |a·x − r|, slab and box violations) so callers can verify the projection.
@@ -227,7 +225,33 @@ def project_box_hyperplane_slab(y: torch.Tensor, a: torch.Tensor, r: torch.Tenso
 
 
 def _slab_solve(y, a, r, g, s, sgn, lo, hi, max_iter):
-    """Projection onto box ∩ {a·x = r} ∩ {g·x = s}; rows are independent. 1-D batch of rows."""
+    """Projection onto box ∩ {a·x = r} ∩ {g·x = s}; rows are independent. 1-D batch of rows.
+
+    The two equalities as the rows of :func:`_project_box_rows` (semismooth Newton on the 2-multiplier
+    dual with an exact line search: a handful of iterations, where a scalar root search on the slab
+    multiplier needs dozens of nested box ∩ hyperplane projections). ``sgn`` (the violated side) is not
+    needed: the multiplier's sign comes out of the dual. Returns (x, λ, μ, empty)."""
+    E = torch.stack([a, g], -2)
+    e = torch.stack([r, s], -1)
+    x, lam, empty = _project_box_rows(y, E, e, lo, hi, max(int(max_iter), 1))
+    mu = lam[:, 1]
+    lam = lam[:, 0]
+    big = 1e100   # data near the float range: the Newton system's products overflow or lose the solution
+    huge = ((y.abs().amax(-1) > big) | (r.abs() > big) | (s.abs() > big)
+            | (torch.maximum(lo.abs(), hi.abs()).amax(-1) > big))
+    bad = (huge | ~(torch.isfinite(x).all(-1) & torch.isfinite(lam) & torch.isfinite(mu))).nonzero().flatten()
+    if bad.numel() > 0:   # overflow (boxes near the float range): the scalar search on those rows
+        xb, lb, mb, eb = _slab_solve_scalar(y[bad], a[bad], r[bad], g[bad], s[bad], sgn[bad], lo[bad], hi[bad],
+                                            max_iter)
+        x, lam, mu, empty = x.clone(), lam.clone(), mu.clone(), empty.clone()
+        x[bad], lam[bad], mu[bad], empty[bad] = xb, lb, mb, eb
+    return x, lam, mu, empty
+
+
+def _slab_solve_scalar(y, a, r, g, s, sgn, lo, hi, max_iter):
+    """:func:`_slab_solve` by a scalar root search on the slab multiplier (bracketing, Illinois false
+    position, nested box ∩ hyperplane projections): slower, but safe where the two-row Newton iteration
+    overflows (boxes near the float range)."""
     dtype = y.dtype
     tiny = torch.finfo(dtype).tiny
     tol = _tolerance(dtype) * ((g.abs() * torch.maximum(lo.abs(), hi.abs())).sum(-1) + s.abs() + 1.0)
@@ -297,6 +321,8 @@ def _slab_solve(y, a, r, g, s, sgn, lo, hi, max_iter):
         be = torch.where(okd, (A11 * e2 - A12 * e1) / dsafe, torch.zeros_like(e2))
         x = _clip(x + al.unsqueeze(-1) * af + be.unsqueeze(-1) * gf, lo, hi)
     return x, lam, mu, empty
+
+
 
 
 class BoxRowsSlabProjection(NamedTuple):
