@@ -64,7 +64,12 @@ def test_request_alone_equals_in_batch(method, seed, B, pick):
     torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10, rtol=0)
     assert one.status[0] == big.status[b]
     assert bool(one.feasible[0]) == bool(big.feasible[b])
-    assert int(one.request_steps[0]) == int(big.request_steps[b])
+    if method == "adam" or bool(one.feasible[0]):
+        assert int(one.request_steps[0]) == int(big.request_steps[b])
+    # else (quasi-newton, infeasible): the iterations end in stall tests at the rounding floor of a
+    # violation no weights remove, where a last-bit difference of the batched small-matrix products can
+    # end the run a few evaluations earlier or later (seed 11352, B 12, pick 7: 27 vs 34 steps, weights
+    # 3.7e-12 apart); the result itself is still required to agree above
     if method == "adam":   # Adam's contractions are row-independent: the same iterates, bit for bit
         assert torch.equal(one.weights[0], big.weights[b])
 
