@@ -11,18 +11,23 @@ the held-out demonstration:
 
 Methods:
 
-* ours — the library's recommended prediction: ``tm.generate(prim, robot, q_s, q_g, prior=prim.weight_prior(),
-  prior_weight=w)``, the MAP objective (HMM likelihood + the training demonstrations' weight distribution,
-  fused path), with ``w`` chosen per fold by ``torchmove.prior.select_prior_weight`` (leave-one-out inside
-  the training set over SELECT_WEIGHTS; the held-out take is never used);
+* ours — the library's recommended prediction: ``tm.generate(prim, robot, q_s, q_g, prior=tp, prior_weight=1)``
+  with ``tp = torchmove.prior.trajectory_prior(prim.basis, prim.demonstrations, weight, velocity,
+  acceleration)``: the HMM likelihood + the training demonstrations' weight distribution + minimum joint
+  velocity / acceleration terms (fused path), with ``(weight, velocity, acceleration)`` chosen per fold
+  by ``torchmove.prior.select_trajectory_prior`` among CANDIDATES (leave-one-out inside the training set,
+  the HMM refitted per inner fold; the held-out take is never used). (0, 0, 0) is the paper's objective;
+  large velocity / acceleration / weight reproduce MAV / MAA / the ProMP mean;
 * paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
 * eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
-  conditioned on start and goal: torchmove.prior.conditioned_weights), MAP(w) for fixed weights w.
+  conditioned on start and goal: torchmove.prior.conditioned_weights), MAP(w) for fixed prior weights w
+  (``--map-weights``, none by default).
 
 Also the held-out log-likelihoods against the training 5 % quantile.
 
 Run: ``OMP_NUM_THREADS=1 python -m benchmarks.predict_humans [--jobs 6] [--quick] [--out docs/predict_humans.md]``
-(``--jobs 6``: one single-threaded process per set).
+(``--jobs 6``: one single-threaded process per set; ``PREDICT_HUMANS_FOLD_LOG=path`` appends one JSON line per
+fold; ``--from-fold-log path`` renders the (possibly partial) table from such a log).
 """
 from __future__ import annotations
 
@@ -40,13 +45,15 @@ import torch
 import torchmove as tm
 from torchmove import baselines
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
-from torchmove.prior import conditioned_weights, select_prior_weight
+from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
+                             leave_one_out_hmms, select_trajectory_prior, trajectory_prior)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
 HMM_KW = {"min_covar": 0.05}
 FOLD_LOG = os.environ.get("PREDICT_HUMANS_FOLD_LOG")   # optional per-fold JSON lines
-SELECT_WEIGHTS = (0.0, 1.0, 10.0, 100.0)   # candidate prior weights of ours (chosen per fold)
+MAX_FOLDS = None   # --folds: only the first folds (development runs)
+CANDIDATES = TRAJECTORY_PRIOR_CANDIDATES   # ours' (weight, velocity, acceleration) options (chosen per fold)
 
 
 # ------------------------------------------------------------------------------------------- data sets
@@ -135,11 +142,18 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     lim_train = torch.stack([torch.minimum(robot.joint_limits[:, 0], tq.min(0).values - 1e-3),
                              torch.maximum(robot.joint_limits[:, 1], tq.max(0).values + 1e-3)], -1)
     prior = prim.weight_prior()
-    # ours: the MAP objective, its weight chosen by leave-one-out inside the training set
-    lam, _ = select_prior_weight(prim, robot, SELECT_WEIGHTS, joint_limits=lim_train)
+    # ours: the trajectory prior chosen by leave-one-out inside the training set (HMM refitted per inner fold)
+    hmms = leave_one_out_hmms(prim, robot)
+    sel, _ = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, hmms=hmms)
     preds = {}
-    preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=prior, prior_weight=lam).q[0]
+    if any(sel):
+        tp = trajectory_prior(prim.basis, prim.demonstrations, *sel, duration=prim.duration)
+        preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=tp, prior_weight=1.0).q[0]
+    else:
+        preds["ours"] = None
     preds["paper"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
+    if preds["ours"] is None:   # the paper's objective was selected
+        preds["ours"] = preds["paper"]
     preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
     for name, fn in baselines.CRITERIA.items():
         preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
@@ -149,7 +163,8 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     with torch.no_grad():
         held = float(prim.log_likelihood(qt[None], robot)[0])
         train_ll = prim.training_log_likelihood.numpy()
-    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, train_ll, lam
+        cv_ll = cross_validated_log_likelihood(prim, robot, hmms).numpy()
+    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel)
 
 
 def one_set(args) -> tuple[str, dict]:
@@ -157,21 +172,26 @@ def one_set(args) -> tuple[str, dict]:
     torch.set_num_threads(1)
     robot = tm.robots.load("human_arm")
     t0 = time.perf_counter()
-    per, held_ok, lams = [], [], []
+    per, held_ok, held_cv, lams = [], [], [], []
     for i, train, test in demos.leave_one_out():
+        if MAX_FOLDS is not None and i >= MAX_FOLDS:
+            break
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             e, held, tr, lam = fold(train, test, robot, n_states, map_weights)
         per.append(e)
         lams.append(lam)
-        held_ok.append(bool(held >= np.quantile(tr, 0.05)))
+        held_ok.append(bool(held >= np.quantile(tr[0], 0.05)))
+        held_cv.append(bool(held >= np.quantile(tr[1], 0.05)))
         if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
             with open(FOLD_LOG, "a") as fh:
-                fh.write(json.dumps({"set": name, "fold": i, "errors": e, "held_ok": held_ok[-1], "prior_weight": lam,
+                fh.write(json.dumps({"set": name, "fold": i, "errors": e, "held_ok": held_ok[-1], "held_cv": held_cv[-1],
+                                     "held_ll": held, "train_ll": tr[0].tolist(), "cv_ll": tr[1].tolist(), "prior_weight": lam,
                                      "seconds": time.perf_counter() - t0}) + "\n")
     methods = list(per[0])
     res = {m: {k: float(np.median([p[m][k] for p in per])) for k in per[0][m]} for m in methods}
-    out = {"n": len(demos), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
+    out = {"n": len(per), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
+           "held_out_above_cv_q05": float(np.mean(held_cv)), "partial": len(per) < len(demos),
            "prior_weights": lams, "seconds": time.perf_counter() - t0}
     lines = [f"{name}: {out['seconds']:.0f} s, held-out >= q05: {np.mean(held_ok):.0%}, chosen prior weights {lams}"]
     for m in methods:
@@ -181,9 +201,11 @@ def one_set(args) -> tuple[str, dict]:
     return name, out
 
 
-def run(quick: bool, map_weights, jobs: int = 1) -> dict:
+def run(quick: bool, map_weights, jobs: int = 1, only: str | None = None) -> dict:
     torch.set_num_threads(1)
-    tasks = [(name, demos, n_states, map_weights) for name, (demos, n_states) in sets(quick).items()]
+    keys = [k.strip() for k in only.split(",")] if only else None
+    tasks = [(name, demos, n_states, map_weights) for name, (demos, n_states) in sets(quick).items()
+             if keys is None or any(k in name for k in keys)]
     if jobs > 1:   # one process per set (each single-threaded); results in the sets' order
         import multiprocessing as mp
 
@@ -194,6 +216,36 @@ def run(quick: bool, map_weights, jobs: int = 1) -> dict:
     return {t[0]: done[t[0]] for t in tasks}
 
 
+def from_fold_log(path: pathlib.Path) -> dict:
+    """Results (as :func:`run` returns) from the per-fold JSON lines of a run (the folds that finished);
+    ``partial`` marks sets with fewer folds than demonstrations."""
+    per: dict = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            d = json.loads(line)
+            per.setdefault(d["set"], {})[d["fold"]] = d
+    order = [n for n in SET_ORDER if n in per] + [n for n in per if n not in SET_ORDER]
+    out = {}
+    for name in order:
+        folds = [per[name][i] for i in sorted(per[name])]
+        methods = list(folds[0]["errors"])
+        res = {m: {k: float(np.median([f["errors"][m][k] for f in folds])) for k in folds[0]["errors"][m]} for m in methods}
+        out[name] = {"n": len(folds), "median": res, "held_out_above_q05": float(np.mean([f["held_ok"] for f in folds])),
+                     "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
+                     "prior_weights": [f["prior_weight"] for f in folds], "seconds": max(f["seconds"] for f in folds),
+                     "partial": len(folds) < SET_SIZE}
+    return out
+
+
+SET_ORDER = ["DHP19 raises (S1_1_2)", "DHP19 curls (S1_1_6)", "letter S", "letter Z", "synthetic hand_raise",
+             "synthetic figure3"]
+SET_SIZE = 10
+
+
+def _fmt(c) -> str:
+    return "(" + ", ".join(f"{float(x):g}" for x in (c if isinstance(c, (list, tuple)) else (c, 0, 0))) + ")"
+
+
 def markdown(results: dict) -> str:
     names = list(results)
     methods = list(results[names[0]]["median"])
@@ -201,6 +253,9 @@ def markdown(results: dict) -> str:
              "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans` (see its docstring for the "
              "protocol). Median over the held-out demonstrations of the normalised hand-path error (mean "
              "distance over time / reach); the best method per set in bold.", ""]
+    if any(results[n].get("partial") for n in names):
+        lines[1:1] = ["", "**Partial run**: N is the number of held-out folds that finished (of 10); medians are over "
+                      "those folds only. Rerun the command below on a quiet machine for the full table."]
     for key, title in (("hand", "hand-path error, same normalised time"), ("hand_aligned", "hand-path error, time-aligned (DTW)"),
                        ("joint", "joint error (rad), same normalised time"), ("joint_aligned", "joint error (rad), time-aligned (DTW)")):
         lines += [f"## {title}", "", "| set | N | " + " | ".join(methods) + " |",
@@ -212,12 +267,17 @@ def markdown(results: dict) -> str:
             lines.append(f"| {n} | {results[n]['n']} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Held-out log-likelihood", "", "Fraction of held-out demonstrations whose log-likelihood is at or "
-              "above the 5 % quantile of the training demonstrations' (goal >= 90 %).", "",
-              "| set | fraction |", "|---|---|"]
-    lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} |" for n in names]
-    lines += ["", "Prior weight chosen for ours per fold (leave-one-out inside the training set, candidates "
-              f"{', '.join(f'{w:g}' for w in SELECT_WEIGHTS)}): "
-              + "; ".join(f"{n} {[float(f'{w:g}') for w in results[n].get('prior_weights', [])]}" for n in names)]
+              "above the 5 % quantile of the training demonstrations' (goal >= 90 %): in-sample (the training "
+              "demonstrations scored by the HMM fitted to them, `prim.training_log_likelihood`) and cross-validated "
+              "(each training demonstration scored by the HMM fitted without it, "
+              "`torchmove.prior.cross_validated_log_likelihood`).", "",
+              "| set | in-sample q05 | cross-validated q05 |", "|---|---|---|"]
+    lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} | {results[n].get('held_out_above_cv_q05', float('nan')):.0%} |"
+              for n in names]
+    lines += ["", "Trajectory prior chosen for ours per fold, (weight, velocity, acceleration) of "
+              "torchmove.prior.trajectory_prior (leave-one-out inside the training set, HMM refitted per inner fold; "
+              "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
+    lines += [f"- {n}: " + " ".join(_fmt(c) for c in results[n].get("prior_weights", [])) for n in names]
     lines += ["", f"Run time per set (s, 1 thread): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
 
@@ -254,14 +314,21 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="two sets of 6 demonstrations (a smoke test)")
     ap.add_argument("--out", default=str(REPO / "docs" / "predict_humans.md"), help="markdown output path")
     ap.add_argument("--json", default=None, help="also write the raw results here")
-    ap.add_argument("--map-weights", default="10", help="comma-separated fixed prior weights (MAP columns)")
+    ap.add_argument("--map-weights", default="", help="comma-separated fixed prior weights (MAP columns)")
     ap.add_argument("--jobs", type=int, default=1, help="processes (one set each, 1 thread each)")
+    ap.add_argument("--sets", default=None, help="comma-separated substrings: only the sets whose name has one")
+    ap.add_argument("--folds", type=int, default=None, help="only the first N folds per set (development runs)")
+    ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
     if a.from_json:
         res = json.loads(pathlib.Path(a.from_json).read_text())
+    elif a.from_fold_log:
+        res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
-        res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs)
+        global MAX_FOLDS
+        MAX_FOLDS = a.folds
+        res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs, a.sets)
     out = pathlib.Path(a.out)
     fig = out.with_suffix(".png")
     figure(res, fig)

@@ -182,3 +182,121 @@ def test_select_prior_weight(map_setup):
     assert scores[best] == min(scores.values()) and all(v > 0 for v in scores.values())
     with pytest.raises(ParameterError, match="weights"):
         select_prior_weight(prim, robot, weights=(-1.0,))
+
+
+# ---------------------------------------------------------------------- trajectory prior (weights + smoothness)
+@pytest.mark.parametrize("order,name", [(1, "MAV"), (2, "MAA")])
+def test_smoothness_quadratic_is_the_baselines_criterion(basis, demos, order, name):
+    from torchmove.baselines import criterion_objective
+    from torchmove.prior import smoothness_quadratic
+
+    class Prim:
+        M = basis.M
+        duration = float(demos.duration)
+
+    H, g, e0 = smoothness_quadratic(basis, order, demos.duration)
+    W = basis.project(demos.to_tensor())
+    W = W + 0.3 * torch.randn(W.shape, dtype=F64, generator=torch.Generator().manual_seed(order))
+    E = torch.einsum("nk,kl,nl->n", W.reshape(len(W), -1), H, W.reshape(len(W), -1)) + 2 * W.reshape(len(W), -1) @ g + e0
+    ref = criterion_objective(name)(Prim, None)(basis.trajectory(W), None)
+    torch.testing.assert_close(E, ref, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ParameterError, match="order"):
+        smoothness_quadratic(basis, 3)
+
+
+def test_trajectory_prior_is_the_sum_of_its_terms(basis, demos):
+    """The fused prior term (value and gradient in the batch-last layout) equals weight * 0.5 m2_demo / M +
+    velocity * MAV(q) / ref1 + acceleration * MAA(q) / ref2 on any trajectories (autograd for the gradient),
+    and its weight-space curvature is the Hessian of that sum on the basis trajectories."""
+    from torchmove.baselines import criterion_objective
+    from torchmove.prior import PriorFusedObjective, trajectory_prior
+
+    class Prim:
+        M = basis.M
+        duration = float(demos.duration)
+
+    q = demos.to_tensor()
+    M = basis.M
+    lam, mv, ma = 2.0, 3.0, 0.5
+    tp = trajectory_prior(basis, q, lam, mv, ma, duration=demos.duration)
+    demo = weight_prior(basis, q)
+    rec = basis.trajectory(basis.project(q))
+    refs = [criterion_objective(n)(Prim, None)(rec, None).median() for n in ("MAV", "MAA")]
+    x = (q[:3] + 0.05 * torch.randn(q[:3].shape, dtype=F64, generator=torch.Generator().manual_seed(0))).requires_grad_()
+    want = lam * 0.5 * demo.mahalanobis2(basis.project(x)) / M + mv * criterion_objective("MAV")(Prim, None)(x, None) / refs[0] \
+        + ma * criterion_objective("MAA")(Prim, None)(x, None) / refs[1]
+    gwant, = torch.autograd.grad(want.sum(), x)
+    f, g = PriorFusedObjective(None, tp, 1.0, basis, F64, "cpu").value_and_grad(x.detach().permute(2, 1, 0).contiguous())
+    torch.testing.assert_close(f, want.detach(), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(g.permute(2, 1, 0), gwant, rtol=1e-8, atol=1e-8)
+    # the curvature: Hessian (x M / weight) of the same sum as a function of the weights
+    w0 = basis.project(q[:1])[0]
+
+    def total(wf):
+        qq = basis.trajectory(wf.reshape(w0.shape))[None]
+        return (lam * 0.5 * demo.mahalanobis2(wf.reshape(1, *w0.shape)) / M + mv * criterion_objective("MAV")(Prim, None)(qq, None)
+                / refs[0] + ma * criterion_objective("MAA")(Prim, None)(qq, None) / refs[1])[0]
+
+    H = torch.autograd.functional.hessian(total, w0.reshape(-1))
+    torch.testing.assert_close(tp.curvature / M, H, rtol=1e-6, atol=1e-8 * float(H.abs().max()))
+    # weight alone is the demonstrations' prior scaled by the weight
+    only = trajectory_prior(basis, q, 4.0)
+    torch.testing.assert_close(only.mean, demo.mean)
+    torch.testing.assert_close(only.precision, 4.0 * demo.precision)
+    assert only.smooth is None and only.curvature is None
+
+
+def test_trajectory_prior_bad_inputs(basis, demos):
+    from torchmove.prior import trajectory_prior
+
+    with pytest.raises(ParameterError, match="all 0"):
+        trajectory_prior(basis, demos, 0.0, 0.0, 0.0)
+    with pytest.raises(ParameterError, match="velocity"):
+        trajectory_prior(basis, demos, 1.0, -1.0)
+    with pytest.raises(ParameterError, match="acceleration"):
+        trajectory_prior(basis, demos, 1.0, 0.0, float("nan"))
+    with pytest.raises(ParameterError, match="duration"):
+        trajectory_prior(basis, demos, 1.0, duration=0.0)
+
+
+def test_a_large_velocity_weight_gives_minimum_joint_velocity(map_setup):
+    """The smoothness term dominating the HMM: generate(prior=trajectory_prior(velocity=1e4)) reaches the
+    MAV baseline's movement; velocity 0 with a tiny weight stays at the paper's."""
+    from torchmove import baselines
+    from torchmove.prior import trajectory_prior
+
+    robot, prim, _, qs, qg = map_setup
+    mav = baselines.minimum_joint_velocity(prim, robot, qs, qg)
+    tp = trajectory_prior(prim.basis, prim.demonstrations, 0.0, 1e4, 0.0, duration=prim.duration)
+    ours = tm.generate(prim, robot, qs, qg, prior=tp, prior_weight=1.0)
+    paper = tm.generate(prim, robot, qs, qg)
+    gap = (ours.q - mav.q).norm(dim=-1).mean(-1)
+    assert float(gap.max()) < 0.1 * float((paper.q - mav.q).norm(dim=-1).mean(-1).max())
+
+
+def test_select_trajectory_prior(map_setup):
+    from torchmove.prior import select_trajectory_prior
+
+    robot, prim, _, _, _ = map_setup
+    cands = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (0.0, 10.0, 0.0))
+    best, scores = select_trajectory_prior(prim, robot, candidates=cands)
+    assert best in cands and set(scores) == set(cands)
+    assert scores[best] == min(scores.values()) and all(v > 0 for v in scores.values())
+    with pytest.raises(ParameterError, match="candidates"):
+        select_trajectory_prior(prim, robot, candidates=((1.0, 0.0),))
+
+
+def test_cross_validated_log_likelihood(map_setup):
+    """Each training demonstration scored by the HMM refitted without it: not the in-sample score, lower on
+    average (EM fitted the in-sample ones), and the same models feed select_trajectory_prior."""
+    from torchmove.prior import cross_validated_log_likelihood, leave_one_out_hmms
+
+    robot, prim, _, _, _ = map_setup
+    hmms = leave_one_out_hmms(prim, robot)
+    assert len(hmms) == prim.demonstrations.shape[0]
+    cv = cross_validated_log_likelihood(prim, robot, hmms)
+    feats = robot.task_features(prim.demonstrations, prim.duration)
+    torch.testing.assert_close(cv[2], hmms[2].log_prob(feats[2]).detach())
+    assert float(cv.mean()) < float(prim.training_log_likelihood.mean())
+    with pytest.raises(ShapeError, match="hmms"):
+        cross_validated_log_likelihood(prim, robot, hmms[:-1])

@@ -40,18 +40,34 @@ import torch
 from .errors import ParameterError, ShapeError, require_finite
 
 __all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective", "PriorFusedObjective",
-           "prior_hessian_u", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight"]
+           "prior_hessian_u", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight",
+           "smoothness_quadratic", "trajectory_prior", "TRAJECTORY_PRIOR_CANDIDATES", "select_trajectory_prior",
+           "leave_one_out_hmms", "cross_validated_log_likelihood"]
 
 
 @dataclass
 class WeightPrior:
     """Gaussian over flattened basis weights: ``mean`` (K,), ``cov`` (K, K), ``precision`` = cov^-1,
-    ``shape`` = (J, p + 1) of one request's weights."""
+    ``shape`` = (J, p + 1) of one request's weights.
+
+    A trajectory prior (:func:`trajectory_prior`) also carries ``smooth`` (M, M), a quadratic form on each
+    joint's trajectory at the M instants (the term ``(1/M) sum_j q_j^T smooth q_j``, added to the
+    Mahalanobis term), and ``curvature`` (K, K), the whole prior's Hessian in the weights (for the
+    quasi-Newton model; None: ``precision``)."""
 
     mean: torch.Tensor
     cov: torch.Tensor
     precision: torch.Tensor
     shape: tuple
+    smooth: Optional[torch.Tensor] = None
+    curvature: Optional[torch.Tensor] = None
+
+    def smooth_value(self, q: torch.Tensor) -> torch.Tensor:
+        """(...,) the smoothness term ``(1/M) sum_j q_j^T smooth q_j`` of trajectories q (..., M, J) (0 without one)."""
+        if self.smooth is None:
+            return q.new_zeros(q.shape[:-2])
+        S = self.smooth.to(dtype=q.dtype, device=q.device)
+        return torch.einsum("...mj,mn,...nj->...", q, S, q) / q.shape[-2]
 
     def mahalanobis2(self, weights: torch.Tensor) -> torch.Tensor:
         """(...,) squared Mahalanobis distance of weights (..., J, p + 1) to the mean."""
@@ -143,7 +159,7 @@ def map_objective(prior: WeightPrior, weight: float = 1.0) -> Callable:
         def objective(q: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
             ll = primitive.log_likelihood(q, robot).to(q.dtype)
             w = basis.project(q)
-            return (-ll + float(weight) * 0.5 * prior.mahalanobis2(w)) / M
+            return (-ll + float(weight) * 0.5 * prior.mahalanobis2(w)) / M + float(weight) * prior.smooth_value(q)
 
         return objective
 
@@ -179,13 +195,20 @@ class PriorFusedObjective:
         self.L, self.m = _projection_rows(basis, dtype, device)          # (J, P, M), (J, M)
         self.mean = prior.mean.to(dtype=dtype, device=device).reshape(J, P, 1)
         self.prec = (prior.precision.to(dtype=dtype, device=device) * (float(weight) / self.M)).reshape(J, P, J, P)
+        self.smooth = None if prior.smooth is None else \
+            prior.smooth.to(dtype=dtype, device=device) * (float(weight) / self.M)   # (M, M)
 
     def prior_value_and_grad(self, qT: torch.Tensor):
         """The prior term alone: value (A,), gradient (J, M, A)."""
         d = torch.bmm(self.L, qT - self.m[..., None]) - self.mean          # (J, P, A)
         Pd = torch.einsum("jpkq,kqa->jpa", self.prec, d)
         f = 0.5 * (d * Pd).sum((0, 1))
-        return f, torch.bmm(self.L.transpose(1, 2), Pd)
+        g = torch.bmm(self.L.transpose(1, 2), Pd)
+        if self.smooth is not None:   # (1/M) q_j^T S q_j per joint, on the trajectory itself
+            Sq = torch.einsum("mn,jna->jma", self.smooth, qT)
+            f = f + (qT * Sq).sum((0, 1))
+            g = g + 2.0 * Sq
+        return f, g
 
     def value_and_grad(self, qT: torch.Tensor):
         fp, gp = self.prior_value_and_grad(qT)
@@ -210,7 +233,8 @@ def prior_hessian_u(prior: WeightPrior, weight: float, problem: Any, M: int) -> 
     fixed = (problem.hi_u <= problem.lo_u).reshape(J * p)                # masked slots stay at 0
     G = G.reshape(J * P, J * p)
     G[:, fixed] = 0
-    H = G.T @ (prior.precision.to(dtype=dtype, device=device) * (float(weight) / int(M))) @ G
+    prec = prior.precision if prior.curvature is None else prior.curvature
+    H = G.T @ (prec.to(dtype=dtype, device=device) * (float(weight) / int(M))) @ G
     return 0.5 * (H + H.T)
 
 
@@ -220,7 +244,8 @@ def with_prior(objective: Callable, basis: Any, prior: WeightPrior, weight: floa
     M = int(basis.M)
 
     def objective_map(q: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        return objective(q, idx) + float(weight) * 0.5 * prior.mahalanobis2(basis.project(q)) / M
+        return objective(q, idx) + float(weight) * (0.5 * prior.mahalanobis2(basis.project(q)) / M
+                                                    + prior.smooth_value(q))
 
     return objective_map
 
@@ -256,6 +281,10 @@ def check_prior(prior: Any, weight: Any, basis: Any) -> float:
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(float(weight)) \
             or float(weight) < 0:
         raise ParameterError(f"prior_weight is {weight!r}; expected a finite number >= 0")
+    M = int(basis.M)
+    if prior.smooth is not None and tuple(prior.smooth.shape) != (M, M):
+        raise ShapeError(f"prior has a smoothness form of shape {tuple(prior.smooth.shape)}; the primitive has "
+                         f"M = {M} instants: build the prior from this primitive's basis")
     return float(weight)
 
 
@@ -328,3 +357,216 @@ def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10
     scores = {w: float(err[g * N:(g + 1) * N].median()) for g, w in enumerate(cands)}
     best = min(cands, key=lambda w: (scores[w], w))
     return best, scores
+
+
+# ------------------------------------------------------------------ trajectory prior (weights + smoothness)
+def _derivative_matrix(M: int, dt: float, order: int, dtype: torch.dtype, device: Any) -> torch.Tensor:
+    """(M, M) D with ``D x`` the ``order``-th time derivative of x (M,) by second-order finite differences
+    (``torch.gradient(edge_order=2)`` applied ``order`` times, as :mod:`torchmove.baselines` does)."""
+    eye = torch.eye(M, dtype=dtype, device=device)
+    D = torch.gradient(eye, spacing=dt, dim=0, edge_order=2)[0]
+    out = eye
+    for _ in range(order):
+        out = D @ out
+    return out
+
+
+def smoothness_quadratic(basis: Any, order: int, duration: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The mean squared joint velocity (order 1, rad²/s²) or acceleration (order 2, rad²/s⁴) over the M
+    instants, ``E(w) = (1/M) sum_j |a_j + B_j c_j|²`` (c_j the component weights; the offset does not move
+    it), as a quadratic in the flattened weights (K,): returns ``(H (K, K), g (K,), e0)`` with
+    ``E(w) = w^T H w + 2 g^T w + e0`` (``H`` is zero in the offset rows and columns)."""
+    if order not in (1, 2):
+        raise ParameterError(f"order = {order!r}; expected 1 (velocity) or 2 (acceleration)")
+    M, J, p = int(basis.M), int(basis.n_joints), int(basis.n_components)
+    mean_t, comp_t = basis.evaluate(None)
+    mean_t, comp_t = mean_t.to(torch.float64), comp_t.to(torch.float64)       # (M, J), (M, J, p)
+    D = _derivative_matrix(M, float(duration) / (M - 1), order, torch.float64, mean_t.device)
+    a = D @ mean_t                                                            # (M, J)
+    B = torch.einsum("mn,njp->mjp", D, comp_t)                                # (M, J, p)
+    P = p + 1
+    H = torch.zeros(J, P, J, P, dtype=torch.float64, device=mean_t.device)
+    g = torch.zeros(J, P, dtype=torch.float64, device=mean_t.device)
+    jj = torch.arange(J, device=mean_t.device)
+    H[jj, :p, jj, :p] = torch.einsum("mjp,mjq->jpq", B, B) / M
+    g[:, :p] = torch.einsum("mjp,mj->jp", B, a) / M
+    return H.reshape(J * P, J * P), g.reshape(-1), float((a * a).sum() / M)
+
+
+def _smoothness_energy(H: torch.Tensor, g: torch.Tensor, e0: float, W: torch.Tensor) -> torch.Tensor:
+    """E(w) (N,) of flattened weights W (N, K)."""
+    return torch.einsum("nk,kl,nl->n", W, H, W) + 2 * W @ g + e0
+
+
+def _smoothness_terms(basis: Any, q: torch.Tensor, velocity: float, acceleration: float, duration: float):
+    """The smoothness part of :func:`trajectory_prior` for training trajectories q (N, M, J): the q-space form
+    S (M, M) (or None) and its Hessian in the weights (K, K) (zeros without one)."""
+    M = int(basis.M)
+    W = basis.project(q.to(basis.dtype)).to(torch.float64).reshape(q.shape[0], -1)
+    K = W.shape[1]
+    S, Hw = None, torch.zeros(K, K, dtype=torch.float64, device=W.device)
+    for order, mu in ((1, float(velocity)), (2, float(acceleration))):
+        if mu > 0:
+            H, g, e0 = smoothness_quadratic(basis, order, duration)
+            ref = float(_smoothness_energy(H, g, e0, W).median().clamp_min(1e-12))
+            D = _derivative_matrix(M, float(duration) / (M - 1), order, torch.float64, W.device)
+            term = (mu / ref) * (D.T @ D)                 # mu E / ref = (1/M) sum_j q_j^T term q_j
+            S = term if S is None else S + term
+            Hw = Hw + (2.0 * M * mu / ref) * H            # the same term's Hessian (x M) in the weights
+    return S, Hw
+
+
+def trajectory_prior(basis: Any, q: Any, weight: float = 1.0, velocity: float = 0.0, acceleration: float = 0.0,
+                     duration: float = 1.0, shrinkage: float = 0.2, eps: float = 1e-4) -> WeightPrior:
+    """A trajectory prior: the demonstrations' weight distribution (weight ``weight``, :func:`weight_prior`)
+    plus the minimum joint velocity / acceleration energies (weights ``velocity``, ``acceleration``), for
+    ``generate(..., prior=..., prior_weight=1)``. The generation objective becomes::
+
+        -log P / M + weight * 0.5 * mahalanobis2(project(q)) / M + velocity * E_1(q) / E_1ref
+                   + acceleration * E_2(q) / E_2ref
+
+    ``E_o`` the mean squared joint velocity (o = 1, rad²/s²) or acceleration (o = 2, rad²/s⁴) of the
+    trajectory over the M instants (what MAV / MAA minimise, :mod:`torchmove.baselines`), ``E_oref`` its
+    median over the basis reconstructions of the demonstrations ``q`` (so the weights are unit-free). All
+    terms are quadratic in q, so they run in generation's fused path; their Hessian in the weights goes to
+    the quasi-Newton model. ``velocity`` large gives MAV's movement, ``acceleration`` large MAA's,
+    ``weight`` large the ProMP conditioned mean, all zero the paper's objective: which mixture predicts a
+    person best is a property of the movement, chosen by :func:`select_trajectory_prior`.
+
+    Args:
+        basis: a :class:`torchmove.PCABasis`; q: (N, M, J) training trajectories (or Demonstrations), N >= 2.
+        weight, velocity, acceleration: finite numbers >= 0, not all 0.
+        duration: seconds per movement (the primitive's ``duration``).
+        shrinkage, eps: the weight distribution's covariance regularisation (:func:`weight_prior`).
+    """
+    terms = {"weight": weight, "velocity": velocity, "acceleration": acceleration}
+    for k, v in terms.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or float(v) < 0:
+            raise ParameterError(f"{k} = {v!r}; expected a finite number >= 0")
+    if not any(float(v) > 0 for v in terms.values()):
+        raise ParameterError("weight, velocity and acceleration are all 0; expected at least one > 0 "
+                             "(all 0 is the paper's objective: generate without a prior)")
+    if not (isinstance(duration, (int, float)) and math.isfinite(float(duration)) and float(duration) > 0):
+        raise ParameterError(f"duration = {duration!r}; expected a positive number of seconds")
+    demo = weight_prior(basis, q, shrinkage=shrinkage, eps=eps)
+    if hasattr(q, "to_tensor") and not isinstance(q, torch.Tensor):
+        q = q.to_tensor()
+    S, Hw = _smoothness_terms(basis, torch.as_tensor(q), velocity, acceleration, duration)
+    lam = float(weight)
+    prec = lam * demo.precision
+    cov = demo.cov / lam if lam > 0 else demo.cov
+    return WeightPrior(demo.mean, cov, prec, demo.shape, smooth=S, curvature=prec + Hw if S is not None else None)
+
+
+#: the candidates of :func:`select_trajectory_prior`: (weight, velocity, acceleration); (0, 0, 0) is the
+#: paper's objective, the others lean towards the demonstrations' mean (ProMP), MAV or MAA by degrees.
+TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                               (0.0, 100.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 100.0))
+
+
+def leave_one_out_hmms(primitive: Any, robot: Any = None) -> list:
+    """The primitive's HMM refitted N times, each on the task features of all stored training
+    demonstrations but one (same configuration and EM settings; the primitive's basis is not refitted):
+    a list of N :class:`~torchmove.hmm.GaussianHMM`, entry n without demonstration n."""
+    from .hmm import GaussianHMM
+    from .primitive import _split_hmm_kwargs
+
+    robot = primitive.demonstrator if robot is None else robot
+    q = getattr(primitive, "demonstrations", None)
+    if q is None or q.shape[0] < 3:
+        raise ParameterError("leave-one-out refits need a primitive that stores >= 3 training demonstrations")
+    N = q.shape[0]
+    feats = robot.task_features(q.to(torch.float64), float(getattr(primitive, "duration", 1.0))).to(torch.float64)
+    cfg = primitive.hmm.config()
+    _, fitkw = _split_hmm_kwargs(GaussianHMM, (getattr(primitive, "info", None) or {}).get("hmm_kwargs"))
+    return [GaussianHMM(**cfg, dtype=torch.float64, device=q.device).fit(feats[[k for k in range(N) if k != n]], **fitkw)
+            for n in range(N)]
+
+
+def cross_validated_log_likelihood(primitive: Any, robot: Any = None, hmms: Optional[list] = None) -> torch.Tensor:
+    """(N,) each stored training demonstration's log-likelihood under the HMM fitted without it
+    (:func:`leave_one_out_hmms`, or ``hmms`` from it). The in-sample ``primitive.training_log_likelihood``
+    is optimistic (EM fitted each demonstration); these are the scores a new demonstration of the same
+    movement is comparable with, so their range is the reference for "is this movement typical?"."""
+    robot = primitive.demonstrator if robot is None else robot
+    hmms = leave_one_out_hmms(primitive, robot) if hmms is None else hmms
+    q = primitive.demonstrations
+    feats = robot.task_features(q.to(torch.float64), float(getattr(primitive, "duration", 1.0))).to(torch.float64)
+    if len(hmms) != q.shape[0]:
+        raise ShapeError(f"hmms has {len(hmms)} models; expected one per stored demonstration ({q.shape[0]})")
+    with torch.no_grad():
+        return torch.stack([h.log_prob(feats[n]) for n, h in enumerate(hmms)])
+
+
+def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJECTORY_PRIOR_CANDIDATES,
+                            joint_limits: Any = None, refit_hmm: bool = True, shrinkage: float = 0.2,
+                            eps: float = 1e-4, hmms: Optional[list] = None) -> tuple[tuple, dict]:
+    """Choose the trajectory prior (:func:`trajectory_prior`'s ``(weight, velocity, acceleration)``) that
+    predicts held-out demonstrations best, by leave-one-out inside the training set.
+
+    For every stored training demonstration n and every candidate, generate a movement with n's own start
+    and goal under the objective with the prior built from the *other* demonstrations and (``refit_hmm``)
+    an HMM refitted on the other demonstrations' task features (same configuration, the primitive's
+    basis; without it the HMM has seen n, which favours the HMM-heavy candidates), and measure its
+    hand-path error against n (mean over the M instants of |hand - hand_n| / reach, same normalised
+    time). Returns the candidate with the lowest median error (ties: the earlier candidate) and
+    ``{candidate: median error}``. All N x len(candidates) requests are solved in one batch (the generic
+    autograd objective). ``hmms``: the refitted HMMs if already computed (:func:`leave_one_out_hmms`).
+    """
+    from .generation import solve
+
+    robot = primitive.demonstrator if robot is None else robot
+    q = getattr(primitive, "demonstrations", None)
+    if q is None or q.shape[0] < 3:
+        raise ParameterError("select_trajectory_prior needs a primitive that stores >= 3 training demonstrations")
+    cands = [tuple(float(x) for x in c) for c in candidates]
+    if not cands or any(len(c) != 3 or not all(math.isfinite(x) and x >= 0 for x in c) for c in cands):
+        raise ParameterError(f"candidates = {candidates!r}; expected (weight, velocity, acceleration) triples of "
+                             f"finite numbers >= 0")
+    basis = primitive.basis
+    q = q.to(robot.dtype)
+    N, G = q.shape[0], len(cands)
+    M = int(primitive.M)
+    dur = float(getattr(primitive, "duration", 1.0))
+    K = basis.n_joints * (basis.n_components + 1)
+    means = torch.zeros(G, N, K, dtype=torch.float64)
+    precs = torch.zeros(G, N, K, K, dtype=torch.float64)
+    smooth = torch.zeros(G, N, M, M, dtype=torch.float64)
+    for n in range(N):
+        keep = [k for k in range(N) if k != n]
+        demo = weight_prior(basis, q[keep], shrinkage=shrinkage, eps=eps)
+        for gi, (w, v, a) in enumerate(cands):
+            means[gi, n], precs[gi, n] = demo.mean, w * demo.precision
+            if v > 0 or a > 0:
+                smooth[gi, n] = _smoothness_terms(basis, q[keep], v, a, dur)[0]
+    means, precs, smooth = means.reshape(G * N, K), precs.reshape(G * N, K, K), smooth.reshape(G * N, M, M)
+    demo_of = torch.arange(N).repeat(G)                                   # request r: demonstration r % N
+    if not refit_hmm:
+        hmms = [primitive.hmm] * N
+    elif hmms is None:
+        hmms = leave_one_out_hmms(primitive, robot)
+    elif len(hmms) != N:
+        raise ShapeError(f"hmms has {len(hmms)} models; expected one per stored demonstration ({N})")
+
+    def factory(prim, rb):
+        def objective(qq, idx):
+            i = idx.cpu()
+            n = demo_of[i]
+            f = rb.task_features(qq, dur)
+            ll = torch.zeros(qq.shape[0], dtype=qq.dtype, device=qq.device)
+            for k in torch.unique(n).tolist():
+                sel = (n == k).nonzero().squeeze(-1).to(qq.device)
+                ll = ll.index_add(0, sel, hmms[k].log_prob(f[sel].to(torch.float64)).to(qq.dtype))
+            d = basis.project(qq).reshape(qq.shape[0], -1).to(torch.float64) - means[i]
+            m2 = torch.einsum("ak,akl,al->a", d, precs[i], d).to(qq.dtype)
+            sm = torch.einsum("amj,amn,anj->a", qq, smooth[i].to(qq.dtype), qq) / M
+            return (-ll + 0.5 * m2) / M + sm
+        return objective
+
+    res = solve(primitive, robot, q[demo_of, 0], q[demo_of, -1], joint_limits=joint_limits, objective_factory=factory,
+                history="objective")
+    with torch.no_grad():
+        err = (robot.fk(res.q) / robot.reach - robot.fk(q[demo_of]) / robot.reach).norm(dim=-1).mean(-1)
+    scores = {c: float(err[g * N:(g + 1) * N].median()) for g, c in enumerate(cands)}
+    best = min(range(G), key=lambda g: (scores[cands[g]], g))
+    return cands[best], scores
