@@ -144,7 +144,7 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     prior = prim.weight_prior()
     # ours: the trajectory prior chosen by leave-one-out inside the training set (HMM refitted per inner fold)
     hmms = leave_one_out_hmms(prim, robot)
-    sel, _ = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, hmms=hmms)
+    sel, scores = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, hmms=hmms)
     preds = {}
     if any(sel):
         tp = trajectory_prior(prim.basis, prim.demonstrations, *sel, duration=prim.duration)
@@ -164,77 +164,74 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
         held = float(prim.log_likelihood(qt[None], robot)[0])
         train_ll = prim.training_log_likelihood.numpy()
         cv_ll = cross_validated_log_likelihood(prim, robot, hmms).numpy()
-    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel)
+    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel), \
+        [[list(c), v] for c, v in scores.items()]
 
 
-def one_set(args) -> tuple[str, dict]:
-    name, demos, n_states, map_weights = args
+def one_fold(args) -> dict:
+    """Fold i of a set: the errors of every method, the held-out log-likelihood checks, the chosen prior."""
+    name, demos, n_states, map_weights, i = args
     torch.set_num_threads(1)
     robot = tm.robots.load("human_arm")
     t0 = time.perf_counter()
-    per, held_ok, held_cv, lams = [], [], [], []
-    for i, train, test in demos.leave_one_out():
-        if MAX_FOLDS is not None and i >= MAX_FOLDS:
-            break
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            e, held, tr, lam = fold(train, test, robot, n_states, map_weights)
-        per.append(e)
-        lams.append(lam)
-        held_ok.append(bool(held >= np.quantile(tr[0], 0.05)))
-        held_cv.append(bool(held >= np.quantile(tr[1], 0.05)))
-        if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
-            with open(FOLD_LOG, "a") as fh:
-                fh.write(json.dumps({"set": name, "fold": i, "errors": e, "held_ok": held_ok[-1], "held_cv": held_cv[-1],
-                                     "held_ll": held, "train_ll": tr[0].tolist(), "cv_ll": tr[1].tolist(), "prior_weight": lam,
-                                     "seconds": time.perf_counter() - t0}) + "\n")
-    methods = list(per[0])
-    res = {m: {k: float(np.median([p[m][k] for p in per])) for k in per[0][m]} for m in methods}
-    out = {"n": len(per), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
-           "held_out_above_cv_q05": float(np.mean(held_cv)), "partial": len(per) < len(demos),
-           "prior_weights": lams, "seconds": time.perf_counter() - t0}
-    lines = [f"{name}: {out['seconds']:.0f} s, held-out >= q05: {np.mean(held_ok):.0%}, chosen prior weights {lams}"]
-    for m in methods:
-        lines.append(f"  {m:10s} hand {res[m]['hand']:.4f} aligned {res[m]['hand_aligned']:.4f} joint {res[m]['joint']:.3f}"
-                     f" aligned {res[m]['joint_aligned']:.3f}")
-    print("\n".join(lines), file=sys.stderr, flush=True)
-    return name, out
+    keep = torch.ones(len(demos), dtype=torch.bool)
+    keep[i] = False
+    train, test = demos[keep], demos[[i]]   # as Demonstrations.leave_one_out
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        e, held, tr, sel, scores = fold(train, test, robot, n_states, map_weights)
+    rec = {"set": name, "fold": i, "errors": e, "held_ok": bool(held >= np.quantile(tr[0], 0.05)),
+           "held_cv": bool(held >= np.quantile(tr[1], 0.05)), "held_ll": held, "train_ll": tr[0].tolist(),
+           "cv_ll": tr[1].tolist(), "prior_weight": sel, "inner_scores": scores, "seconds": time.perf_counter() - t0}
+    if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
+        with open(FOLD_LOG, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, hand ours {e['ours']['hand']:.4f} "
+          f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours'):.4f}", file=sys.stderr, flush=True)
+    return rec
+
+
+def summarise(name: str, folds: list, n_demos: int) -> dict:
+    """Medians over the folds of one set (``partial`` when fewer folds than demonstrations finished)."""
+    folds = sorted(folds, key=lambda f: f["fold"])
+    methods = list(folds[0]["errors"])
+    res = {m: {k: float(np.median([f["errors"][m][k] for f in folds])) for k in folds[0]["errors"][m]} for m in methods}
+    return {"n": len(folds), "median": res, "held_out_above_q05": float(np.mean([f["held_ok"] for f in folds])),
+            "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
+            "prior_weights": [f["prior_weight"] for f in folds], "seconds": float(sum(f["seconds"] for f in folds)),
+            "partial": len(folds) < n_demos}
 
 
 def run(quick: bool, map_weights, jobs: int = 1, only: str | None = None) -> dict:
+    """All folds of all sets, fold-major (fold 0 of every set first), so that a run stopped early has
+    results for every set; ``jobs`` single-threaded processes."""
     torch.set_num_threads(1)
     keys = [k.strip() for k in only.split(",")] if only else None
-    tasks = [(name, demos, n_states, map_weights) for name, (demos, n_states) in sets(quick).items()
-             if keys is None or any(k in name for k in keys)]
-    if jobs > 1:   # one process per set (each single-threaded); results in the sets' order
+    chosen = {name: v for name, v in sets(quick).items() if keys is None or any(k in name for k in keys)}
+    n_folds = max(len(d) for d, _ in chosen.values())
+    if MAX_FOLDS is not None:
+        n_folds = min(n_folds, MAX_FOLDS)
+    tasks = [(name, demos, n_states, map_weights, i) for i in range(n_folds)
+             for name, (demos, n_states) in chosen.items() if i < len(demos)]
+    if jobs > 1:
         import multiprocessing as mp
 
         with mp.get_context("fork").Pool(min(jobs, len(tasks))) as pool:
-            done = dict(pool.map(one_set, tasks, chunksize=1))
+            recs = list(pool.imap_unordered(one_fold, tasks, chunksize=1))
     else:
-        done = dict(one_set(t) for t in tasks)
-    return {t[0]: done[t[0]] for t in tasks}
+        recs = [one_fold(t) for t in tasks]
+    return {name: summarise(name, [r for r in recs if r["set"] == name], len(demos)) for name, (demos, _) in chosen.items()}
 
 
 def from_fold_log(path: pathlib.Path) -> dict:
-    """Results (as :func:`run` returns) from the per-fold JSON lines of a run (the folds that finished);
-    ``partial`` marks sets with fewer folds than demonstrations."""
+    """Results (as :func:`run` returns) from the per-fold JSON lines of a run (the folds that finished)."""
     per: dict = {}
     for line in path.read_text().splitlines():
         if line.strip():
             d = json.loads(line)
             per.setdefault(d["set"], {})[d["fold"]] = d
     order = [n for n in SET_ORDER if n in per] + [n for n in per if n not in SET_ORDER]
-    out = {}
-    for name in order:
-        folds = [per[name][i] for i in sorted(per[name])]
-        methods = list(folds[0]["errors"])
-        res = {m: {k: float(np.median([f["errors"][m][k] for f in folds])) for k in folds[0]["errors"][m]} for m in methods}
-        out[name] = {"n": len(folds), "median": res, "held_out_above_q05": float(np.mean([f["held_ok"] for f in folds])),
-                     "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
-                     "prior_weights": [f["prior_weight"] for f in folds], "seconds": max(f["seconds"] for f in folds),
-                     "partial": len(folds) < SET_SIZE}
-    return out
+    return {name: summarise(name, list(per[name].values()), SET_SIZE) for name in order}
 
 
 SET_ORDER = ["DHP19 raises (S1_1_2)", "DHP19 curls (S1_1_6)", "letter S", "letter Z", "synthetic hand_raise",
@@ -278,7 +275,7 @@ def markdown(results: dict) -> str:
               "torchmove.prior.trajectory_prior (leave-one-out inside the training set, HMM refitted per inner fold; "
               "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
     lines += [f"- {n}: " + " ".join(_fmt(c) for c in results[n].get("prior_weights", [])) for n in names]
-    lines += ["", f"Run time per set (s, 1 thread): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
+    lines += ["", f"CPU time per set (s, 1 thread, sum over the folds): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
 
 

@@ -459,9 +459,12 @@ def trajectory_prior(basis: Any, q: Any, weight: float = 1.0, velocity: float = 
 
 
 #: the candidates of :func:`select_trajectory_prior`: (weight, velocity, acceleration); (0, 0, 0) is the
-#: paper's objective, the others lean towards the demonstrations' mean (ProMP), MAV or MAA by degrees.
-TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 1.0, 0.0),
-                               (0.0, 100.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 100.0))
+#: paper's objective, (10, 0, 0) the MAP objective, and the others are dominated by one term: the
+#: demonstrations' mean (the ProMP conditioned mean), minimum joint velocity (MAV) or acceleration (MAA),
+#: with the HMM breaking near-ties. (Intermediate mixtures were chosen often by the inner loop and
+#: generalised worse: more candidates, more selection noise with ~10 demonstrations.)
+TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 1000.0, 0.0),
+                               (0.0, 0.0, 1000.0))
 
 
 def leave_one_out_hmms(primitive: Any, robot: Any = None) -> list:
