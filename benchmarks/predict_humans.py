@@ -279,6 +279,53 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+BASELINES = ("paper", "eq4", "MV", "MA", "MAV", "MAA", "ProMP")
+MARK = ("<!-- predict_humans: written by benchmarks/predict_humans.py --case-studies -->",
+        "<!-- /predict_humans -->")
+
+
+def summary(results: dict) -> str:
+    """The short table for docs/case_studies.md: ours against the paper's objective and the best other
+    predictor per set (median normalised hand-path error, same time and DTW-aligned), the options chosen."""
+    partial = any(results[n].get("partial") for n in results)
+    lines = [MARK[0], "## Predicting what people do (leave-one-out, issue 13)", "",
+             "Does a generated movement predict the held-out person's? Each held-out demonstration's own start and goal "
+             "on the demonstrator (`human_arm`), the method learned from the other demonstrations; median over the "
+             "held-out demonstrations of the normalised hand-path error (mean |hand - hand_person| / reach). ours = "
+             "`tm.generate` with the trajectory prior that `torchmove.prior.select_trajectory_prior` chooses inside the "
+             "training set; paper = the HMM objective alone. Full tables: [predict_humans.md](predict_humans.md).", ""]
+    if partial:
+        lines += ["**Partial run**: N folds of 10 per set finished on the loaded machine; see predict_humans.md.", ""]
+    lines += ["| set | N | ours | paper | best other (same time) | ours, DTW | paper, DTW | best other, DTW | ours chose |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for n, r in results.items():
+        med = r["median"]
+        others = [m for m in med if m not in ("ours", "paper") and not m.startswith("MAP(")]
+        bo = min(others, key=lambda m: med[m]["hand"])
+        ba = min(others, key=lambda m: med[m]["hand_aligned"])
+        chosen: dict = {}
+        for c in r.get("prior_weights", []):
+            chosen[_fmt(c)] = chosen.get(_fmt(c), 0) + 1
+        lines.append(f"| {n} | {r['n']} | {med['ours']['hand']:.4f} | {med['paper']['hand']:.4f} | "
+                     f"{bo} {med[bo]['hand']:.4f} | {med['ours']['hand_aligned']:.4f} | {med['paper']['hand_aligned']:.4f} | "
+                     f"{ba} {med[ba]['hand_aligned']:.4f} | " + ", ".join(f"{k} x{v}" for k, v in chosen.items()) + " |")
+    lines += ["", "(weight, velocity, acceleration) of `trajectory_prior`: (0, 0, 0) the paper's objective, (10, 0, 0) MAP, "
+              "(1000, 0, 0) ~ the ProMP mean, (0, 1000, 0) ~ MAV, (0, 0, 1000) ~ MAA.", MARK[1]]
+    return "\n".join(lines)
+
+
+def write_case_studies(results: dict, path: pathlib.Path) -> None:
+    """Replace (or append) the marked prediction section of docs/case_studies.md."""
+    text = path.read_text() if path.is_file() else ""
+    block = summary(results)
+    if MARK[0] in text and MARK[1] in text:
+        i, j = text.index(MARK[0]), text.index(MARK[1]) + len(MARK[1])
+        text = text[:i] + block + text[j:]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
 def figure(results: dict, path: pathlib.Path) -> None:
     """Grouped bars of the median hand-path error per set and method (unaligned and DTW-aligned)."""
     import matplotlib
@@ -315,6 +362,8 @@ def main(argv=None) -> None:
     ap.add_argument("--jobs", type=int, default=1, help="processes (one set each, 1 thread each)")
     ap.add_argument("--sets", default=None, help="comma-separated substrings: only the sets whose name has one")
     ap.add_argument("--folds", type=int, default=None, help="only the first N folds per set (development runs)")
+    ap.add_argument("--case-studies", default=None, help="also write the summary section into this file "
+                    "(docs/case_studies.md)")
     ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
@@ -332,6 +381,8 @@ def main(argv=None) -> None:
     out.write_text(markdown(res) + f"\n![median hand error per set and method]({fig.name})\n")
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps(res, indent=1))
+    if a.case_studies:
+        write_case_studies(res, pathlib.Path(a.case_studies))
 
 
 if __name__ == "__main__":
