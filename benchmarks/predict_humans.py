@@ -247,7 +247,7 @@ def markdown(results: dict) -> str:
     names = list(results)
     methods = list(results[names[0]]["median"])
     lines = ["# Predicting what people do (leave-one-out)", "",
-             "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans` (see its docstring for the "
+             "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case-studies docs/case_studies.md` (see its docstring for the "
              "protocol). Median over the held-out demonstrations of the normalised hand-path error (mean "
              "distance over time / reach); the best method per set in bold.", ""]
     if any(results[n].get("partial") for n in names):

@@ -261,7 +261,7 @@ def test_trajectory_prior_bad_inputs(basis, demos):
 
 def test_a_large_velocity_weight_gives_minimum_joint_velocity(map_setup):
     """The smoothness term dominating the HMM: generate(prior=trajectory_prior(velocity=1e4)) reaches the
-    MAV baseline's movement; velocity 0 with a tiny weight stays at the paper's."""
+    MAV baseline's movement (10x closer to it than the paper's objective is)."""
     from torchmove import baselines
     from torchmove.prior import trajectory_prior
 
