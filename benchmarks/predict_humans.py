@@ -11,18 +11,23 @@ the held-out demonstration:
 
 Methods:
 
-* ours — the library's recommended prediction: ``tm.generate(prim, robot, q_s, q_g, prior=prim.weight_prior(),
-  prior_weight=w)``, the MAP objective (HMM likelihood + the training demonstrations' weight distribution,
-  fused path), with ``w`` chosen per fold by ``torchmove.prior.select_prior_weight`` (leave-one-out inside
-  the training set over SELECT_WEIGHTS; the held-out take is never used);
+* ours — the library's recommended prediction: ``tm.generate(prim, robot, q_s, q_g, prior=tp, prior_weight=1)``
+  with ``tp = torchmove.prior.trajectory_prior(prim.basis, prim.demonstrations, weight, velocity,
+  acceleration)``: the HMM likelihood + the training demonstrations' weight distribution + minimum joint
+  velocity / acceleration terms (fused path), with ``(weight, velocity, acceleration)`` chosen per fold
+  by ``torchmove.prior.select_trajectory_prior`` among CANDIDATES (leave-one-out inside the training set,
+  the HMM refitted per inner fold; the held-out take is never used). (0, 0, 0) is the paper's objective;
+  large velocity / acceleration / weight reproduce MAV / MAA / the ProMP mean;
 * paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
 * eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
-  conditioned on start and goal: torchmove.prior.conditioned_weights), MAP(w) for fixed weights w.
+  conditioned on start and goal: torchmove.prior.conditioned_weights), MAP(w) for fixed prior weights w
+  (``--map-weights``, none by default).
 
 Also the held-out log-likelihoods against the training 5 % quantile.
 
 Run: ``OMP_NUM_THREADS=1 python -m benchmarks.predict_humans [--jobs 6] [--quick] [--out docs/predict_humans.md]``
-(``--jobs 6``: one single-threaded process per set).
+(``--jobs 6``: one single-threaded process per set; ``PREDICT_HUMANS_FOLD_LOG=path`` appends one JSON line per
+fold; ``--from-fold-log path`` renders the (possibly partial) table from such a log).
 """
 from __future__ import annotations
 
@@ -40,13 +45,15 @@ import torch
 import torchmove as tm
 from torchmove import baselines
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
-from torchmove.prior import conditioned_weights, select_prior_weight
+from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
+                             leave_one_out_hmms, select_trajectory_prior, trajectory_prior)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
 HMM_KW = {"min_covar": 0.05}
 FOLD_LOG = os.environ.get("PREDICT_HUMANS_FOLD_LOG")   # optional per-fold JSON lines
-SELECT_WEIGHTS = (0.0, 1.0, 10.0, 100.0)   # candidate prior weights of ours (chosen per fold)
+MAX_FOLDS = None   # --folds: only the first folds (development runs)
+CANDIDATES = TRAJECTORY_PRIOR_CANDIDATES   # ours' (weight, velocity, acceleration) options (chosen per fold)
 
 
 # ------------------------------------------------------------------------------------------- data sets
@@ -135,11 +142,18 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     lim_train = torch.stack([torch.minimum(robot.joint_limits[:, 0], tq.min(0).values - 1e-3),
                              torch.maximum(robot.joint_limits[:, 1], tq.max(0).values + 1e-3)], -1)
     prior = prim.weight_prior()
-    # ours: the MAP objective, its weight chosen by leave-one-out inside the training set
-    lam, _ = select_prior_weight(prim, robot, SELECT_WEIGHTS, joint_limits=lim_train)
+    # ours: the trajectory prior chosen by leave-one-out inside the training set (HMM refitted per inner fold)
+    hmms = leave_one_out_hmms(prim, robot)
+    sel, scores = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, hmms=hmms)
     preds = {}
-    preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=prior, prior_weight=lam).q[0]
+    if any(sel):
+        tp = trajectory_prior(prim.basis, prim.demonstrations, *sel, duration=prim.duration)
+        preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=tp, prior_weight=1.0).q[0]
+    else:
+        preds["ours"] = None
     preds["paper"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
+    if preds["ours"] is None:   # the paper's objective was selected
+        preds["ours"] = preds["paper"]
     preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
     for name, fn in baselines.CRITERIA.items():
         preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
@@ -149,58 +163,96 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     with torch.no_grad():
         held = float(prim.log_likelihood(qt[None], robot)[0])
         train_ll = prim.training_log_likelihood.numpy()
-    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, train_ll, lam
+        cv_ll = cross_validated_log_likelihood(prim, robot, hmms).numpy()
+    return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel), \
+        [[list(c), v] for c, v in scores.items()]
 
 
-def one_set(args) -> tuple[str, dict]:
-    name, demos, n_states, map_weights = args
+def one_fold(args) -> dict:
+    """Fold i of a set: the errors of every method, the held-out log-likelihood checks, the chosen prior."""
+    name, demos, n_states, map_weights, i = args
     torch.set_num_threads(1)
     robot = tm.robots.load("human_arm")
     t0 = time.perf_counter()
-    per, held_ok, lams = [], [], []
-    for i, train, test in demos.leave_one_out():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            e, held, tr, lam = fold(train, test, robot, n_states, map_weights)
-        per.append(e)
-        lams.append(lam)
-        held_ok.append(bool(held >= np.quantile(tr, 0.05)))
-        if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
-            with open(FOLD_LOG, "a") as fh:
-                fh.write(json.dumps({"set": name, "fold": i, "errors": e, "held_ok": held_ok[-1], "prior_weight": lam,
-                                     "seconds": time.perf_counter() - t0}) + "\n")
-    methods = list(per[0])
-    res = {m: {k: float(np.median([p[m][k] for p in per])) for k in per[0][m]} for m in methods}
-    out = {"n": len(demos), "median": res, "held_out_above_q05": float(np.mean(held_ok)),
-           "prior_weights": lams, "seconds": time.perf_counter() - t0}
-    lines = [f"{name}: {out['seconds']:.0f} s, held-out >= q05: {np.mean(held_ok):.0%}, chosen prior weights {lams}"]
-    for m in methods:
-        lines.append(f"  {m:10s} hand {res[m]['hand']:.4f} aligned {res[m]['hand_aligned']:.4f} joint {res[m]['joint']:.3f}"
-                     f" aligned {res[m]['joint_aligned']:.3f}")
-    print("\n".join(lines), file=sys.stderr, flush=True)
-    return name, out
+    keep = torch.ones(len(demos), dtype=torch.bool)
+    keep[i] = False
+    train, test = demos[keep], demos[[i]]   # as Demonstrations.leave_one_out
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        e, held, tr, sel, scores = fold(train, test, robot, n_states, map_weights)
+    rec = {"set": name, "fold": i, "errors": e, "held_ok": bool(held >= np.quantile(tr[0], 0.05)),
+           "held_cv": bool(held >= np.quantile(tr[1], 0.05)), "held_ll": held, "train_ll": tr[0].tolist(),
+           "cv_ll": tr[1].tolist(), "prior_weight": sel, "inner_scores": scores, "seconds": time.perf_counter() - t0}
+    if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
+        with open(FOLD_LOG, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, hand ours {e['ours']['hand']:.4f} "
+          f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours'):.4f}", file=sys.stderr, flush=True)
+    return rec
 
 
-def run(quick: bool, map_weights, jobs: int = 1) -> dict:
+def summarise(name: str, folds: list, n_demos: int) -> dict:
+    """Medians over the folds of one set (``partial`` when fewer folds than demonstrations finished)."""
+    folds = sorted(folds, key=lambda f: f["fold"])
+    methods = list(folds[0]["errors"])
+    res = {m: {k: float(np.median([f["errors"][m][k] for f in folds])) for k in folds[0]["errors"][m]} for m in methods}
+    return {"n": len(folds), "median": res, "held_out_above_q05": float(np.mean([f["held_ok"] for f in folds])),
+            "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
+            "prior_weights": [f["prior_weight"] for f in folds], "seconds": float(sum(f["seconds"] for f in folds)),
+            "partial": len(folds) < n_demos}
+
+
+def run(quick: bool, map_weights, jobs: int = 1, only: str | None = None) -> dict:
+    """All folds of all sets, fold-major (fold 0 of every set first), so that a run stopped early has
+    results for every set; ``jobs`` single-threaded processes."""
     torch.set_num_threads(1)
-    tasks = [(name, demos, n_states, map_weights) for name, (demos, n_states) in sets(quick).items()]
-    if jobs > 1:   # one process per set (each single-threaded); results in the sets' order
+    keys = [k.strip() for k in only.split(",")] if only else None
+    chosen = {name: v for name, v in sets(quick).items() if keys is None or any(k in name for k in keys)}
+    n_folds = max(len(d) for d, _ in chosen.values())
+    if MAX_FOLDS is not None:
+        n_folds = min(n_folds, MAX_FOLDS)
+    tasks = [(name, demos, n_states, map_weights, i) for i in range(n_folds)
+             for name, (demos, n_states) in chosen.items() if i < len(demos)]
+    if jobs > 1:
         import multiprocessing as mp
 
         with mp.get_context("fork").Pool(min(jobs, len(tasks))) as pool:
-            done = dict(pool.map(one_set, tasks, chunksize=1))
+            recs = list(pool.imap_unordered(one_fold, tasks, chunksize=1))
     else:
-        done = dict(one_set(t) for t in tasks)
-    return {t[0]: done[t[0]] for t in tasks}
+        recs = [one_fold(t) for t in tasks]
+    return {name: summarise(name, [r for r in recs if r["set"] == name], len(demos)) for name, (demos, _) in chosen.items()}
+
+
+def from_fold_log(path: pathlib.Path) -> dict:
+    """Results (as :func:`run` returns) from the per-fold JSON lines of a run (the folds that finished)."""
+    per: dict = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            d = json.loads(line)
+            per.setdefault(d["set"], {})[d["fold"]] = d
+    order = [n for n in SET_ORDER if n in per] + [n for n in per if n not in SET_ORDER]
+    return {name: summarise(name, list(per[name].values()), SET_SIZE) for name in order}
+
+
+SET_ORDER = ["DHP19 raises (S1_1_2)", "DHP19 curls (S1_1_6)", "letter S", "letter Z", "synthetic hand_raise",
+             "synthetic figure3"]
+SET_SIZE = 10
+
+
+def _fmt(c) -> str:
+    return "(" + ", ".join(f"{float(x):g}" for x in (c if isinstance(c, (list, tuple)) else (c, 0, 0))) + ")"
 
 
 def markdown(results: dict) -> str:
     names = list(results)
     methods = list(results[names[0]]["median"])
     lines = ["# Predicting what people do (leave-one-out)", "",
-             "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans` (see its docstring for the "
+             "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case-studies docs/case_studies.md` (see its docstring for the "
              "protocol). Median over the held-out demonstrations of the normalised hand-path error (mean "
              "distance over time / reach); the best method per set in bold.", ""]
+    if any(results[n].get("partial") for n in names):
+        lines[1:1] = ["", "**Partial run**: N is the number of held-out folds that finished (of 10); medians are over "
+                      "those folds only. Rerun the command below on a quiet machine for the full table."]
     for key, title in (("hand", "hand-path error, same normalised time"), ("hand_aligned", "hand-path error, time-aligned (DTW)"),
                        ("joint", "joint error (rad), same normalised time"), ("joint_aligned", "joint error (rad), time-aligned (DTW)")):
         lines += [f"## {title}", "", "| set | N | " + " | ".join(methods) + " |",
@@ -212,14 +264,66 @@ def markdown(results: dict) -> str:
             lines.append(f"| {n} | {results[n]['n']} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Held-out log-likelihood", "", "Fraction of held-out demonstrations whose log-likelihood is at or "
-              "above the 5 % quantile of the training demonstrations' (goal >= 90 %).", "",
-              "| set | fraction |", "|---|---|"]
-    lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} |" for n in names]
-    lines += ["", "Prior weight chosen for ours per fold (leave-one-out inside the training set, candidates "
-              f"{', '.join(f'{w:g}' for w in SELECT_WEIGHTS)}): "
-              + "; ".join(f"{n} {[float(f'{w:g}') for w in results[n].get('prior_weights', [])]}" for n in names)]
-    lines += ["", f"Run time per set (s, 1 thread): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
+              "above the 5 % quantile of the training demonstrations' (goal >= 90 %): in-sample (the training "
+              "demonstrations scored by the HMM fitted to them, `prim.training_log_likelihood`) and cross-validated "
+              "(each training demonstration scored by the HMM fitted without it, "
+              "`torchmove.prior.cross_validated_log_likelihood`).", "",
+              "| set | in-sample q05 | cross-validated q05 |", "|---|---|---|"]
+    lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} | {results[n].get('held_out_above_cv_q05', float('nan')):.0%} |"
+              for n in names]
+    lines += ["", "Trajectory prior chosen for ours per fold, (weight, velocity, acceleration) of "
+              "torchmove.prior.trajectory_prior (leave-one-out inside the training set, HMM refitted per inner fold; "
+              "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
+    lines += [f"- {n}: " + " ".join(_fmt(c) for c in results[n].get("prior_weights", [])) for n in names]
+    lines += ["", f"CPU time per set (s, 1 thread, sum over the folds): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
+
+
+BASELINES = ("paper", "eq4", "MV", "MA", "MAV", "MAA", "ProMP")
+MARK = ("<!-- predict_humans: written by benchmarks/predict_humans.py --case-studies -->",
+        "<!-- /predict_humans -->")
+
+
+def summary(results: dict) -> str:
+    """The short table for docs/case_studies.md: ours against the paper's objective and the best other
+    predictor per set (median normalised hand-path error, same time and DTW-aligned), the options chosen."""
+    partial = any(results[n].get("partial") for n in results)
+    lines = [MARK[0], "## Predicting what people do (leave-one-out, issue 13)", "",
+             "Does a generated movement predict the held-out person's? Each held-out demonstration's own start and goal "
+             "on the demonstrator (`human_arm`), the method learned from the other demonstrations; median over the "
+             "held-out demonstrations of the normalised hand-path error (mean |hand - hand_person| / reach). ours = "
+             "`tm.generate` with the trajectory prior that `torchmove.prior.select_trajectory_prior` chooses inside the "
+             "training set; paper = the HMM objective alone. Full tables: [predict_humans.md](predict_humans.md).", ""]
+    if partial:
+        lines += ["**Partial run**: N folds of 10 per set finished on the loaded machine; see predict_humans.md.", ""]
+    lines += ["| set | N | ours | paper | best other (same time) | ours, DTW | paper, DTW | best other, DTW | ours chose |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for n, r in results.items():
+        med = r["median"]
+        others = [m for m in med if m not in ("ours", "paper") and not m.startswith("MAP(")]
+        bo = min(others, key=lambda m: med[m]["hand"])
+        ba = min(others, key=lambda m: med[m]["hand_aligned"])
+        chosen: dict = {}
+        for c in r.get("prior_weights", []):
+            chosen[_fmt(c)] = chosen.get(_fmt(c), 0) + 1
+        lines.append(f"| {n} | {r['n']} | {med['ours']['hand']:.4f} | {med['paper']['hand']:.4f} | "
+                     f"{bo} {med[bo]['hand']:.4f} | {med['ours']['hand_aligned']:.4f} | {med['paper']['hand_aligned']:.4f} | "
+                     f"{ba} {med[ba]['hand_aligned']:.4f} | " + ", ".join(f"{k} x{v}" for k, v in chosen.items()) + " |")
+    lines += ["", "(weight, velocity, acceleration) of `trajectory_prior`: (0, 0, 0) the paper's objective, (10, 0, 0) MAP, "
+              "(1000, 0, 0) ~ the ProMP mean, (0, 1000, 0) ~ MAV, (0, 0, 1000) ~ MAA.", MARK[1]]
+    return "\n".join(lines)
+
+
+def write_case_studies(results: dict, path: pathlib.Path) -> None:
+    """Replace (or append) the marked prediction section of docs/case_studies.md."""
+    text = path.read_text() if path.is_file() else ""
+    block = summary(results)
+    if MARK[0] in text and MARK[1] in text:
+        i, j = text.index(MARK[0]), text.index(MARK[1]) + len(MARK[1])
+        text = text[:i] + block + text[j:]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(text)
 
 
 def figure(results: dict, path: pathlib.Path) -> None:
@@ -254,20 +358,31 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="two sets of 6 demonstrations (a smoke test)")
     ap.add_argument("--out", default=str(REPO / "docs" / "predict_humans.md"), help="markdown output path")
     ap.add_argument("--json", default=None, help="also write the raw results here")
-    ap.add_argument("--map-weights", default="10", help="comma-separated fixed prior weights (MAP columns)")
+    ap.add_argument("--map-weights", default="", help="comma-separated fixed prior weights (MAP columns)")
     ap.add_argument("--jobs", type=int, default=1, help="processes (one set each, 1 thread each)")
+    ap.add_argument("--sets", default=None, help="comma-separated substrings: only the sets whose name has one")
+    ap.add_argument("--folds", type=int, default=None, help="only the first N folds per set (development runs)")
+    ap.add_argument("--case-studies", default=None, help="also write the summary section into this file "
+                    "(docs/case_studies.md)")
+    ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
     if a.from_json:
         res = json.loads(pathlib.Path(a.from_json).read_text())
+    elif a.from_fold_log:
+        res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
-        res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs)
+        global MAX_FOLDS
+        MAX_FOLDS = a.folds
+        res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs, a.sets)
     out = pathlib.Path(a.out)
     fig = out.with_suffix(".png")
     figure(res, fig)
     out.write_text(markdown(res) + f"\n![median hand error per set and method]({fig.name})\n")
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps(res, indent=1))
+    if a.case_studies:
+        write_case_studies(res, pathlib.Path(a.case_studies))
 
 
 if __name__ == "__main__":
