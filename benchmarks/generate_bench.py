@@ -60,6 +60,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes (a minute or two)")
     ap.add_argument("--slsqp-subset", type=int, default=50)
+    ap.add_argument("--sizes", default=None, help="comma-separated batch sizes of part 1 (default 1,10,100,1000,10000; "
+                    "must include 1000, the SLSQP comparison's batch); e.g. --sizes 1000 for the ratio alone")
     ap.add_argument("--quality-requests", type=int, default=200)
     ap.add_argument("--method", default=None, choices=["quasi-newton", "adam"],
                     help="generate()'s optimiser (default: generate's default, quasi-newton)")
@@ -78,6 +80,10 @@ def main(argv=None):
         return _generate(*a, method=args.method, **kw)
 
     Bs = [1, 10, 100] if args.quick else [1, 10, 100, 1000, 10000]
+    if args.sizes:
+        Bs = [int(b) for b in args.sizes.split(",")]
+        if (100 if args.quick else 1000) not in Bs:
+            ap.error(f"--sizes must include {100 if args.quick else 1000} (the batch SLSQP is compared with)")
     subset = 10 if args.quick else max(50, args.slsqp_subset)
     nq = 20 if args.quick else args.quality_requests
     Ms = [50, 100] if args.quick else [50, 100, 200, 400]
