@@ -368,7 +368,7 @@ def test_quasi_newton_few_evaluations_and_batch_independence(hand_raise):
     res = generate(prim, robot, qs, qg, joint_limits=lim)
     _check_invariants(res, prim, qs, qg)
     assert res.feasible.all()
-    assert float(res.request_steps.double().mean()) <= 80          # Adam needs ~470 on these requests
+    assert float(res.request_steps.double().mean()) <= 80          # Adam needs ~160 on these requests
     for b in (0, 17, 39):
         one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim)
         torch.testing.assert_close(one.q[0], res.q[b], atol=1e-10, rtol=0)
