@@ -300,6 +300,19 @@ def _leave_one_out_priors(basis: Any, q: torch.Tensor, shrinkage: float, eps: fl
     return torch.stack(means), torch.stack(precs)
 
 
+def _loo_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, demo: torch.Tensor, factory: Callable,
+                     joint_limits: Any) -> torch.Tensor:
+    """Normalised hand-path errors (R,) of the movements generated, in one batch under the objectives of
+    ``factory``, for the requests r = the start/goal of demonstration ``demo[r]`` of q (N, M, J), against
+    that demonstration (mean over the M instants of |hand - hand_n| / reach)."""
+    from .generation import solve
+
+    res = solve(primitive, robot, q[demo, 0], q[demo, -1], joint_limits=joint_limits, objective_factory=factory,
+                history="objective")
+    with torch.no_grad():
+        return (robot.fk(res.q) / robot.reach - robot.fk(q[demo]) / robot.reach).norm(dim=-1).mean(-1)
+
+
 def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10.0, 100.0), joint_limits: Any = None,
                         shrinkage: float = 0.2, eps: float = 1e-4) -> tuple[float, dict]:
     """Choose ``prior_weight`` by leave-one-out prediction inside the training set.
@@ -322,7 +335,6 @@ def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10
     Returns:
         (best weight, {weight: median error}).
     """
-    from .generation import solve
     from .generation.objective import log_likelihood_objective
 
     robot = primitive.demonstrator if robot is None else robot
@@ -350,10 +362,7 @@ def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10
             return base(qq, idx) + lam[idx.cpu()].to(qq.dtype) * 0.5 * m2 / M
         return objective
 
-    res = solve(primitive, robot, q[demo, 0], q[demo, -1], joint_limits=joint_limits, objective_factory=factory,
-                history="objective")
-    with torch.no_grad():
-        err = (robot.fk(res.q) / robot.reach - robot.fk(q[demo]) / robot.reach).norm(dim=-1).mean(-1)
+    err = _loo_hand_errors(primitive, robot, q, demo, factory, joint_limits)
     scores = {w: float(err[g * N:(g + 1) * N].median()) for g, w in enumerate(cands)}
     best = min(cands, key=lambda w: (scores[w], w))
     return best, scores
@@ -516,8 +525,6 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     ``{candidate: median error}``. All N x len(candidates) requests are solved in one batch (the generic
     autograd objective). ``hmms``: the refitted HMMs if already computed (:func:`leave_one_out_hmms`).
     """
-    from .generation import solve
-
     robot = primitive.demonstrator if robot is None else robot
     q = getattr(primitive, "demonstrations", None)
     if q is None or q.shape[0] < 3:
@@ -532,14 +539,13 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     M = int(primitive.M)
     dur = float(getattr(primitive, "duration", 1.0))
     K = basis.n_joints * (basis.n_components + 1)
-    means = torch.zeros(G, N, K, dtype=torch.float64)
-    precs = torch.zeros(G, N, K, K, dtype=torch.float64)
+    loo_means, loo_precs = _leave_one_out_priors(basis, q, shrinkage, eps)
+    means = loo_means.to(torch.float64).expand(G, N, K)
+    precs = torch.stack([w * loo_precs for w, _, _ in cands]).to(torch.float64)
     smooth = torch.zeros(G, N, M, M, dtype=torch.float64)
     for n in range(N):
         keep = [k for k in range(N) if k != n]
-        demo = weight_prior(basis, q[keep], shrinkage=shrinkage, eps=eps)
         for gi, (w, v, a) in enumerate(cands):
-            means[gi, n], precs[gi, n] = demo.mean, w * demo.precision
             if v > 0 or a > 0:
                 smooth[gi, n] = _smoothness_terms(basis, q[keep], v, a, dur)[0]
     means, precs, smooth = means.reshape(G * N, K), precs.reshape(G * N, K, K), smooth.reshape(G * N, M, M)
@@ -566,10 +572,7 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
             return (-ll + 0.5 * m2) / M + sm
         return objective
 
-    res = solve(primitive, robot, q[demo_of, 0], q[demo_of, -1], joint_limits=joint_limits, objective_factory=factory,
-                history="objective")
-    with torch.no_grad():
-        err = (robot.fk(res.q) / robot.reach - robot.fk(q[demo_of]) / robot.reach).norm(dim=-1).mean(-1)
+    err = _loo_hand_errors(primitive, robot, q, demo_of, factory, joint_limits)
     scores = {c: float(err[g * N:(g + 1) * N].median()) for g, c in enumerate(cands)}
     best = min(range(G), key=lambda g: (scores[cands[g]], g))
     return cands[best], scores
