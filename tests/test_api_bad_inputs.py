@@ -147,6 +147,10 @@ OBJECTS = [
     ("generate robot empty list", lambda s: tm.generate(s["prim"], [], s["qs"], s["qg"]), ShapeError, "robot"),
     ("generate robot other joints", lambda s: tm.generate(s["prim"], "g1_right_arm", s["qs"], s["qg"]),
      IncompatibleError, "retarget|joints"),
+    # joint values sized for that arm (what a user who forgot to retarget passes): the missing retarget is named
+    ("generate robot other joints, its own joint count",
+     lambda s: tm.generate(s["prim"], "g1_right_arm", torch.zeros(3, 6, dtype=torch.float64),
+                           torch.zeros(3, 6, dtype=torch.float64)), IncompatibleError, r"retarget\(robot\)"),
     ("generate robot float32", lambda s: tm.generate(s["prim"], tm.robots.load("humanoid2").to(dtype=torch.float32),
                                                      s["qs"], s["qg"]), IncompatibleError, "robot"),
     # MovementPrimitive methods

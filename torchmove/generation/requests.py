@@ -28,6 +28,18 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
         hint = " (a file name? load it with MovementPrimitive.load(path))" if isinstance(primitive, str) else ""
         raise ParameterError(f"primitive is {type(primitive).__name__}{hint}; expected a torchmove.MovementPrimitive "
                              f"(from MovementPrimitive.learn or MovementPrimitive.load)")
+    # the robot before the joint values: joint values sized for another arm are a symptom of a missing
+    # retarget, which the compatibility error names
+    robots_seq = None
+    if isinstance(robot, (list, tuple)):
+        robots_seq = [_as_robot(rb, f"robot[{i}]") for i, rb in enumerate(robot)]
+        if len(robots_seq) == 0:
+            raise ShapeError("robot is an empty sequence; expected a Robot or one Robot per request")
+        for i, rb in enumerate(robots_seq):
+            _check_compatible(primitive, rb, i)
+    else:
+        robot = _as_robot(robot, "robot")
+        _check_compatible(primitive, robot)
     dtype, device = primitive.dtype, primitive.device
     J = len(primitive.joint_names)
     qs = _as_tensor(q_start, "q_start", dtype, device)
@@ -39,11 +51,6 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
         require_finite(t, name)
     if qs.dim() == 2 and qg.dim() == 2 and qs.shape[0] != qg.shape[0]:
         raise ShapeError(f"q_start has {qs.shape[0]} requests but q_goal has {qg.shape[0]}; expected the same B")
-    robots_seq = None
-    if isinstance(robot, (list, tuple)):
-        robots_seq = [_as_robot(rb, f"robot[{i}]") for i, rb in enumerate(robot)]
-        if len(robots_seq) == 0:
-            raise ShapeError("robot is an empty sequence; expected a Robot or one Robot per request")
     B = max(qs.shape[0] if qs.dim() == 2 else 1, qg.shape[0] if qg.dim() == 2 else 1)
     if robots_seq is not None:
         if B == 1 and len(robots_seq) > 1:
@@ -51,11 +58,6 @@ def prepare(primitive, robot, q_start, q_goal, joint_limits, delta):
         if len(robots_seq) != B:
             raise ShapeError(f"robot is a sequence of {len(robots_seq)} robots for {B} requests; expected one "
                              f"robot per request (or a single Robot)")
-        for i, rb in enumerate(robots_seq):
-            _check_compatible(primitive, rb, i)
-    else:
-        robot = _as_robot(robot, "robot")
-        _check_compatible(primitive, robot)
     qs = qs.expand(B, J) if qs.dim() == 1 or qs.shape[0] == 1 else qs
     qg = qg.expand(B, J) if qg.dim() == 1 or qg.shape[0] == 1 else qg
     # limits
@@ -263,7 +265,8 @@ def _check_compatible(primitive, robot, i: Optional[int] = None) -> None:
     if names != list(primitive.joint_names):
         raise IncompatibleError(f"{what} {getattr(robot, 'name', '?')!r} has joints {names}; the primitive was "
                                 f"learned for {list(primitive.joint_names)} (same names in the same order "
-                                f"expected)")
+                                f"expected; for another arm, carry the primitive over first: "
+                                f"primitive.retarget(robot))")
     reach = getattr(robot, "reach", None)
     if reach is not None and not (math.isfinite(float(reach)) and float(reach) > 0):
         raise NonFiniteError(f"{what} {getattr(robot, 'name', '?')!r} has reach {float(reach)!r}; expected a finite "
