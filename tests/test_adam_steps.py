@@ -36,8 +36,9 @@ def test_adam_step_budget_at_quasi_newton_quality(hand_raise):
         qn = generate(prim, robot, qs, qg, joint_limits=lim)
         ad = generate(prim, robot, qs, qg, joint_limits=lim, method="adam")
     steps = ad.request_steps.double()
-    # issue 16's goal is <= 150; the default stop measures 162-171 on three request sets at >= 95 %
-    assert float(steps.mean()) <= 180, f"Adam took {float(steps.mean()):.1f} steps per request"
+    # issue 16's goal is <= 150; with the Gauss-Newton eigenbasis first phase the benchmark's request sets
+    # measure 104-112 (orthonormal coordinates throughout: 155-165)
+    assert float(steps.mean()) <= 150, f"Adam took {float(steps.mean()):.1f} steps per request"
     assert int(ad.feasible.sum()) >= int(qn.feasible.sum())
     assert float(ad.boundary_error[ad.feasible].max()) <= 1e-9
     d = torch.where(ad.feasible, ad.log_likelihood - qn.log_likelihood,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pathlib
 import sys
 
+import pytest
 import torch
 
 from torchmove.generation.objective import log_likelihood_objective
@@ -86,3 +87,55 @@ def test_whitening_identity_on_tangent_space(monkeypatch):
     assert float(ev[:-6].abs().max()) < 1e-10
     T0 = adam.whitening(prob, None, u)                # no curvature: the orthonormal tangent basis
     torch.testing.assert_close(T0[0].T @ T0[0], torch.diag((T0[0] ** 2).sum(0)), atol=1e-12, rtol=0)
+
+
+def test_curvature_power_scales_the_eigenbasis():
+    """power 0: an orthonormal rotation of the tangent basis (same span, TᵀT = I there); power 0.25: the
+    curvature seen in z is C's reduced eigenvalues to the power 0.5 (floored); the default is 0.25."""
+    B = 2
+    prim, robot, prob, pen, u, w, nu = _setup(B)
+    n = 9
+    g = torch.Generator().manual_seed(1)
+    R = torch.randn(n, n, generator=g, dtype=F64)
+    C = R @ R.T + 0.1 * torch.eye(n, dtype=F64)
+    curv = lambda u_, idx: C.expand(u_.shape[0], n, n).clone()   # noqa: E731
+    N0 = adam.whitening(prob, None, u)[0]
+    T0 = adam.whitening(prob, curv, u, power=0.0)[0]
+    P0, Pr = N0 @ N0.T, T0 @ T0.T                      # the same tangent space
+    torch.testing.assert_close(Pr, P0, atol=1e-12, rtol=0)
+    ev0 = torch.linalg.eigvalsh(T0.T @ T0)
+    torch.testing.assert_close(ev0[-6:], torch.ones(6, dtype=F64), atol=1e-12, rtol=0)
+    Th = adam.whitening(prob, curv, u, power=0.5)[0]
+    Tq = adam.whitening(prob, curv, u, power=0.25)[0]
+    lh = torch.linalg.eigvalsh(Th.T @ C @ Th)[-6:]      # whitened: 1 (or below, where floored)
+    lq = torch.linalg.eigvalsh(Tq.T @ C @ Tq)[-6:]
+    lam = torch.linalg.eigvalsh(T0.T @ C @ T0)[-6:]     # the reduced eigenvalues themselves
+    lam_f = torch.maximum(lam, adam.EIG_FLOOR * lam.max())
+    torch.testing.assert_close(lq.sort().values, (lam / lam_f.sqrt()).sort().values, atol=1e-10, rtol=1e-10)
+    assert float(lh.max()) <= 1 + 1e-10
+    assert adam.CURVATURE_POWER == 0.25
+
+
+def test_per_request_tangents_run_orthonormal(monkeypatch):
+    """With per-request tangent bases (via rows) optimise ignores the curvature: a batched eigh's rounding
+    depends on a matrix's place in the batch (checked here, so the guard stays needed or is dropped
+    knowingly), which would make a request's iterates depend on its batch."""
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(6, 9, 9, generator=g, dtype=F64)
+    A = A + A.transpose(1, 2)
+    V = torch.linalg.eigh(A).eigenvectors
+    same = [torch.equal(V[b], torch.linalg.eigh(A[b:b + 1]).eigenvectors[0]) for b in range(6)]
+    seen = []
+    real = adam.whitening
+    monkeypatch.setattr(adam, "whitening", lambda prob, curv, u, *a: seen.append(curv) or real(prob, curv, u, *a))
+    B = 3
+    prim, robot, prob, pen, u, w, nu = _setup(B)
+    prob.N = prob.N[None].expand(B, *prob.N.shape).contiguous()
+    n = 9
+    C = torch.eye(n, dtype=F64)
+    out = adam.optimise(prob, lambda q, idx: (q ** 2).sum((-2, -1)), u, steps=3,
+                        curvature=lambda u_, idx: C.expand(u_.shape[0], n, n).clone())
+    assert out.u.shape == u.shape and bool((out.request_steps >= 1).all())
+    assert seen and all(c is None for c in seen)
+    if all(same):
+        pytest.skip("this LAPACK's batched eigh happens to be row-independent here: the guard is optional")

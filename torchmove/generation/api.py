@@ -37,11 +37,12 @@ Optimisers (``method``):
   because q is linear in u), plus the penalty's exact Hessian; a KKT step by batched Cholesky per
   iteration, a per-request step radius; per-request Armijo backtracking on the projection arc (all trial
   points evaluated in one objective call, accepted per request). About 28 objective + gradient
-  evaluations per request on the hand-raising requests (Adam: ~160), and tightly converged (on 200
+  evaluations per request on the hand-raising requests (Adam: ~110), and tightly converged (on 200
   hand-raising requests its paired median log-likelihood difference to SLSQP is +3e-10). The paper's
   objective is evaluated by a fused batch-last kernel (:class:`torchmove.generation.objective.FusedObjective`).
-* ``"adam"`` (:mod:`torchmove.generation.optim.adam`): projected Adam in an orthonormal basis of each
-  joint's goal-hyperplane directions, ``lr`` (default 0.5 in normalised weights); a trial step is
+* ``"adam"`` (:mod:`torchmove.generation.optim.adam`): projected Adam in the goal hyperplanes' tangent
+  directions — first in the eigenbasis of the same Gauss-Newton matrix (scaled by λ^-0.25), then in an
+  orthonormal basis — ``lr`` (default 0.5 in normalised weights); a trial step is
   accepted per request where the penalised objective does not increase (the step then grows), else
   halved along the gradient; it stops on a relative-decrease test.
 
@@ -103,7 +104,7 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
         generator: torch.Generator for init="random" (the result is deterministic for a given seed).
         progress: show a tqdm progress bar.
         method: "quasi-newton" (default: projected BFGS from the Gauss-Newton matrix, ~28 evaluations per
-            request) or "adam" (projected Adam, ~160 steps per request).
+            request) or "adam" (projected Adam, ~110 steps per request).
         fused: None (default): the fused objective kernel where it applies; False: the generic autograd
             path (same results to rounding); True: require the fused kernel.
         via: joint-space via-points ``[(t, q_t), ...]``: t a normalised time in (0, 1), q_t (J,) or (B, J)
@@ -249,13 +250,13 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                                     "fused=None or False")
         if prior is not None and fast is not None:   # --- weight prior: fused value/gradient
             fast = _prior.PriorFusedObjective(fast, prior, prior_weight, basis, dtype, device)
+        curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
+        if prior is not None:   # --- weight prior: its constant Hessian added to the curvature
+            curv = _prior.with_prior_curvature(curv, prior, prior_weight, prob, M)
         if method == "adam":
             res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                           history_fn=hist_fn, hand=hand, fused=fast)
+                           history_fn=hist_fn, hand=hand, fused=fast, curvature=curv)
         else:
-            curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
-            if prior is not None:   # --- weight prior: its constant Hessian added to the curvature
-                curv = _prior.with_prior_curvature(curv, prior, prior_weight, prob, M)
             res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
                               history_fn=hist_fn, curvature=curv, fused=fast, hand=hand)
         with torch.no_grad():

@@ -3,15 +3,19 @@
 Coordinates. Adam runs in tangent coordinates z: a step dz moves the normalised weights by ``du = T dz``,
 T (n, n) with columns spanning each joint's goal-hyperplane directions (``Problem.N``; a per-coordinate
 Adam step taken directly in the weights would mostly point across the hyperplane and be undone by the
-projection). ``generate`` uses the orthonormal tangent basis (T = N). Optionally (``curvature``) the
-coordinates are first whitened, ``Tᵀ C T = I`` on the tangent space for a matrix C shared by all requests
-such as the Gauss-Newton / Fisher matrix of the HMM objective at the primitive's mean movement
-(:func:`~torchmove.generation.objective.gauss_newton_curvature`; eigenvalues floored at ``EIG_FLOOR`` times
-the largest), and once that phase is solved the request goes on in the orthonormal basis (a whitened step
-followed by the Euclidean projection has fixed points off the constrained optimum where box bounds are
-active: without that last phase the whitened iteration stops early there). On the hand-raising requests it
-takes fewer steps but does worse against a tight joint limit (see the README), so ``generate`` does not
-pass it.
+projection). With a ``curvature`` C shared by all requests (``generate`` passes the Gauss-Newton / Fisher
+matrix of the HMM objective at the primitive's mean movement,
+:func:`~torchmove.generation.objective.gauss_newton_curvature`), the first phase runs in C's eigenbasis on
+the tangent space, scaled by ``λ^(−power)`` (eigenvalues floored at ``EIG_FLOOR`` times the largest;
+``power`` 0 = a rotation, 0.5 = whitening, ``Tᵀ C T = I``; default ``CURVATURE_POWER`` = 0.25). Adam's
+per-coordinate normalisation is a diagonal preconditioner, and in the eigenbasis that diagonal is aligned
+with the objective's principal curvatures: on the hand-raising requests the mean number of steps drops
+from ~160 to ~110 (README). A preconditioned step followed by the Euclidean projection has fixed points off
+the constrained optimum where box bounds are active, so once that phase is solved (to the looser
+``FIRST_PHASE_STOP`` x the tolerance) a request goes on in the orthonormal basis (T = N) with fresh
+moments; a request whose joint-limit multipliers are updated moves to it too (the penalty's curvature is
+not in C, and in C's eigenbasis Adam crawls along the limit: 58 % instead of 89 % within 0.5 nats on a
+tight-elbow batch with full whitening). Without a curvature the whole run is in the orthonormal basis.
 
 Iteration (per request): every evaluation is at a trial point. Where it does not increase the penalised
 objective it is accepted: Adam's first and second moments take its z-gradient (per coordinate, bias
@@ -46,7 +50,7 @@ from ..problem import feasibility_tol
 from .best import BestIterate, OptimiseOutput
 from .penalty import PENALTY_MAX, LimitPenalty
 
-__all__ = ["optimise", "whitening", "DEFAULT_STEPS", "DEFAULT_LR"]
+__all__ = ["optimise", "whitening", "DEFAULT_STEPS", "DEFAULT_LR", "CURVATURE_POWER"]
 
 DEFAULT_STEPS = 1500
 DEFAULT_LR = 0.5            # in box-normalised weights (the box is [-1, 1]): large first steps find the
@@ -54,6 +58,9 @@ DEFAULT_LR = 0.5            # in box-normalised weights (the box is [-1, 1]): la
 BETAS = (0.9, 0.99)
 ADAM_EPS = 1e-12
 EIG_FLOOR = 0.2             # (x the largest) floor of the curvature's eigenvalues in the whitening
+CURVATURE_POWER = 0.25      # first-phase coordinates: C's eigenbasis scaled by λ^(-power) (0.5 = whitening:
+                            # fewer steps but more requests stopped off the optimum by the box; 0: a rotation)
+FIRST_PHASE_STOP = 3.0      # (x the stop tolerance) when the curvature phase counts as solved
 LR_GROW = 1.2               # step growth after an accepted step (at most lr0)
 LR_SHRINK = 0.5             # step factor after a rejected one
 MOMENTUM_RESET = True       # after a rejection, the trial direction is the gradient's (no momentum)
@@ -65,12 +72,16 @@ LR_END = 1e-4               # (x lr0) a step this short that still does not decr
 LR_RESTART = 0.05           # (x lr0) smallest step after a penalty update
 
 
-def whitening(problem, curvature, u0: torch.Tensor) -> torch.Tensor:
-    """T (1 or B, n, n): ``du = T dz`` maps whitened tangent coordinates to normalised weights.
+def whitening(problem, curvature, u0: torch.Tensor, power: float = 0.5) -> torch.Tensor:
+    """T (1 or B, n, n): ``du = T dz`` maps (scaled) tangent coordinates to normalised weights.
 
     Columns span the tangent space of each request's equality rows (``problem.N``, block-diagonal over
-    joints); with ``curvature`` (``(u, idx) -> (B, n, n)``) ``Tᵀ C T`` is the identity on that space
-    (eigenvalues of the reduced matrix floored at ``EIG_FLOOR`` of the largest), else T = N."""
+    joints); with ``curvature`` (``(u, idx) -> (B, n, n)``) they are the reduced matrix's eigenvectors
+    scaled by ``λ^(−power)`` (eigenvalues floored at ``EIG_FLOOR`` of the largest; ``power=0.5``: ``Tᵀ C T``
+    is the identity on that space), else T = N. Every product is a per-request contraction whose
+    reduction order does not depend on the batch size; with per-request tangent bases the batched
+    eigendecomposition is not (LAPACK's rounding depends on a matrix's place in the batch), which is why
+    :func:`optimise` does not use a curvature for them."""
     B, J, p = u0.shape
     n = J * p
     N = problem.N if problem.N.dim() == 4 else problem.N[None]          # (1 or B, J, p, p)
@@ -83,15 +94,24 @@ def whitening(problem, curvature, u0: torch.Tensor) -> torch.Tensor:
         return Nf
     if Nf.shape[0] == 1 and bool((C == C[:1]).all()):   # one matrix for every request (the usual case)
         C = C[:1]
-    Nf = Nf.expand(C.shape[0], n, n)
-    Hr = Nf.transpose(1, 2) @ C @ Nf
+    Nf = Nf.expand(max(C.shape[0], Nf.shape[0]), n, n)
+    C = C.expand(Nf.shape[0], n, n)
+    Hr = _mm(Nf.transpose(1, 2), _mm(C, Nf))
     Hr = 0.5 * (Hr + Hr.transpose(1, 2))
     # the directions outside the tangent space (zero columns of N, or N's null space with via rows) get
     # eigenvalue 1 and map to du = 0
-    out = torch.eye(n, dtype=u0.dtype, device=u0.device) - Nf.transpose(1, 2) @ Nf
+    out = torch.eye(n, dtype=u0.dtype, device=u0.device) - _mm(Nf.transpose(1, 2), Nf)
     lam, V = torch.linalg.eigh(Hr + out)
     lam = torch.maximum(lam, EIG_FLOOR * lam.amax(-1, keepdim=True))
-    return Nf @ (V / lam.sqrt()[:, None, :])
+    return _mm(Nf, V / lam.pow(power)[:, None, :])
+
+
+def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched a @ b (A, n, n) as an explicit sum over the inner index (row-independent rounding)."""
+    acc = a[:, :, :1] * b[:, None, 0, :]
+    for i in range(1, a.shape[-1]):
+        acc = acc + a[:, :, i:i + 1] * b[:, None, i, :]
+    return acc
 
 
 def _rows(T: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -106,7 +126,7 @@ def _apply(T: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
              u0: torch.Tensor, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, tol: float = 1e-6,
              feas_tol: Optional[float] = None, progress: bool = False, history_fn=None,
-             hand=None, curvature=None, fused=None) -> OptimiseOutput:
+             hand=None, curvature=None, fused=None, curvature_power: float = CURVATURE_POWER) -> OptimiseOutput:
     """Projected Adam (tangent coordinates) with per-request step control and an augmented-Lagrangian
     joint-limit term.
 
@@ -123,8 +143,9 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
         history_fn: maps the (B,) current objective to the value logged per step (default: its mean).
         hand: a :class:`~torchmove.generation.optim.hand.HandPenalty` (task-space via-points) or None: its
             term shares the limit penalty's weight and update points.
-        curvature: ``(u (B, J, p), idx) -> (B, n, n)``, the matrix the coordinates are whitened by (e.g.
-            :func:`~torchmove.generation.objective.gauss_newton_curvature`), or None (orthonormal).
+        curvature: ``(u (B, J, p), idx) -> (B, n, n)``, the matrix whose eigenbasis the first phase runs in
+            (e.g. :func:`~torchmove.generation.objective.gauss_newton_curvature`), or None (orthonormal).
+        curvature_power: the first phase's coordinates are the eigenvectors scaled by ``λ^(−power)``.
         fused: a :class:`~torchmove.generation.objective.FusedObjective` computing ``objective``'s value and
             gradient in the batch-last layout (then ``objective`` is not called), or None.
     """
@@ -139,7 +160,12 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
     u = proj.x.clone()                                               # accepted iterate
     x = u.clone()                                                    # trial point, evaluated next
     empty = proj.empty.any(-1)
-    T = whitening(problem, curvature, u)
+    if problem.N.dim() == 4:
+        # per-request tangent bases (via rows): a batched eigendecomposition's rounding depends on where a
+        # matrix lies in the batch, which would make a request's iterates depend on its batch; these
+        # requests run in the orthonormal coordinates throughout
+        curvature = None
+    T = whitening(problem, curvature, u, curvature_power)
     To = T if curvature is None else whitening(problem, None, u)   # the orthonormal basis of the last phase
     last = torch.full((B,), curvature is None, dtype=torch.bool, device=device)   # in the last phase
     D_jpm = problem.D.permute(1, 2, 0).contiguous()                  # (J, p, M)
@@ -202,6 +228,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             fw = torch.cat([f_win[idx][:, 1:], fa[:, None]], 1)
             dec = (fw[:, 0] - fa) / (1 + fa.abs())
             tol_a = torch.where(pen.nu_any[idx], stop_tol * STOP_FACTOR_LIMITS / STOP_FACTOR, stop_tol)
+            tol_a = torch.where(last[idx], tol_a, tol_a * FIRST_PHASE_STOP)
             solved = (dec < tol_a) | (lra < LR_END * lr0)
             infeas = va_ > target
             switch = solved & ~infeas & ~last[idx]
@@ -210,6 +237,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
             # --- solved but infeasible: PHR multiplier update at the accepted iterate, weight growth when the
             # violation did not shrink 4x; the penalised objective changes, so the next trial is accepted
             upd = solved & infeas & ~give_up
+            restart = torch.zeros_like(acc)
             if bool(upd.any()):
                 ev = upd.nonzero().flatten()
                 ie = idx[ev]
@@ -225,12 +253,19 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
                 fa[ev] = math.inf
                 fw[ev] = math.inf
                 lra[ev] = lra[ev].clamp(min=LR_RESTART * lr0)
-            restart = torch.zeros_like(acc)
+                # the penalty's curvature is not in the first phase's coordinates: on in the orthonormal ones
+                sw = upd & ~last[idx]
+                if bool(sw.any()):
+                    last[idx] = last[idx] | sw
+                    ma = torch.where(sw[:, None], torch.zeros_like(ma), ma)
+                    va = torch.where(sw[:, None], torch.zeros_like(va), va)
+                    ta = torch.where(sw, torch.zeros_like(ta), ta)
+                    restart = restart | sw
             if bool(switch.any()):   # whitened phase solved: on to the orthonormal coordinates, whose projected
                 # fixed points are the constrained optimum's also where box bounds are active; the accepted
                 # iterate is evaluated again there and Adam's moments start afresh
                 last[idx] = last[idx] | switch
-                restart = switch
+                restart = restart | switch
                 fa = torch.where(switch, torch.full_like(fa, math.inf), fa)
                 fw = torch.where(switch[:, None], torch.full_like(fw, math.inf), fw)
                 ma = torch.where(switch[:, None], torch.zeros_like(ma), ma)
