@@ -220,3 +220,60 @@ def test_property_kernel_equals_eager(K, D, T, N, seed, topology, shift):
     x = torch.randn(N, T, D, generator=g, dtype=torch.float64) * 2.0 + shift
     L = torch.randint(1, T + 1, (N,), generator=g)
     _check_against_eager(m, x, L, 1e-12, 1e-10)
+
+
+@needs_ext
+@pytest.mark.parametrize("layout", ["natural", "time-major", "strided"])
+def test_large_gradient_buffer_is_reused_only_when_free(layout):
+    """A gradient of >= 4 MiB comes from the kernel's one-block cache: the next call of the same size
+    reuses the block once the previous gradient is freed, never while it is alive; the values are the
+    eager path's, with an upstream weight, a retained graph run twice, and flagged (far) sequences."""
+    m = _frozen(random_model(7, 6, "left-right", "full", seed=11))
+    N, T = 900, 100                                   # 900 x 100 x 6 float64 = 4.3 MB
+    x, L = _batch(m, N, T, seed=11)
+    if layout == "time-major":
+        x = inference.transpose_to_internal(x).permute(2, 0, 1)      # (N, T, D) view of (T, D, N)
+    elif layout == "strided":
+        x = torch.cat([x, x], 2)[:, :, ::2]                           # not dense
+    fused.release_cache()
+    w = torch.linspace(-1.0, 2.0, N, dtype=m.dtype)
+    xa = x.detach().clone() if layout == "natural" else x.detach()
+    xa.requires_grad_(True)
+    xb = x.detach().clone().requires_grad_(True)
+    (gb,) = torch.autograd.grad((_eager(m, xb, L) * w).sum(), xb)
+    a = m.log_prob(xa, L)
+    g1 = torch.autograd.grad((a * w).sum(), xa, retain_graph=True)[0]
+    g2 = torch.autograd.grad((a * w).sum(), xa)[0]                  # the retained graph again
+    assert g1.data_ptr() != g2.data_ptr()
+    keep = g1.clone()
+    for g in (g1, g2):
+        assert g.shape == x.shape and torch.isfinite(g).all()
+        assert float((g - gb).abs().max()) <= 1e-12 * float(gb.abs().max())
+    m.log_prob(xa, L).sum().backward()
+    p = xa.grad.data_ptr()
+    live = xa.grad
+    xa.grad = None
+    m.log_prob(xa, L).sum().backward()                               # `live` still holds the first block
+    assert xa.grad.data_ptr() != p and torch.equal(live, xa.grad)
+    assert torch.equal(g1, keep)                                     # no later call wrote into g1
+    del live, g1
+    xa.grad = None
+    assert fused.release_cache() >= N * T * 6 * 8
+    assert fused.release_cache() == 0
+
+
+@needs_ext
+def test_gradient_buffer_reuse_saves_the_copy():
+    """x.grad is the kernel's own buffer (autograd steals it instead of copying), and a freed gradient's
+    block serves the next call of the same size."""
+    m = _frozen(random_model(7, 6, "left-right", "full", seed=12))
+    x, _ = m.sample(1000, 100, generator=torch.Generator().manual_seed(12))
+    x = x.to(torch.float64).requires_grad_(True)
+    fused.release_cache()
+    m.log_prob(x).sum().backward()
+    p = x.grad.data_ptr()
+    x.grad = None
+    m.log_prob(x).sum().backward()
+    assert x.grad.data_ptr() == p
+    x.grad = None
+    assert fused.release_cache() >= 1000 * 100 * 6 * 8

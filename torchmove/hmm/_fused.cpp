@@ -4,10 +4,86 @@
 #include <ATen/Parallel.h>
 #include <torch/csrc/utils/pybind.h>
 
+#include <cstdlib>
+#include <mutex>
+#include <new>
+
 #include "_fused_core.h"
 
 namespace {
 using namespace tmhmm;
+
+// The gradient output of a large batch (N T D values, 48 MB at N = 10,000, T = 100, D = 6 in float64) is
+// above glibc's largest mmap threshold (32 MB), so every call would get fresh pages from the OS and fault
+// them in one by one (on this machine that cost more than the whole backward recursion). The memory of the
+// last freed gradient is therefore kept (one block, at least 4 MiB; release_cache() frees it) and reused by
+// the next call of a size within a factor 2. Smaller outputs come from torch's allocator as before.
+struct BlockCache {
+    std::mutex mu;
+    void* p = nullptr;
+    size_t n = 0;
+};
+constexpr size_t CACHE_MIN = size_t(1) << 22;
+BlockCache& block_cache() {
+    static BlockCache* c = new BlockCache();   // never destroyed: tensors may be freed at exit
+    return *c;
+}
+
+void* block_take(size_t bytes, size_t* got) {
+    BlockCache& c = block_cache();
+    {
+        std::lock_guard<std::mutex> lk(c.mu);
+        if (c.p && c.n >= bytes && c.n / 2 <= bytes) {
+            void* p = c.p;
+            *got = c.n;
+            c.p = nullptr;
+            c.n = 0;
+            return p;
+        }
+    }
+    const size_t n = (bytes + 63) / 64 * 64;
+    void* p = std::aligned_alloc(64, n);
+    if (!p) throw std::bad_alloc();
+    *got = n;
+    return p;
+}
+
+void block_give(void* p, size_t n) {
+    BlockCache& c = block_cache();
+    {
+        std::lock_guard<std::mutex> lk(c.mu);
+        if (!c.p) { c.p = p; c.n = n; return; }
+        if (n > c.n) { std::swap(p, c.p); std::swap(n, c.n); }   // keep the larger block
+    }
+    std::free(p);
+}
+
+int64_t release_cache() {
+    BlockCache& c = block_cache();
+    void* p;
+    size_t n;
+    {
+        std::lock_guard<std::mutex> lk(c.mu);
+        p = c.p; n = c.n; c.p = nullptr; c.n = 0;
+    }
+    std::free(p);
+    return (int64_t)n;
+}
+
+// An uninitialised tensor like x (x's strides when x is dense and non-overlapping, else contiguous):
+// from the block cache when it is large, else from torch's allocator.
+at::Tensor grad_like(const at::Tensor& x) {
+    const size_t bytes = (size_t)x.numel() * x.element_size();
+    if (bytes < CACHE_MIN) return at::empty_like(x);
+    std::vector<int64_t> strides = x.strides().vec();
+    if (!x.is_non_overlapping_and_dense()) {
+        int64_t s = 1;
+        for (int64_t i = x.dim() - 1; i >= 0; --i) { strides[i] = s; s *= x.size(i); }
+    }
+    size_t got = 0;
+    void* p = block_take(bytes, &got);
+    return at::from_blob(p, x.sizes(), strides, [got](void* q) { block_give(q, got); }, x.options());
+}
 
 template <typename S>
 Model<S> model_of(const at::Tensor& means, const at::Tensor& U, const at::Tensor& cst,
@@ -67,7 +143,7 @@ std::vector<at::Tensor> forward_grad_impl(const at::Tensor& x, const at::Tensor&
     const int64_t nb = (N + W - 1) / W;
     at::Tensor ln = at::empty({N}, x.options());
     at::Tensor flag = at::zeros({N}, x.options().dtype(at::kByte));
-    at::Tensor gx = at::empty_like(x);
+    at::Tensor gx = grad_like(x);
     const S* xp = x.data_ptr<S>();
     const int64_t sN = x.stride(0), sT = x.stride(1), sD = x.stride(2);
     S* gp = gx.data_ptr<S>();
@@ -155,4 +231,5 @@ std::vector<at::Tensor> hmm_forward_grad(const at::Tensor& x, const at::Tensor& 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("hmm_forward", &hmm_forward, "fused Gaussian-HMM log normaliser");
     m.def("hmm_forward_grad", &hmm_forward_grad, "log normaliser and its gradient in one pass");
+    m.def("release_cache", &release_cache, "free the kept gradient block; returns its size in bytes");
 }

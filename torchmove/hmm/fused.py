@@ -24,7 +24,7 @@ import torch
 from . import _ext
 from .inference import _exp_floor, _underflow_threshold
 
-__all__ = ["available", "log_prob_fused", "eager_only"]
+__all__ = ["available", "log_prob_fused", "eager_only", "release_cache"]
 
 _MAX_KD = 32
 _FORCE_EAGER = threading.local()
@@ -73,15 +73,17 @@ class _FusedLogProb(torch.autograd.Function):
         if idx is not None:
             with torch.no_grad():
                 ln[idx] = eager(idx).to(dt)
-        ctx.gx, ctx.idx, ctx.eager = gx, idx, eager
+        ctx.idx, ctx.eager = idx, eager
         if gx is not None:
-            ctx.save_for_backward(x)
+            # saved (not a ctx attribute) so that autograd drops it after the backward: the engine can
+            # then hand the kernel's buffer itself on as x.grad instead of copying it
+            ctx.save_for_backward(x, gx)
         return ln
 
     @staticmethod
     def backward(ctx, g):
-        gx = ctx.gx
-        (x,) = ctx.saved_tensors
+        x, gx0 = ctx.saved_tensors
+        gx = gx0
         shape = (-1,) + (1,) * (gx.dim() - 1)
         if not bool((g == 1).all()):
             gx = gx * g.reshape(shape)
@@ -91,7 +93,7 @@ class _FusedLogProb(torch.autograd.Function):
                 xs = x[idx].detach().requires_grad_(True)
                 ll = ctx.eager(idx, xs)
                 (gs,) = torch.autograd.grad(ll, xs, g[idx])
-            gx = gx.clone() if gx is ctx.gx else gx
+            gx = gx.clone() if gx is gx0 else gx
             gx[idx] = gs.to(gx.dtype)
         return gx, None, None, None
 
@@ -103,3 +105,10 @@ def log_prob_fused(x: torch.Tensor, lengths: torch.Tensor, means, U, const, star
     (of ``xs`` (len(idx), T, D) when given, differentiably). All parameters in x's dtype, detached."""
     params = tuple(p.detach().to(x.dtype).contiguous() for p in (means, U, const, startprob, transmat))
     return _FusedLogProb.apply(x, lengths.contiguous(), params, eager)
+
+
+def release_cache() -> int:
+    """Free the memory the kernel keeps from the last freed gradient of a large batch (one block, reused
+    by the next gradient of about the same size); returns its size in bytes (0 if none or no kernel)."""
+    ext = _ext.get() if not _ext._disabled() else None
+    return int(ext.release_cache()) if ext is not None else 0
