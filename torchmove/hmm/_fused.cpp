@@ -162,15 +162,7 @@ std::vector<at::Tensor> forward_grad_impl(const at::Tensor& x, const at::Tensor&
                                     zs.data(), es.data());
             backward_block<S, DC, 0>(md, buf.data(), T, len, n0, N, nullptr, alpha.data(), c.data(),
                                      gbuf.data(), fp, zs.data(), es.data());
-            const S* gb = reinterpret_cast<const S*>(gbuf.data());
-            for (int l = 0; l < W; ++l) {
-                int64_t n = n0 + l;
-                if (n >= N) break;
-                S* gn = gp + n * gN;
-                for (int t = 0; t < T; ++t)
-                    for (int d = 0; d < D; ++d)
-                        gn[t * gT + d * gD] = gb[((size_t)t * D + d) * W + l];
-            }
+            unpack_block<S>(gbuf.data(), gp, gN, gT, gD, n0, N, T, D, len);
         }
     });
     return {ln, flag, gx};

@@ -24,6 +24,12 @@
 // non-finite inputs); backward sets 1 for a non-finite gamma. The Python side recomputes flagged sequences with
 // the eager path (its exact log-space redo), so no flagged result is ever used.
 //
+// Speed notes (measured, AMD EPYC, one thread): the model's constants are kept broadcast to whole vectors
+// (the products read them as memory operands: log P 9-12 % faster than one scalar broadcast per
+// product); a block of full-length sequences stored contiguously is packed and unpacked in W x W
+// tiles through the shuffle unit; in the backward each (U_k z)_d is its own short sum and is added to
+// the gradient once per state (accumulating every product into gx made the loop latency-bound).
+//
 // Vectors are GCC vector extensions of one register (AVX2: 4 float64 / 8 float32 lanes; SSE2: 2 / 4;
 // 64-byte vectors on AVX-512 measured no faster here):
 // the same source compiles for either.
@@ -142,6 +148,9 @@ template <typename S> struct Model {
     std::vector<int> fstart, fidx, bstart, bidx;
     std::vector<S> fval, bval;
     S floor, efloor, thresh;
+    // mu and U again, each value broadcast to a whole vector (the products then read them as memory
+    // operands instead of broadcasting one scalar per product)
+    std::vector<typename VT<S>::V> muv, Uv, cstv, fvalv, bvalv;
 };
 
 template <typename S>
@@ -154,6 +163,8 @@ Model<S> make_model(int K, int D, const S* pm, const S* pu, const S* pc, const S
     m.U.assign(pu, pu + K * D * D);
     m.cst.assign(pc, pc + K);
     m.pi.assign(pp, pp + K);
+    for (int i = 0; i < K * D; ++i) m.muv.push_back(typename VT<S>::V{} + pm[i]);
+    for (int i = 0; i < K * D * D; ++i) m.Uv.push_back(typename VT<S>::V{} + pu[i]);
     m.fstart.push_back(0);
     for (int j = 0; j < K; ++j) {
         for (int i = 0; i < K; ++i)
@@ -166,6 +177,9 @@ Model<S> make_model(int K, int D, const S* pm, const S* pu, const S* pc, const S
             if (pa[i * K + j] != S(0)) { m.bidx.push_back(j); m.bval.push_back(pa[i * K + j]); }
         m.bstart.push_back((int)m.bidx.size());
     }
+    for (int i = 0; i < K; ++i) m.cstv.push_back(typename VT<S>::V{} + pc[i]);
+    for (S v : m.fval) m.fvalv.push_back(typename VT<S>::V{} + v);
+    for (S v : m.bval) m.bvalv.push_back(typename VT<S>::V{} + v);
     m.floor = S(floor);
     typename VT<S>::V f = typename VT<S>::V{} + m.floor;
     m.efloor = vexp(f)[0];
@@ -173,12 +187,89 @@ Model<S> make_model(int K, int D, const S* pm, const S* pu, const S* pc, const S
     return m;
 }
 
+// Transpose a W x W tile: out[j][l] = in[l][j] (the lane shuffles of the vector unit).
+inline void transpose_tile(const VT<double>::V* in, VT<double>::V* out) {
+#if defined(__AVX2__)
+    typedef VT<double>::I M;
+    VT<double>::V t0 = __builtin_shuffle(in[0], in[1], M{0, 4, 2, 6});
+    VT<double>::V t1 = __builtin_shuffle(in[0], in[1], M{1, 5, 3, 7});
+    VT<double>::V t2 = __builtin_shuffle(in[2], in[3], M{0, 4, 2, 6});
+    VT<double>::V t3 = __builtin_shuffle(in[2], in[3], M{1, 5, 3, 7});
+    out[0] = __builtin_shuffle(t0, t2, M{0, 1, 4, 5});
+    out[1] = __builtin_shuffle(t1, t3, M{0, 1, 4, 5});
+    out[2] = __builtin_shuffle(t0, t2, M{2, 3, 6, 7});
+    out[3] = __builtin_shuffle(t1, t3, M{2, 3, 6, 7});
+#else
+    typedef VT<double>::I M;
+    out[0] = __builtin_shuffle(in[0], in[1], M{0, 2});
+    out[1] = __builtin_shuffle(in[0], in[1], M{1, 3});
+#endif
+}
+
+inline void transpose_tile(const VT<float>::V* in, VT<float>::V* out) {
+    typedef VT<float>::V V;
+    typedef VT<float>::I M;
+#if defined(__AVX2__)
+    V t[8], u[8];
+    for (int p = 0; p < 4; ++p) {
+        t[2 * p] = __builtin_shuffle(in[2 * p], in[2 * p + 1], M{0, 8, 1, 9, 4, 12, 5, 13});
+        t[2 * p + 1] = __builtin_shuffle(in[2 * p], in[2 * p + 1], M{2, 10, 3, 11, 6, 14, 7, 15});
+    }
+    for (int h = 0; h < 2; ++h) {      // rows 4 h .. 4 h + 3
+        V* uh = u + 4 * h;
+        const V* th = t + 4 * h;
+        uh[0] = __builtin_shuffle(th[0], th[2], M{0, 1, 8, 9, 4, 5, 12, 13});
+        uh[1] = __builtin_shuffle(th[0], th[2], M{2, 3, 10, 11, 6, 7, 14, 15});
+        uh[2] = __builtin_shuffle(th[1], th[3], M{0, 1, 8, 9, 4, 5, 12, 13});
+        uh[3] = __builtin_shuffle(th[1], th[3], M{2, 3, 10, 11, 6, 7, 14, 15});
+    }
+    for (int j = 0; j < 4; ++j) {
+        out[j] = __builtin_shuffle(u[j], u[4 + j], M{0, 1, 2, 3, 8, 9, 10, 11});
+        out[4 + j] = __builtin_shuffle(u[j], u[4 + j], M{4, 5, 6, 7, 12, 13, 14, 15});
+    }
+#else
+    V t0 = __builtin_shuffle(in[0], in[1], M{0, 4, 1, 5});
+    V t1 = __builtin_shuffle(in[0], in[1], M{2, 6, 3, 7});
+    V t2 = __builtin_shuffle(in[2], in[3], M{0, 4, 1, 5});
+    V t3 = __builtin_shuffle(in[2], in[3], M{2, 6, 3, 7});
+    out[0] = __builtin_shuffle(t0, t2, M{0, 1, 4, 5});
+    out[1] = __builtin_shuffle(t0, t2, M{2, 3, 6, 7});
+    out[2] = __builtin_shuffle(t1, t3, M{0, 1, 4, 5});
+    out[3] = __builtin_shuffle(t1, t3, M{2, 3, 6, 7});
+#endif
+}
+
+// Whether the block's W sequences are all present, full length and each stored as T D contiguous
+// values (then pack and unpack move W x W tiles through the shuffle unit instead of single values).
+template <typename S>
+inline bool dense_block(int64_t sT, int64_t sD, int64_t n0, int64_t N, int T, int D, const int64_t* len) {
+    constexpr int W = VT<S>::W;
+    if (sD != 1 || sT != D || n0 + W > N) return false;
+    for (int l = 0; l < W; ++l)
+        if (len[n0 + l] != T) return false;
+    return true;
+}
+
 // Copy the block's observations x[n0 + l, t, :] (strided) into buf[(t * D + d)] lane l; zero past
 // each sequence's end and for lanes past N.
 template <typename S>
 void pack_block(const S* x, int64_t sN, int64_t sT, int64_t sD, int64_t n0, int64_t N, int T, int D,
                 const int64_t* len, typename VT<S>::V* buf) {
+    typedef typename VT<S>::V V;
     constexpr int W = VT<S>::W;
+    if (dense_block<S>(sT, sD, n0, N, T, D, len)) {
+        const int M = T * D;
+        const S* xb = x + n0 * sN;
+        int i = 0;
+        for (; i + W <= M; i += W) {
+            V in[W];
+            for (int l = 0; l < W; ++l) in[l] = vload<V>(xb + l * sN + i);
+            transpose_tile(in, buf + i);
+        }
+        for (; i < M; ++i)
+            for (int l = 0; l < W; ++l) buf[i][l] = xb[l * sN + i];
+        return;
+    }
     std::memset((void*)buf, 0, sizeof(typename VT<S>::V) * (size_t)T * D);
     S* b = reinterpret_cast<S*>(buf);
     for (int l = 0; l < W; ++l) {
@@ -199,8 +290,8 @@ inline typename VT<S>::V emission(const Model<S>& md, int k, int Dr, const typen
                                   typename VT<S>::V* z) {
     typedef typename VT<S>::V V;
     const int D = DC ? DC : Dr;
-    const S* mu = &md.mu[(size_t)k * D];
-    const S* U = &md.U[(size_t)k * D * D];
+    const V* mu = &md.muv[(size_t)k * D];
+    const V* U = &md.Uv[(size_t)k * D * D];
     V r[DC ? DC : DMAX];
     for (int d = 0; d < D; ++d) r[d] = xv[d] - mu[d];
     V q = V{};
@@ -210,7 +301,7 @@ inline typename VT<S>::V emission(const Model<S>& md, int k, int Dr, const typen
         z[e] = s;
         q += s * s;
     }
-    return md.cst[k] - S(0.5) * q;
+    return md.cstv[k] - S(0.5) * q;
 }
 
 template <typename S, int DC, int KC>
@@ -250,7 +341,7 @@ void forward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, cons
         } else {
             for (int j = 0; j < K; ++j) {
                 V s = V{};
-                for (int q = md.fstart[j]; q < md.fstart[j + 1]; ++q) s += md.fval[q] * a[md.fidx[q]];
+                for (int q = md.fstart[j]; q < md.fstart[j + 1]; ++q) s += md.fvalv[q] * a[md.fidx[q]];
                 u[j] = s * lb[j];
                 c += u[j];
             }
@@ -303,6 +394,7 @@ void backward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, con
         I valid = (V{} + S(t)) < lenv;
         for (int d = 0; d < D; ++d) gx[d] = V{};
         V m = V{} - INFINITY;
+        V gstep = V{};                    // this step's sum (a chain per step, not one per block)
         for (int k = 0; k < K; ++k) {
             const V* zk = z;
             if (zsave) {
@@ -313,14 +405,17 @@ void backward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, con
             }
             V gam = vload<V>(alpha_blk + ((size_t)t * K + k) * W) * beta[k] * gv;
             gam = valid ? gam : V{};
-            gsum += gam;
-            // d logB_k / dx = -U_k z
-            const S* U = &md.U[(size_t)k * D * D];
-            for (int e = 0; e < D; ++e) {
-                V y = gam * zk[e];
-                for (int d = 0; d <= e; ++d) gx[d] -= y * U[d * D + e];
+            gstep += gam;
+            // d logB_k / dx = -U_k z: each (U_k z)_d is its own short sum, so the accumulation into
+            // gx is one product per state (a chain over e into gx made the loop latency-bound)
+            const V* U = &md.Uv[(size_t)k * D * D];
+            for (int d = 0; d < D; ++d) {
+                V w = zk[d] * U[d * D + d];
+                for (int e = d + 1; e < D; ++e) w += zk[e] * U[d * D + e];
+                gx[d] -= gam * w;
             }
         }
+        gsum += gstep;
         for (int d = 0; d < D; ++d) gbuf[(size_t)t * D + d] = gx[d];
         if (t == 0) break;
         for (int k = 0; k < K; ++k) {
@@ -335,7 +430,7 @@ void backward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, con
         V inv = S(1) / vload<V>(c_blk + (size_t)t * W);
         for (int i = 0; i < K; ++i) {
             V s = V{};
-            for (int q = md.bstart[i]; q < md.bstart[i + 1]; ++q) s += md.bval[q] * lb[md.bidx[q]];
+            for (int q = md.bstart[i]; q < md.bstart[i + 1]; ++q) s += md.bvalv[q] * lb[md.bidx[q]];
             beta[i] = valid ? s * inv : beta[i];
         }
     }
@@ -343,6 +438,37 @@ void backward_block(const Model<S>& md, const typename VT<S>::V* buf, int T, con
         int64_t n = n0 + l;
         if (n >= N) break;
         if (!std::isfinite((double)gsum[l])) out_flag[n] = 1;
+    }
+}
+
+// Write the block's gradient buf[(t * D + d)] lane l to g[n0 + l, t, d] (strided) for the lanes below N
+// and all T steps (the backward leaves 0 past each length).
+template <typename S>
+void unpack_block(const typename VT<S>::V* buf, S* g, int64_t sN, int64_t sT, int64_t sD, int64_t n0,
+                  int64_t N, int T, int D, const int64_t* len) {
+    typedef typename VT<S>::V V;
+    constexpr int W = VT<S>::W;
+    if (dense_block<S>(sT, sD, n0, N, T, D, len)) {
+        const int M = T * D;
+        S* gb = g + n0 * sN;
+        int i = 0;
+        for (; i + W <= M; i += W) {
+            V out[W];
+            transpose_tile(buf + i, out);
+            for (int l = 0; l < W; ++l) vstore(gb + l * sN + i, out[l]);
+        }
+        for (; i < M; ++i)
+            for (int l = 0; l < W; ++l) gb[l * sN + i] = buf[i][l];
+        return;
+    }
+    const S* b = reinterpret_cast<const S*>(buf);
+    for (int l = 0; l < W; ++l) {
+        int64_t n = n0 + l;
+        if (n >= N) break;
+        S* gn = g + n * sN;
+        for (int t = 0; t < T; ++t)
+            for (int d = 0; d < D; ++d)
+                gn[t * sT + d * sD] = b[((size_t)t * D + d) * W + l];
     }
 }
 
