@@ -28,7 +28,9 @@
 // (the products read them as memory operands: log P 9-12 % faster than one scalar broadcast per
 // product); a block of full-length sequences stored contiguously is packed and unpacked in W x W
 // tiles through the shuffle unit; in the backward each (U_k z)_d is its own short sum and is added to
-// the gradient once per state (accumulating every product into gx made the loop latency-bound).
+// the gradient once per state (accumulating every product into gx made the loop latency-bound); exp
+// uses a fitted polynomial of degree 11 / 6 instead of Taylor's 13 / 7 (2-3 %). Compile-time K
+// (KC = 7) and a pairwise sum of the scales measured no faster and are not used.
 //
 // Vectors are GCC vector extensions of one register (AVX2: 4 float64 / 8 float32 lanes; SSE2: 2 / 4;
 // 64-byte vectors on AVX-512 measured no faster here):
@@ -79,8 +81,10 @@ template <> struct VT<float> {
 };
 
 // exp for x <= 0 and x >= the clamp floor (-700 / -85): Cody-Waite reduction x = k ln2 + r,
-// |r| <= ln2 / 2, Taylor polynomial (degree 13 / 7: truncation below half an ulp), times 2^k built
-// in the exponent bits. NaN in, NaN out.
+// |r| <= ln2 / 2, a polynomial of degree 11 / 6 fitted to exp on that interval (relative error of the
+// polynomial itself 3e-18 / 2e-9, below half an ulp; evaluated in the working precision it is within
+// 0.79 / 0.84 ulp of exp on 2 M random points, the previous Taylor polynomials of degree 13 / 7 0.71 /
+// 0.74 ulp), times 2^k built in the exponent bits. NaN in, NaN out.
 inline VT<double>::V vexp(VT<double>::V x) {
     typedef VT<double>::V V;
     typedef VT<double>::I I;
@@ -89,17 +93,15 @@ inline VT<double>::V vexp(VT<double>::V x) {
     V kd = t - magic;
     V r = x - kd * 6.93147180369123816490e-01;
     r = r - kd * 1.90821492927058770002e-10;
-    V p = r * (1.0 / 6227020800.0) + (1.0 / 479001600.0);
-    p = p * r + (1.0 / 39916800.0);
-    p = p * r + (1.0 / 3628800.0);
-    p = p * r + (1.0 / 362880.0);
-    p = p * r + (1.0 / 40320.0);
-    p = p * r + (1.0 / 5040.0);
-    p = p * r + (1.0 / 720.0);
-    p = p * r + (1.0 / 120.0);
-    p = p * r + (1.0 / 24.0);
-    p = p * r + (1.0 / 6.0);
-    p = p * r + 0.5;
+    V p = r * 2.498922932524539e-08 + 2.76322596887299e-07;
+    p = p * r + 2.7557639256168194e-06;
+    p = p * r + 2.480148662289661e-05;
+    p = p * r + 0.00019841269412650375;
+    p = p * r + 0.0013888888951116788;
+    p = p * r + 0.008333333333569759;
+    p = p * r + 0.04166666666649323;
+    p = p * r + 0.16666666666666147;
+    p = p * r + 0.5000000000000018;
     p = p * r + 1.0;
     p = p * r + 1.0;
     V mg = V{} + magic;
@@ -116,11 +118,10 @@ inline VT<float>::V vexp(VT<float>::V x) {
     V kd = t - magic;
     V r = x - kd * 0.693145751953125f;
     r = r - kd * 1.428606765330187045e-06f;
-    V p = r * (1.0f / 5040.0f) + (1.0f / 720.0f);
-    p = p * r + (1.0f / 120.0f);
-    p = p * r + (1.0f / 24.0f);
-    p = p * r + (1.0f / 6.0f);
-    p = p * r + 0.5f;
+    V p = r * 0.0013829420786350965f + 0.008374771103262901f;
+    p = p * r + 0.0416683591902256f;
+    p = p * r + 0.1666642129421234f;
+    p = p * r + 0.49999991059303284f;
     p = p * r + 1.0f;
     p = p * r + 1.0f;
     V mg = V{} + magic;
