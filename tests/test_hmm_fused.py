@@ -234,7 +234,7 @@ def test_large_gradient_buffer_is_reused_only_when_free(layout):
     if layout == "time-major":
         x = inference.transpose_to_internal(x).permute(2, 0, 1)      # (N, T, D) view of (T, D, N)
     elif layout == "strided":
-        x = torch.cat([x, x], 2)[:, :, ::2]                           # not dense
+        x = torch.stack([x, x], -1)[..., 0]                              # not dense
     fused.release_cache()
     w = torch.linspace(-1.0, 2.0, N, dtype=m.dtype)
     xa = x.detach().clone() if layout == "natural" else x.detach()
@@ -277,3 +277,33 @@ def test_gradient_buffer_reuse_saves_the_copy():
     assert x.grad.data_ptr() == p
     x.grad = None
     assert fused.release_cache() >= 1000 * 100 * 6 * 8
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("D,T", [(6, 100), (3, 17), (5, 9)])
+def test_tile_packing_equals_the_strided_path(dtype, D, T):
+    """Blocks of full-length, contiguous sequences are packed and unpacked in vector tiles (with a
+    scalar tail when T D is not a multiple of the lanes); the same data through the strided path (a
+    non-contiguous view) gives bitwise the same log P and gradient, and both match the eager path."""
+    m = _frozen(random_model(4, D, "left-right", "full", seed=D + T, dtype=dtype))
+    N = 19                                              # 2 full blocks of 8 (float32) / 4 of 4, a ragged tail
+    x, _ = m.sample(N, T, generator=torch.Generator().manual_seed(T))
+    x = x.to(dtype)
+    L = torch.full((N,), T, dtype=torch.long)
+    L[5] = T - 1                                       # one block with a shorter sequence
+    xa = x.clone().requires_grad_(True)                 # contiguous: tiles
+    xs = torch.stack([x, x], -1)[..., 0].detach().requires_grad_(True)   # strided copy of x
+    assert not xs.is_contiguous() and torch.equal(xs.detach(), x)
+    a = m.log_prob(xa, L)
+    s = m.log_prob(xs, L)
+    w = torch.linspace(-1.0, 2.0, N, dtype=dtype)
+    (ga,) = torch.autograd.grad((a * w).sum(), xa)
+    (gs,) = torch.autograd.grad((s * w).sum(), xs)
+    assert torch.equal(a, s) and torch.equal(ga, gs)
+    xb = x.clone().requires_grad_(True)
+    b = _eager(m, xb, L)
+    (gb,) = torch.autograd.grad((b * w).sum(), xb)
+    tol = 1e-12 if dtype == torch.float64 else 2e-4
+    assert _rel(a.detach(), b.detach()) <= tol
+    assert float((ga - gb).abs().max()) <= tol * max(float(gb.abs().max()), 1.0)
