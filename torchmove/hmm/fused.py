@@ -10,6 +10,11 @@ posteriors) are recomputed by ``eager(idx)``, the eager PyTorch path on that sub
 log-space redo), values and gradients both, so the result is the eager one wherever the kernel
 cannot vouch for its own.
 
+A gradient of at least 4 MiB (N T D values) is written into memory the kernel keeps from the last
+freed one (a single block; :func:`release_cache` frees it): a fresh 48 MB buffer, above glibc's
+largest mmap threshold, is faulted in page by page on every call, which cost more than the backward
+recursion itself. Autograd hands that buffer on as ``x.grad`` without a copy.
+
 :func:`available` says whether the kernel applies to given tensors (CPU, float32/float64, K and D at
 most 32) and is built (compiling it on first use, see :mod:`torchmove.hmm._ext`).
 """
@@ -110,5 +115,5 @@ def log_prob_fused(x: torch.Tensor, lengths: torch.Tensor, means, U, const, star
 def release_cache() -> int:
     """Free the memory the kernel keeps from the last freed gradient of a large batch (one block, reused
     by the next gradient of about the same size); returns its size in bytes (0 if none or no kernel)."""
-    ext = _ext.get() if not _ext._disabled() else None
+    ext = _ext._STATE["module"]                 # never builds the kernel just to free nothing
     return int(ext.release_cache()) if ext is not None else 0
