@@ -25,7 +25,7 @@
 // the eager path (its exact log-space redo), so no flagged result is ever used.
 //
 // Speed notes (measured, AMD EPYC, one thread): the model's constants are kept broadcast to whole vectors
-// (the products read them as memory operands: log P 9-12 % faster than one scalar broadcast per
+// (the products read them as memory operands: log P 5-12 % faster than one scalar broadcast per
 // product); a block of full-length sequences stored contiguously is packed and unpacked in W x W
 // tiles through the shuffle unit; in the backward each (U_k z)_d is its own short sum and is added to
 // the gradient once per state (accumulating every product into gx made the loop latency-bound); exp
