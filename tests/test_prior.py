@@ -300,3 +300,60 @@ def test_cross_validated_log_likelihood(map_setup):
     assert float(cv.mean()) < float(prim.training_log_likelihood.mean())
     with pytest.raises(ShapeError, match="hmms"):
         cross_validated_log_likelihood(prim, robot, hmms[:-1])
+
+
+def test_leave_one_out_primitives_refit_basis_and_hmm(map_setup):
+    """The fully nested refit: entry n is the primitive learned, with the same settings, from the stored
+    demonstrations without n (its basis differs from the outer one; its HMM is leave_one_out_hmms' n-th)."""
+    from torchmove.prior import leave_one_out_hmms, leave_one_out_primitives
+
+    robot, prim, _, _, _ = map_setup
+    subs = leave_one_out_primitives(prim, robot)
+    q = prim.demonstrations
+    assert len(subs) == q.shape[0]
+    keep = [k for k in range(q.shape[0]) if k != 3]
+    torch.testing.assert_close(subs[3].demonstrations, q[keep])
+    ref = tm.MovementPrimitive.learn(q[keep], robot, n_states=3, n_components=3, M=50)
+    torch.testing.assert_close(subs[3].basis.mean_, ref.basis.mean_)
+    assert subs[3].hmm.n_states == prim.hmm.n_states and subs[3].basis.n_components == prim.basis.n_components
+    assert float((subs[3].basis.mean_ - prim.basis.mean_).abs().max()) > 1e-6   # the basis was refitted
+    feats = robot.task_features(q, prim.duration)
+    hm = leave_one_out_hmms(prim, robot)[3]
+    torch.testing.assert_close(subs[3].hmm.log_prob(feats).detach(), hm.log_prob(feats).detach())
+
+
+def test_select_trajectory_prior_nested_is_the_generate_path(map_setup):
+    """nested=True scores candidate c on demonstration n by tm.generate on the primitive learned without n,
+    with c's trajectory prior built from that primitive: recomputed here for one candidate."""
+    from torchmove.prior import leave_one_out_primitives, select_trajectory_prior, trajectory_prior
+
+    robot, prim, _, _, _ = map_setup
+    subs = leave_one_out_primitives(prim, robot)
+    cands = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0))
+    best, scores = select_trajectory_prior(prim, robot, candidates=cands, primitives=subs)
+    assert best in cands and scores[best] == min(scores.values())
+    q = prim.demonstrations
+    errs = []
+    for n, sub in enumerate(subs):
+        tp = trajectory_prior(sub.basis, sub.demonstrations, 10.0, 0.0, 0.0, duration=sub.duration)
+        r = tm.generate(sub, robot, q[n:n + 1, 0], q[n:n + 1, -1], prior=tp, prior_weight=1.0)
+        errs.append(float((robot.fk(r.q.detach()) - robot.fk(q[n:n + 1])).norm(dim=-1).mean() / robot.reach))
+    assert abs(scores[(10.0, 0.0, 0.0)] - float(torch.tensor(errs).median())) < 1e-9
+    with pytest.raises(ShapeError, match="primitives"):
+        select_trajectory_prior(prim, robot, candidates=cands, primitives=subs[:-1])
+
+
+def test_leave_one_out_primitives_bad_inputs(map_setup):
+    import copy
+
+    from torchmove.prior import leave_one_out_primitives
+
+    robot, prim, _, _, _ = map_setup
+    few = copy.deepcopy(prim)   # a module: copy.copy would share its buffers with the fixture
+    few.demonstrations = prim.demonstrations[:2]
+    with pytest.raises(ParameterError, match=">= 3 training demonstrations"):
+        leave_one_out_primitives(few, robot)
+    bare = copy.deepcopy(prim)
+    bare.info = {}
+    with pytest.raises(ParameterError, match="learn\\(\\) settings"):
+        leave_one_out_primitives(bare, robot)

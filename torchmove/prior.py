@@ -42,7 +42,7 @@ from .errors import ParameterError, ShapeError, require_finite
 __all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective", "PriorFusedObjective",
            "prior_hessian_u", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight",
            "smoothness_quadratic", "trajectory_prior", "TRAJECTORY_PRIOR_CANDIDATES", "select_trajectory_prior",
-           "leave_one_out_hmms", "cross_validated_log_likelihood"]
+           "leave_one_out_hmms", "leave_one_out_primitives", "cross_validated_log_likelihood"]
 
 
 @dataclass
@@ -468,12 +468,13 @@ def trajectory_prior(basis: Any, q: Any, weight: float = 1.0, velocity: float = 
 
 
 #: the candidates of :func:`select_trajectory_prior`: (weight, velocity, acceleration); (0, 0, 0) is the
-#: paper's objective, (10, 0, 0) the MAP objective, and the others are dominated by one term: the
-#: demonstrations' mean (the ProMP conditioned mean), minimum joint velocity (MAV) or acceleration (MAA),
-#: with the HMM breaking near-ties. (Intermediate mixtures were chosen often by the inner loop and
-#: generalised worse: more candidates, more selection noise with ~10 demonstrations.)
-TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 1000.0, 0.0),
-                               (0.0, 0.0, 1000.0))
+#: paper's objective, (10, 0, 0) the MAP objective, (1000, 0, 0) ~ the demonstrations' conditioned mean (the
+#: ProMP end), (0, 100, 0) a mild and (0, 1000, 0) a dominant minimum-joint-velocity term (~MAV), (0, 0, 1000)
+#: ~MAA, all added to the HMM likelihood. (0, 100, 0) is the best fixed option on the DHP19 raises (median
+#: 0.0393 vs 0.0402 for the paper's objective, benchmarks/predict_humans.py outer folds); other intermediate
+#: mixtures were no fixed set's best and add selection noise with ~10 demonstrations.
+TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 100.0, 0.0),
+                               (0.0, 1000.0, 0.0), (0.0, 0.0, 1000.0))
 
 
 def leave_one_out_hmms(primitive: Any, robot: Any = None) -> list:
@@ -495,6 +496,55 @@ def leave_one_out_hmms(primitive: Any, robot: Any = None) -> list:
             for n in range(N)]
 
 
+def _learn_settings(primitive: Any) -> dict:
+    """The keyword arguments of ``MovementPrimitive.learn`` that rebuild ``primitive``'s configuration on
+    other demonstrations (states, topology, components / variance, degree, fit tolerance, HMM options)."""
+    info = getattr(primitive, "info", None) or {}
+    if "n_states" not in info:
+        raise ParameterError("the primitive does not record its learn() settings (info['n_states'] missing); "
+                             "expected a primitive made by MovementPrimitive.learn")
+    topo = (getattr(primitive, "hmm_config", None) or {}).get("topology", "left-right")
+    if isinstance(topo, dict):   # a tensor topology: the stored copy
+        topo = getattr(primitive, "_topology_tensor", None)
+        if topo is None:
+            raise ParameterError("the primitive's HMM topology tensor is not stored; cannot refit it")
+    kw = {"n_states": int(info["n_states"]), "topology": topo, "M": int(primitive.M),
+          "hmm_kwargs": dict(info.get("hmm_kwargs") or {}), "degree": info.get("degree", "auto"),
+          "fit_tol": float(info.get("fit_tol", 1e-3))}
+    if info.get("n_components") is not None:
+        kw["n_components"] = int(info["n_components"])
+        if info.get("variance") is not None:
+            kw["variance"] = info["variance"]
+    else:
+        kw["variance"] = info.get("variance")
+        if info.get("min_components") is not None:
+            kw["min_components"] = int(info["min_components"])
+    return kw
+
+
+def leave_one_out_primitives(primitive: Any, robot: Any = None) -> list:
+    """The primitive relearned N times, each from all stored training demonstrations but one, with the
+    primitive's own ``learn`` settings: the PCA basis *and* the HMM refitted (a fully nested refit; the
+    inner held-out demonstration influences neither). A list of N primitives, entry n without
+    demonstration n; their ``.hmm`` are :func:`leave_one_out_hmms`'s models (same features, same EM)."""
+    from .data import Demonstrations
+    from .primitive import MovementPrimitive
+
+    robot = primitive.demonstrator if robot is None else robot
+    q = getattr(primitive, "demonstrations", None)
+    if q is None or q.shape[0] < 3:
+        raise ParameterError("leave-one-out refits need a primitive that stores >= 3 training demonstrations")
+    kw = _learn_settings(primitive)
+    names = list(primitive.joint_names)
+    dur = float(getattr(primitive, "duration", 1.0))
+    N = q.shape[0]
+    out = []
+    for n in range(N):
+        keep = [k for k in range(N) if k != n]
+        out.append(MovementPrimitive.learn(Demonstrations(q[keep].to(torch.float64), names, duration=dur), robot, **kw))
+    return out
+
+
 def cross_validated_log_likelihood(primitive: Any, robot: Any = None, hmms: Optional[list] = None) -> torch.Tensor:
     """(N,) each stored training demonstration's log-likelihood under the HMM fitted without it
     (:func:`leave_one_out_hmms`, or ``hmms`` from it). The in-sample ``primitive.training_log_likelihood``
@@ -510,20 +560,65 @@ def cross_validated_log_likelihood(primitive: Any, robot: Any = None, hmms: Opti
         return torch.stack([h.log_prob(feats[n]) for n, h in enumerate(hmms)])
 
 
+def _nested_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, cands: list, joint_limits: Any,
+                        shrinkage: float, eps: float, primitives: list) -> torch.Tensor:
+    """(G, N) hand-path errors of the fully nested selection: demonstration n predicted by ``primitives[n]``
+    (basis and HMM learned without n) through ``torchmove.generate``'s own path, with the trajectory prior of
+    candidate g built from that primitive's basis and demonstrations ((0, 0, 0): no prior, the paper's
+    objective), exactly as the prediction is made outside the selection."""
+    from .generation import generate
+
+    N, G = q.shape[0], len(cands)
+    err = torch.empty(G, N, dtype=torch.float64)
+    reach = robot.reach
+    with torch.no_grad():
+        hand_true = robot.fk(q) / reach                                       # (N, M, 3)
+    import warnings
+
+    from .errors import GenerationWarning
+
+    for n in range(N):   # one primitive per inner fold; the candidates of a fold are one request each
+        sub = primitives[n]
+        qs, qg = q[n, 0][None], q[n, -1][None]
+        for g, (w, v, a) in enumerate(cands):
+            with warnings.catch_warnings():   # statuses of inner predictions (e.g. box_widened) are not the user's
+                warnings.simplefilter("ignore", GenerationWarning)
+                if w > 0 or v > 0 or a > 0:
+                    tp = trajectory_prior(sub.basis, sub.demonstrations, w, v, a, duration=float(sub.duration),
+                                          shrinkage=shrinkage, eps=eps)
+                    res = generate(sub, robot, qs, qg, joint_limits=joint_limits, prior=tp, prior_weight=1.0)
+                else:
+                    res = generate(sub, robot, qs, qg, joint_limits=joint_limits)
+            with torch.no_grad():
+                hp = robot.fk(res.q.detach().to(q.dtype)) / reach
+                err[g, n] = (hp[0] - hand_true[n]).norm(dim=-1).mean().to(torch.float64)
+    return err
+
+
 def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJECTORY_PRIOR_CANDIDATES,
                             joint_limits: Any = None, refit_hmm: bool = True, shrinkage: float = 0.2,
-                            eps: float = 1e-4, hmms: Optional[list] = None) -> tuple[tuple, dict]:
+                            eps: float = 1e-4, hmms: Optional[list] = None, nested: bool = True,
+                            primitives: Optional[list] = None) -> tuple[tuple, dict]:
     """Choose the trajectory prior (:func:`trajectory_prior`'s ``(weight, velocity, acceleration)``) that
     predicts held-out demonstrations best, by leave-one-out inside the training set.
 
     For every stored training demonstration n and every candidate, generate a movement with n's own start
-    and goal under the objective with the prior built from the *other* demonstrations and (``refit_hmm``)
-    an HMM refitted on the other demonstrations' task features (same configuration, the primitive's
-    basis; without it the HMM has seen n, which favours the HMM-heavy candidates), and measure its
-    hand-path error against n (mean over the M instants of |hand - hand_n| / reach, same normalised
-    time). Returns the candidate with the lowest median error (ties: the earlier candidate) and
-    ``{candidate: median error}``. All N x len(candidates) requests are solved in one batch (the generic
-    autograd objective). ``hmms``: the refitted HMMs if already computed (:func:`leave_one_out_hmms`).
+    and goal and measure its hand-path error against n (mean over the M instants of |hand - hand_n| /
+    reach, same normalised time). Returns the candidate with the lowest median error (ties: the earlier
+    candidate) and ``{candidate: median error}``.
+
+    ``nested`` (default): a fully nested refit. Inner fold n relearns the primitive from the other
+    demonstrations with the primitive's own ``learn`` settings (:func:`leave_one_out_primitives`: PCA
+    basis *and* HMM), builds the candidate's prior from them and generates with ``torchmove.generate``
+    (the fused path) exactly as the prediction outside the selection is made; n never influences its own
+    prediction. Cost: N ``learn`` runs on N - 1 demonstrations plus N x len(candidates) single-request
+    generations. ``primitives``: the relearned primitives if already computed.
+
+    ``nested=False``: the earlier, cheaper selection: the primitive's basis (fitted with n) is kept, the
+    prior is built from the other demonstrations and (``refit_hmm``) the HMM refitted without n
+    (``hmms``: from :func:`leave_one_out_hmms`); all N x len(candidates) requests solved in one batch
+    (the generic autograd objective). The shared basis makes the inner errors optimistic for the
+    HMM-heavy candidates, so its ranking carries over less well (``benchmarks/predict_humans.py``).
     """
     robot = primitive.demonstrator if robot is None else robot
     q = getattr(primitive, "demonstrations", None)
@@ -536,6 +631,15 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     basis = primitive.basis
     q = q.to(robot.dtype)
     N, G = q.shape[0], len(cands)
+    if nested:
+        if primitives is None:
+            primitives = leave_one_out_primitives(primitive, robot)
+        elif len(primitives) != N:
+            raise ShapeError(f"primitives has {len(primitives)} entries; expected one per stored demonstration ({N})")
+        err = _nested_hand_errors(primitive, robot, q, cands, joint_limits, shrinkage, eps, primitives)
+        scores = {c: float(err[g].median()) for g, c in enumerate(cands)}
+        best = min(range(G), key=lambda g: (scores[cands[g]], g))
+        return cands[best], scores
     M = int(primitive.M)
     dur = float(getattr(primitive, "duration", 1.0))
     K = basis.n_joints * (basis.n_components + 1)
