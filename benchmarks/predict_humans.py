@@ -16,7 +16,8 @@ Methods:
   acceleration)``: the HMM likelihood + the training demonstrations' weight distribution + minimum joint
   velocity / acceleration terms (fused path), with ``(weight, velocity, acceleration)`` chosen per fold
   by ``torchmove.prior.select_trajectory_prior`` among CANDIDATES (leave-one-out inside the training set,
-  fully nested: basis and HMM relearned per inner fold; the held-out take is never used). (0, 0, 0) is the paper's objective;
+  the HMM refitted per inner fold; ``--nested``: basis and HMM relearned per inner fold; the held-out take
+  is never used). (0, 0, 0) is the paper's objective;
   large velocity / acceleration / weight reproduce MAV / MAA / the ProMP mean;
 * paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
 * eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
@@ -46,7 +47,8 @@ import torchmove as tm
 from torchmove import baselines
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
 from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
-                             leave_one_out_primitives, select_trajectory_prior, trajectory_prior)
+                             leave_one_out_hmms, leave_one_out_primitives, select_trajectory_prior,
+                             trajectory_prior)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
@@ -54,7 +56,8 @@ HMM_KW = {"min_covar": 0.05}
 FOLD_LOG = os.environ.get("PREDICT_HUMANS_FOLD_LOG")   # optional per-fold JSON lines
 MAX_FOLDS = None   # --folds: only the first folds (development runs)
 CANDIDATES = TRAJECTORY_PRIOR_CANDIDATES   # ours' (weight, velocity, acceleration) options (chosen per fold)
-NESTED = True   # --shared-basis: the earlier selection (inner folds share the outer fold's basis)
+COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case-studies docs/case_studies.md"
+NESTED = False   # --nested: ours' selection fully nested (basis and HMM relearned per inner fold)
 
 
 # ------------------------------------------------------------------------------------------- data sets
@@ -143,10 +146,10 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     lim_train = torch.stack([torch.minimum(robot.joint_limits[:, 0], tq.min(0).values - 1e-3),
                              torch.maximum(robot.joint_limits[:, 1], tq.max(0).values + 1e-3)], -1)
     prior = prim.weight_prior()
-    # ours: the trajectory prior chosen by leave-one-out inside the training set, fully nested (basis and HMM
-    # relearned per inner fold, the inner prediction made by tm.generate as the outer one)
-    subs = leave_one_out_primitives(prim, robot)
-    hmms = [s.hmm for s in subs]
+    # ours: the trajectory prior chosen by leave-one-out inside the training set (HMM refitted per inner fold;
+    # --nested: basis and HMM relearned per inner fold, the inner prediction made by tm.generate as the outer one)
+    subs = leave_one_out_primitives(prim, robot) if NESTED else None
+    hmms = [s.hmm for s in subs] if NESTED else leave_one_out_hmms(prim, robot)
     sel, scores = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, nested=NESTED,
                                           primitives=subs if NESTED else None, hmms=None if NESTED else hmms)
     preds = {}
@@ -251,7 +254,7 @@ def markdown(results: dict) -> str:
     names = list(results)
     methods = list(results[names[0]]["median"])
     lines = ["# Predicting what people do (leave-one-out)", "",
-             "Produced by `OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case-studies docs/case_studies.md` (see its docstring for the "
+             f"Produced by `{COMMAND}` (see its docstring for the "
              "protocol). Median over the held-out demonstrations of the normalised hand-path error (mean "
              "distance over time / reach); the best method per set in bold.", ""]
     if any(results[n].get("partial") for n in names):
@@ -276,8 +279,9 @@ def markdown(results: dict) -> str:
     lines += [f"| {n} | {results[n]['held_out_above_q05']:.0%} | {results[n].get('held_out_above_cv_q05', float('nan')):.0%} |"
               for n in names]
     lines += ["", "Trajectory prior chosen for ours per fold, (weight, velocity, acceleration) of "
-              "torchmove.prior.trajectory_prior (leave-one-out inside the training set, fully nested: basis and HMM relearned per inner fold; "
-              "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
+              "torchmove.prior.trajectory_prior (leave-one-out inside the training set, "
+              + ("fully nested: basis and HMM relearned per inner fold; " if NESTED else "HMM refitted per inner fold; ")
+              + "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
     lines += [f"- {n}: " + " ".join(_fmt(c) for c in results[n].get("prior_weights", [])) for n in names]
     lines += ["", f"CPU time per set (s, 1 thread, sum over the folds): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
@@ -368,8 +372,10 @@ def main(argv=None) -> None:
     ap.add_argument("--folds", type=int, default=None, help="only the first N folds per set (development runs)")
     ap.add_argument("--case-studies", default=None, help="also write the summary section into this file "
                     "(docs/case_studies.md)")
-    ap.add_argument("--shared-basis", action="store_true", help="ours' selection with the inner folds sharing "
-                    "the outer fold's basis (select_trajectory_prior(nested=False), the earlier protocol)")
+    ap.add_argument("--nested", action="store_true", help="ours' selection fully nested: basis and HMM relearned "
+                    "per inner fold (select_trajectory_prior(nested=True))")
+    ap.add_argument("--candidates", default=None, help="ours' candidates, 'w,v,a;w,v,a;...' (default: "
+                    "torchmove.prior.TRAJECTORY_PRIOR_CANDIDATES)")
     ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
@@ -378,9 +384,14 @@ def main(argv=None) -> None:
     elif a.from_fold_log:
         res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
-        global MAX_FOLDS, NESTED
+        global MAX_FOLDS, NESTED, CANDIDATES, COMMAND
+        if argv is None and (a.nested or a.candidates or a.out != str(REPO / "docs" / "predict_humans.md")):
+            COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans " + " ".join(
+                f"'{x}'" if ";" in x or " " in x else x for x in sys.argv[1:])
         MAX_FOLDS = a.folds
-        NESTED = not a.shared_basis
+        NESTED = a.nested
+        if a.candidates:
+            CANDIDATES = tuple(tuple(float(x) for x in c.split(",")) for c in a.candidates.split(";") if c.strip())
         res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs, a.sets)
     out = pathlib.Path(a.out)
     fig = out.with_suffix(".png")

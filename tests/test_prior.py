@@ -330,7 +330,7 @@ def test_select_trajectory_prior_nested_is_the_generate_path(map_setup):
     robot, prim, _, _, _ = map_setup
     subs = leave_one_out_primitives(prim, robot)
     cands = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0))
-    best, scores = select_trajectory_prior(prim, robot, candidates=cands, primitives=subs)
+    best, scores = select_trajectory_prior(prim, robot, candidates=cands, nested=True, primitives=subs)
     assert best in cands and scores[best] == min(scores.values())
     q = prim.demonstrations
     errs = []
@@ -340,7 +340,7 @@ def test_select_trajectory_prior_nested_is_the_generate_path(map_setup):
         errs.append(float((robot.fk(r.q.detach()) - robot.fk(q[n:n + 1])).norm(dim=-1).mean() / robot.reach))
     assert abs(scores[(10.0, 0.0, 0.0)] - float(torch.tensor(errs).median())) < 1e-9
     with pytest.raises(ShapeError, match="primitives"):
-        select_trajectory_prior(prim, robot, candidates=cands, primitives=subs[:-1])
+        select_trajectory_prior(prim, robot, candidates=cands, nested=True, primitives=subs[:-1])
 
 
 def test_leave_one_out_primitives_bad_inputs(map_setup):
@@ -352,6 +352,9 @@ def test_leave_one_out_primitives_bad_inputs(map_setup):
     few = copy.deepcopy(prim)   # a module: copy.copy would share its buffers with the fixture
     few.demonstrations = prim.demonstrations[:2]
     with pytest.raises(ParameterError, match=">= 3 training demonstrations"):
+        leave_one_out_primitives(few, robot)
+    few.demonstrations = prim.demonstrations[:4]   # 3 components: a refit on 3 demonstrations cannot hold them
+    with pytest.raises(ParameterError, match="expected >= 5 demonstrations"):
         leave_one_out_primitives(few, robot)
     bare = copy.deepcopy(prim)
     bare.info = {}

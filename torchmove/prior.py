@@ -468,13 +468,13 @@ def trajectory_prior(basis: Any, q: Any, weight: float = 1.0, velocity: float = 
 
 
 #: the candidates of :func:`select_trajectory_prior`: (weight, velocity, acceleration); (0, 0, 0) is the
-#: paper's objective, (10, 0, 0) the MAP objective, (1000, 0, 0) ~ the demonstrations' conditioned mean (the
-#: ProMP end), (0, 100, 0) a mild and (0, 1000, 0) a dominant minimum-joint-velocity term (~MAV), (0, 0, 1000)
-#: ~MAA, all added to the HMM likelihood. (0, 100, 0) is the best fixed option on the DHP19 raises (median
-#: 0.0393 vs 0.0402 for the paper's objective, benchmarks/predict_humans.py outer folds); other intermediate
-#: mixtures were no fixed set's best and add selection noise with ~10 demonstrations.
-TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 100.0, 0.0),
-                               (0.0, 1000.0, 0.0), (0.0, 0.0, 1000.0))
+#: paper's objective, (10, 0, 0) the MAP objective, and the others are dominated by one term: the
+#: demonstrations' mean (the ProMP conditioned mean), minimum joint velocity (MAV) or acceleration (MAA),
+#: with the HMM breaking near-ties. (Intermediate mixtures were chosen often by the inner loop and
+#: generalised worse: more candidates, more selection noise with ~10 demonstrations; adding (0, 100, 0), the
+#: best fixed option on the DHP19 raises, raised the nested selection's raise error from 0.0409 to 0.0423.)
+TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 1000.0, 0.0),
+                               (0.0, 0.0, 1000.0))
 
 
 def leave_one_out_hmms(primitive: Any, robot: Any = None) -> list:
@@ -538,6 +538,10 @@ def leave_one_out_primitives(primitive: Any, robot: Any = None) -> list:
     names = list(primitive.joint_names)
     dur = float(getattr(primitive, "duration", 1.0))
     N = q.shape[0]
+    if "n_components" in kw and N - 1 < kw["n_components"] + 1:
+        raise ParameterError(f"the primitive has {kw['n_components']} components per joint and {N} stored "
+                             f"demonstrations: a refit without one has {N - 1} < {kw['n_components'] + 1}; expected "
+                             f">= {kw['n_components'] + 2} demonstrations for leave-one-out refits")
     out = []
     for n in range(N):
         keep = [k for k in range(N) if k != n]
@@ -597,7 +601,7 @@ def _nested_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, cands: list
 
 def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJECTORY_PRIOR_CANDIDATES,
                             joint_limits: Any = None, refit_hmm: bool = True, shrinkage: float = 0.2,
-                            eps: float = 1e-4, hmms: Optional[list] = None, nested: bool = True,
+                            eps: float = 1e-4, hmms: Optional[list] = None, nested: bool = False,
                             primitives: Optional[list] = None) -> tuple[tuple, dict]:
     """Choose the trajectory prior (:func:`trajectory_prior`'s ``(weight, velocity, acceleration)``) that
     predicts held-out demonstrations best, by leave-one-out inside the training set.
@@ -607,18 +611,21 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     reach, same normalised time). Returns the candidate with the lowest median error (ties: the earlier
     candidate) and ``{candidate: median error}``.
 
-    ``nested`` (default): a fully nested refit. Inner fold n relearns the primitive from the other
+    ``nested=False`` (default): the primitive's basis (fitted with n) is kept, the prior is built from the
+    other demonstrations and (``refit_hmm``) the HMM refitted without n (``hmms``: from
+    :func:`leave_one_out_hmms`); all N x len(candidates) requests are solved in one batch (the generic
+    autograd objective).
+
+    ``nested=True``: a fully nested refit. Inner fold n relearns the primitive from the other
     demonstrations with the primitive's own ``learn`` settings (:func:`leave_one_out_primitives`: PCA
     basis *and* HMM), builds the candidate's prior from them and generates with ``torchmove.generate``
-    (the fused path) exactly as the prediction outside the selection is made; n never influences its own
-    prediction. Cost: N ``learn`` runs on N - 1 demonstrations plus N x len(candidates) single-request
-    generations. ``primitives``: the relearned primitives if already computed.
-
-    ``nested=False``: the earlier, cheaper selection: the primitive's basis (fitted with n) is kept, the
-    prior is built from the other demonstrations and (``refit_hmm``) the HMM refitted without n
-    (``hmms``: from :func:`leave_one_out_hmms`); all N x len(candidates) requests solved in one batch
-    (the generic autograd objective). The shared basis makes the inner errors optimistic for the
-    HMM-heavy candidates, so its ranking carries over less well (``benchmarks/predict_humans.py``).
+    (the fused path) exactly as the prediction outside the selection is made, so n influences nothing of
+    its own prediction. Cost: N ``learn`` runs on N - 1 demonstrations plus N x len(candidates)
+    single-request generations (one primitive per inner fold, so not one batch). ``primitives``: the
+    relearned primitives if already computed. Measured (``benchmarks/predict_humans.py --nested``, 60
+    outer folds): it does not predict better than the default on these sets (better on the DHP19 raises,
+    0.0409 vs 0.0494; equal on curls and hand_raise; worse on letters S, Z and figure3): with 9 inner
+    folds the choice is dominated by selection noise, not by the leak of the shared basis.
     """
     robot = primitive.demonstrator if robot is None else robot
     q = getattr(primitive, "demonstrations", None)
