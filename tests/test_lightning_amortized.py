@@ -254,3 +254,52 @@ def test_init_from_starts_a_fit_from_a_checkpoints_network(prim, tmp_path):
         AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=str(tmp_path / "missing.ckpt")).setup("fit")
     with pytest.raises(tm.errors.ParameterError, match="init_from"):
         AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=3)
+
+
+FIVE = ["human_arm", "humanoid1", "humanoid2", "humanoid3", "kibo"]
+
+
+@pytest.mark.parametrize("idt", ["float64", "float32"])
+def test_robot_features_are_standardised_over_the_served_robots(prim, idt):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, condition_on_robot=True, robots=FIVE, inference_dtype=idt)
+    f = torch.stack([robot_features(tm.robots.load(r)) for r in FIVE])
+    torch.testing.assert_close(model.rf_mean, f.mean(0), atol=1e-15, rtol=0)
+    spread = f.std(0, correction=0)
+    varies = spread > 0.05
+    assert varies.sum() >= 3   # the upper/fore-arm proportions, the reach, kibo's elbow limit
+    qs, qg = sample_requests(prim, 20, seed=1)
+    x = torch.stack([model._features(qs, qg, tm.robots.load(r))[0, 2 * model.J:] for r in FIVE])
+    torch.testing.assert_close(x.mean(0), torch.zeros(13, dtype=x.dtype), atol=1e-12, rtol=0)
+    torch.testing.assert_close(x.std(0, correction=0)[varies], torch.ones(int(varies.sum()), dtype=x.dtype),
+                               atol=1e-12, rtol=0)
+    assert (x.abs()[:, ~varies] <= 1.0 + 1e-12).all()   # near-constant features: the floor scale, |x| <= 1
+    # the fused inference network folds the standardisation in: the same output for robots and features
+    _randomise(model, 0.3, seed=2)
+    tol = 1e-12 if idt == "float64" else 2e-5
+    for r in ("humanoid3", "kibo"):
+        robot = tm.robots.load(r)
+        with torch.no_grad():
+            ref = model._unprojected(qs, qg, robot) * model._statics(qs.dtype, qs.device)["free_f"]
+        torch.testing.assert_close(model._fused_unprojected(qs, qg, robot), ref, atol=tol, rtol=tol)
+        torch.testing.assert_close(model._fused_unprojected(qs, qg, robot_features(robot).expand(20, -1)), ref,
+                                   atol=tol, rtol=tol)
+    # one robot: nothing to standardise over, its features are centred on it and unscaled
+    one = AmortizedGenerator(prim, "humanoid2", hidden=8, condition_on_robot=True)
+    torch.testing.assert_close(one.rf_std, torch.ones(13, dtype=one.rf_std.dtype))
+    # unconditioned networks carry no feature statistics (their checkpoints are unchanged)
+    assert "rf_mean" not in AmortizedGenerator(prim, "humanoid2", hidden=8).state_dict()
+
+
+def test_checkpoint_without_feature_statistics_loads_as_raw_features(prim, tmp_path):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=8, condition_on_robot=True, robots=FIVE)
+    _randomise(model, 0.3, seed=4)
+    sd = {k: v for k, v in model.state_dict().items() if not k.startswith("rf_")}
+    ck = {"state_dict": sd}
+    model.on_load_checkpoint(ck)
+    torch.testing.assert_close(ck["state_dict"]["rf_mean"], torch.zeros(13, dtype=torch.float64))
+    torch.testing.assert_close(ck["state_dict"]["rf_std"], torch.ones(13, dtype=torch.float64))
+    model.load_state_dict(ck["state_dict"])
+    qs, qg = sample_requests(prim, 5, seed=3)
+    raw = torch.cat([(torch.cat([qs, qg], -1) - model.in_mean) / model.in_std,
+                     robot_features(tm.robots.load("kibo")).expand(5, -1)], -1)
+    torch.testing.assert_close(model._features(qs, qg, tm.robots.load("kibo")), raw, atol=1e-15, rtol=0)

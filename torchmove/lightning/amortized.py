@@ -37,6 +37,7 @@ from ..generation.projection import project_box_hyperplane_slab
 __all__ = ["AmortizedGenerator", "AmortizedData", "robot_features"]
 
 _NORM_SEED = 2_147_483_647   # requests that set the input standardisation (never a training seed)
+_FEATURE_SCALE_FLOOR = 0.05   # robot features that (nearly) agree over the served robots: 0.05 -> one unit
 
 
 def robot_features(robot, dtype=None) -> torch.Tensor:
@@ -197,6 +198,14 @@ class AmortizedGenerator(LightningModule):
         self.register_buffer("in_mean", x.mean(0))
         self.register_buffer("in_std", x.std(0).clamp(min=1e-3))
         n_in = 2 * J + (3 * J + 1 if self.condition_on_robot else 0)
+        if self.condition_on_robot:
+            # the robot features standardised over the robots it serves: the arms differ by ~0.1 in a few
+            # features (proportions, reach, a limit), which raw would barely move the first layer; features
+            # that (nearly) agree over them get the floor scale; one robot: centred on it, unscaled
+            f = torch.stack([robot_features(rb, dt) for rb in self.robots])
+            std = f.std(0, correction=0).clamp(min=_FEATURE_SCALE_FLOOR) if f.shape[0] > 1 else torch.ones_like(f[0])
+            self.register_buffer("rf_mean", f.mean(0))
+            self.register_buffer("rf_std", std)
         layers, width = [], n_in
         for _ in range(int(depth)):
             layers += [nn.Linear(width, hidden), nn.SiLU()]
@@ -249,6 +258,7 @@ class AmortizedGenerator(LightningModule):
                 f = f.expand(q_start.shape[0], -1) if f.dim() == 1 else f
             else:
                 f = robot_features(rb, q_start.dtype).to(q_start.device).expand(q_start.shape[0], -1)
+            f = (f - self.rf_mean.to(q_start)) / self.rf_std.to(q_start)
             x = torch.cat([x, f], -1)
         return x
 
@@ -303,7 +313,13 @@ class AmortizedGenerator(LightningModule):
         W1, b1 = lin[0].weight.to(device), lin[0].bias.to(device)
         mean, std = self.in_mean.to(device, wdt), self.in_std.to(device, wdt)
         Wq = W1[:, : 2 * J] / std
-        first = (Wq.t(), b1 - Wq @ mean, W1[:, 2 * J:].t() if self.condition_on_robot else None)
+        b1 = b1 - Wq @ mean
+        Wf = None
+        if self.condition_on_robot:   # W ((f - rf_mean) / rf_std) on the raw features
+            Wf = W1[:, 2 * J:] / self.rf_std.to(device, wdt)
+            b1 = b1 - Wf @ self.rf_mean.to(device, wdt)
+            Wf = Wf.t()
+        first = (Wq.t(), b1, Wf)
         hidden = [(m.weight.to(device).t(), m.bias.to(device)) for m in lin[1:-1]]
         Wo, bo = lin[-1].weight.to(device), lin[-1].bias.to(device)
         eye = torch.eye(p, dtype=wdt, device=device).expand(J, p, p)
@@ -394,6 +410,13 @@ class AmortizedGenerator(LightningModule):
                 "feasible": (viol <= tol) & torch.isfinite(ll), "weights": w}
 
     # ---------------------------------------------------------------- training
+    def on_load_checkpoint(self, checkpoint) -> None:
+        # a conditioned network saved before the robot features were standardised saw them raw
+        sd = checkpoint.get("state_dict", {})
+        if self.condition_on_robot and "rf_mean" not in sd and "net.0.weight" in sd:
+            sd["rf_mean"] = torch.zeros_like(self.rf_mean)
+            sd["rf_std"] = torch.ones_like(self.rf_std)
+
     def setup(self, stage: str) -> None:
         if stage != "fit" or self.init_from is None:
             return
