@@ -303,3 +303,27 @@ def test_checkpoint_without_feature_statistics_loads_as_raw_features(prim, tmp_p
     raw = torch.cat([(torch.cat([qs, qg], -1) - model.in_mean) / model.in_std,
                      robot_features(tm.robots.load("kibo")).expand(5, -1)], -1)
     torch.testing.assert_close(model._features(qs, qg, tm.robots.load("kibo")), raw, atol=1e-15, rtol=0)
+
+
+@pytest.mark.parametrize("bad", [-0.01, float("nan"), float("inf"), True, "0.1"])
+def test_bad_limit_margin_is_refused(prim, bad):
+    with pytest.raises(tm.errors.ParameterError, match=r"limit_margin is .*expected a finite number >= 0"):
+        AmortizedGenerator(prim, "humanoid2", hidden=8, limit_margin=bad)
+
+
+def test_limit_margin_penalises_movements_near_the_limits(prim):
+    robot = tm.robots.load("humanoid2")
+    qs, qg = sample_requests(prim, 64, seed=6, spread=2.0, joint_limits=robot.joint_limits)
+    batch = {"q_start": qs, "q_goal": qg}
+    losses = {}
+    for m in (0.0, 0.05):
+        model = AmortizedGenerator(prim, robot, hidden=8, likelihood_weight=0.0, limit_weight=1.0, limit_margin=m)
+        _randomise(model, 0.0, seed=0)   # both: the projected interpolation
+        losses[m] = float(model._loss(batch, "train").detach())
+        # by hand: the squared excess over the limits shrunk by m, summed over joints, mean over instants
+        q = model.primitive.basis.trajectory(model.initial_weights(qs, qg, robot))
+        lim = robot.joint_limits.to(q)
+        g = torch.stack([q - (lim[:, 1] - m), (lim[:, 0] + m) - q], -1).clamp(min=0)
+        torch.testing.assert_close(torch.tensor(losses[m], dtype=q.dtype), (g ** 2).sum((-1, -2)).mean(-1).mean(),
+                                   atol=1e-9, rtol=1e-6)
+    assert losses[0.05] > losses[0.0] >= 0.0

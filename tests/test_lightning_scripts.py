@@ -75,7 +75,7 @@ def test_train_amortized_finetune_stage(kind, tmp_path, primitive_files):
     cli = main(["fit", "--config", str(CONFIGS / f"amortized_{kind}_finetune.yaml"), "--data.n_train=8", *common,
                 f"--model.init_from={ck1}", f"--trainer.default_root_dir={s2}",
                 f"--trainer.logger.init_args.save_dir={s2}"])
-    assert cli.model.init_from == str(ck1) and cli.model.likelihood_weight == 2.0
+    assert cli.model.init_from == str(ck1) and cli.model.likelihood_weight == {"hand_raise": 2.0, "multi_robot": 3.0}[kind]
     model = tm.lightning.AmortizedGenerator.load_from_checkpoint(str(next(s2.rglob("*.ckpt"))), map_location="cpu")
     stage1 = tm.lightning.AmortizedGenerator.load_from_checkpoint(str(ck1), map_location="cpu")
     assert not torch.equal(model.net[0].weight, stage1.net[0].weight)   # trained on from stage 1

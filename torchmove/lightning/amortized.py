@@ -131,6 +131,8 @@ class AmortizedGenerator(LightningModule):
         hidden, depth: hidden layer width and number of hidden layers.
         delta: weight-box margin as in :func:`torchmove.generate`.
         limit_weight: weight of the squared joint-limit violation (rad², summed over joints, mean over instants).
+        limit_margin: the training penalty's limits are the robot's shrunk by this margin (rad), so held-out
+            requests less often end past the real ones (0: the robot's limits).
         lr: Adam learning rate. condition_on_robot: the robot's :func:`robot_features` are inputs.
         distill_weight: weight of the squared error to the target normalised weights (batches with "u").
         likelihood_weight: weight of ``-log P / M`` (the naturalness loss).
@@ -152,7 +154,7 @@ class AmortizedGenerator(LightningModule):
                  limit_weight: float = 100.0, lr: float = 1e-3, depth: int = 2, condition_on_robot: bool = False,
                  distill_weight: float = 0.0, likelihood_weight: float = 1.0, robots: Optional[Sequence] = None,
                  dtype: str = "float64", output: str = "tangent", pretrain_epochs: int = 0,
-                 inference_dtype: str = "float32", init_from: Optional[str] = None):
+                 inference_dtype: str = "float32", init_from: Optional[str] = None, limit_margin: float = 0.0):
         require_lightning()
         super().__init__()
         if not (isinstance(primitive, str) or hasattr(primitive, "basis")):
@@ -161,7 +163,8 @@ class AmortizedGenerator(LightningModule):
         for name, v in (("hidden", hidden), ("depth", depth)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ParameterError(f"{name} is {v!r}; expected an integer >= 1")
-        for name, v, lo in (("delta", delta, 0.0), ("lr", lr, None), ("limit_weight", limit_weight, 0.0)):
+        for name, v, lo in (("delta", delta, 0.0), ("lr", lr, None), ("limit_weight", limit_weight, 0.0),
+                            ("limit_margin", limit_margin, 0.0)):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and \
                 (v > 0 if lo is None else v >= lo)
             if not ok:
@@ -177,6 +180,7 @@ class AmortizedGenerator(LightningModule):
         self.robots = [load_robot(r, rdt) for r in (list(robots) if robots else [robot])]
         self.robot = load_robot(robot, rdt) if robot is not None else self.robots[0]
         self.delta, self.limit_weight, self.lr = float(delta), float(limit_weight), float(lr)
+        self.limit_margin = float(limit_margin)
         self.distill_weight, self.likelihood_weight = float(distill_weight), float(likelihood_weight)
         self.condition_on_robot = bool(condition_on_robot)
         if output not in ("tangent", "full"):
@@ -447,7 +451,7 @@ class AmortizedGenerator(LightningModule):
                                     lim[:, 1].expand(gi.numel(), -1), self.delta)
             u = self.normalised_weights(qs[gi], qg[gi], rb)
             q = problem.q(u)
-            viol = problem.constraint(q).clamp(min=0)
+            viol = (problem.constraint(q) + self.limit_margin).clamp(min=0)
             loss = self.limit_weight * (viol ** 2).sum((-1, -2)).mean(-1)
             need_ll = self.likelihood_weight > 0 or stage != "train"
             if need_ll:

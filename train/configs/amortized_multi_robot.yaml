@@ -1,4 +1,5 @@
-# One amortized hand-raising generator for the five bundled four-joint arms (conditioned on link proportions, reach and limits).
+# One amortized hand-raising generator for the five bundled four-joint arms (conditioned on link proportions, reach and
+# limits, standardised over the five). Stage 1: 3,000 requests per arm, each solved once by generate (cached).
 #   python train/train_amortized.py fit --config train/configs/amortized_multi_robot.yaml
 seed_everything: 0
 model:
@@ -16,7 +17,7 @@ model:
 data:
   primitive: synthetic:hand_raise
   robots: [human_arm, humanoid1, humanoid2, humanoid3, kibo]
-  n_train: 1500
+  n_train: 3000
   n_val: 300
   seed: 0
   batch_size: 256
