@@ -327,3 +327,30 @@ def test_limit_margin_penalises_movements_near_the_limits(prim):
         torch.testing.assert_close(torch.tensor(losses[m], dtype=q.dtype), (g ** 2).sum((-1, -2)).mean(-1).mean(),
                                    atol=1e-9, rtol=1e-6)
     assert losses[0.05] > losses[0.0] >= 0.0
+
+
+def test_multi_robot_limits_stage_config(prim, tmp_path):
+    """Stage 3 (amortized_multi_robot_limits.yaml): from a previous stage's network, limits shrunk by 0.02 rad."""
+    import runpy
+    from pathlib import Path
+
+    pytest.importorskip("jsonargparse")
+    root = Path(__file__).resolve().parents[1]
+    main = runpy.run_path(str(root / "train" / "train_amortized.py"), run_name="torchmove_test")["main"]
+    path = tmp_path / "p.pt"
+    prim.save(path)
+    common = [f"--data.primitive={path}", "--data.n_train=6", "--data.n_val=4", "--data.batch_size=6",
+              f"--data.cache={tmp_path / 'c.pt'}", "--trainer.max_epochs=1"]
+    s1, s3 = tmp_path / "s1", tmp_path / "s3"
+    cfg = root / "train" / "configs"
+    main(["fit", "--config", str(cfg / "amortized_multi_robot.yaml"), *common, f"--trainer.default_root_dir={s1}",
+          f"--trainer.logger.init_args.save_dir={s1}"])
+    ck1 = next(s1.rglob("*.ckpt"))
+    cli = main(["fit", "--config", str(cfg / "amortized_multi_robot_limits.yaml"), *common, f"--model.init_from={ck1}",
+                f"--trainer.default_root_dir={s3}", f"--trainer.logger.init_args.save_dir={s3}"])
+    assert cli.model.limit_margin == 0.02 and cli.model.condition_on_robot and len(cli.model.robots) == 5
+    model = AmortizedGenerator.load_from_checkpoint(str(next(s3.rglob("*.ckpt"))), map_location="cpu")
+    assert model.limit_margin == 0.02
+    stage1 = AmortizedGenerator.load_from_checkpoint(str(ck1), map_location="cpu")
+    assert not torch.equal(model.net[0].weight, stage1.net[0].weight)
+    torch.testing.assert_close(model.rf_std, stage1.rf_std)   # the same five arms, the same feature scales
