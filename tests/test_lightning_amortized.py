@@ -254,3 +254,103 @@ def test_init_from_starts_a_fit_from_a_checkpoints_network(prim, tmp_path):
         AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=str(tmp_path / "missing.ckpt")).setup("fit")
     with pytest.raises(tm.errors.ParameterError, match="init_from"):
         AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=3)
+
+
+FIVE = ["human_arm", "humanoid1", "humanoid2", "humanoid3", "kibo"]
+
+
+@pytest.mark.parametrize("idt", ["float64", "float32"])
+def test_robot_features_are_standardised_over_the_served_robots(prim, idt):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=16, condition_on_robot=True, robots=FIVE, inference_dtype=idt)
+    f = torch.stack([robot_features(tm.robots.load(r)) for r in FIVE])
+    torch.testing.assert_close(model.rf_mean, f.mean(0), atol=1e-15, rtol=0)
+    spread = f.std(0, correction=0)
+    varies = spread > 0.05
+    assert varies.sum() >= 3   # the upper/fore-arm proportions, the reach, kibo's elbow limit
+    qs, qg = sample_requests(prim, 20, seed=1)
+    x = torch.stack([model._features(qs, qg, tm.robots.load(r))[0, 2 * model.J:] for r in FIVE])
+    torch.testing.assert_close(x.mean(0), torch.zeros(13, dtype=x.dtype), atol=1e-12, rtol=0)
+    torch.testing.assert_close(x.std(0, correction=0)[varies], torch.ones(int(varies.sum()), dtype=x.dtype),
+                               atol=1e-12, rtol=0)
+    assert (x.abs()[:, ~varies] <= 1.0 + 1e-12).all()   # near-constant features: the floor scale, |x| <= 1
+    # the fused inference network folds the standardisation in: the same output for robots and features
+    _randomise(model, 0.3, seed=2)
+    tol = 1e-12 if idt == "float64" else 2e-5
+    for r in ("humanoid3", "kibo"):
+        robot = tm.robots.load(r)
+        with torch.no_grad():
+            ref = model._unprojected(qs, qg, robot) * model._statics(qs.dtype, qs.device)["free_f"]
+        torch.testing.assert_close(model._fused_unprojected(qs, qg, robot), ref, atol=tol, rtol=tol)
+        torch.testing.assert_close(model._fused_unprojected(qs, qg, robot_features(robot).expand(20, -1)), ref,
+                                   atol=tol, rtol=tol)
+    # one robot: nothing to standardise over, its features are centred on it and unscaled
+    one = AmortizedGenerator(prim, "humanoid2", hidden=8, condition_on_robot=True)
+    torch.testing.assert_close(one.rf_std, torch.ones(13, dtype=one.rf_std.dtype))
+    # unconditioned networks carry no feature statistics (their checkpoints are unchanged)
+    assert "rf_mean" not in AmortizedGenerator(prim, "humanoid2", hidden=8).state_dict()
+
+
+def test_checkpoint_without_feature_statistics_loads_as_raw_features(prim, tmp_path):
+    model = AmortizedGenerator(prim, "humanoid2", hidden=8, condition_on_robot=True, robots=FIVE)
+    _randomise(model, 0.3, seed=4)
+    sd = {k: v for k, v in model.state_dict().items() if not k.startswith("rf_")}
+    ck = {"state_dict": sd}
+    model.on_load_checkpoint(ck)
+    torch.testing.assert_close(ck["state_dict"]["rf_mean"], torch.zeros(13, dtype=torch.float64))
+    torch.testing.assert_close(ck["state_dict"]["rf_std"], torch.ones(13, dtype=torch.float64))
+    model.load_state_dict(ck["state_dict"])
+    qs, qg = sample_requests(prim, 5, seed=3)
+    raw = torch.cat([(torch.cat([qs, qg], -1) - model.in_mean) / model.in_std,
+                     robot_features(tm.robots.load("kibo")).expand(5, -1)], -1)
+    torch.testing.assert_close(model._features(qs, qg, tm.robots.load("kibo")), raw, atol=1e-15, rtol=0)
+
+
+@pytest.mark.parametrize("bad", [-0.01, float("nan"), float("inf"), True, "0.1"])
+def test_bad_limit_margin_is_refused(prim, bad):
+    with pytest.raises(tm.errors.ParameterError, match=r"limit_margin is .*expected a finite number >= 0"):
+        AmortizedGenerator(prim, "humanoid2", hidden=8, limit_margin=bad)
+
+
+def test_limit_margin_penalises_movements_near_the_limits(prim):
+    robot = tm.robots.load("humanoid2")
+    qs, qg = sample_requests(prim, 64, seed=6, spread=2.0, joint_limits=robot.joint_limits)
+    batch = {"q_start": qs, "q_goal": qg}
+    losses = {}
+    for m in (0.0, 0.05):
+        model = AmortizedGenerator(prim, robot, hidden=8, likelihood_weight=0.0, limit_weight=1.0, limit_margin=m)
+        _randomise(model, 0.0, seed=0)   # both: the projected interpolation
+        losses[m] = float(model._loss(batch, "train").detach())
+        # by hand: the squared excess over the limits shrunk by m, summed over joints, mean over instants
+        q = model.primitive.basis.trajectory(model.initial_weights(qs, qg, robot))
+        lim = robot.joint_limits.to(q)
+        g = torch.stack([q - (lim[:, 1] - m), (lim[:, 0] + m) - q], -1).clamp(min=0)
+        torch.testing.assert_close(torch.tensor(losses[m], dtype=q.dtype), (g ** 2).sum((-1, -2)).mean(-1).mean(),
+                                   atol=1e-9, rtol=1e-6)
+    assert losses[0.05] > losses[0.0] >= 0.0
+
+
+def test_multi_robot_limits_stage_config(prim, tmp_path):
+    """Stage 3 (amortized_multi_robot_limits.yaml): from a previous stage's network, limits shrunk by 0.02 rad."""
+    import runpy
+    from pathlib import Path
+
+    pytest.importorskip("jsonargparse")
+    root = Path(__file__).resolve().parents[1]
+    main = runpy.run_path(str(root / "train" / "train_amortized.py"), run_name="torchmove_test")["main"]
+    path = tmp_path / "p.pt"
+    prim.save(path)
+    common = [f"--data.primitive={path}", "--data.n_train=6", "--data.n_val=4", "--data.batch_size=6",
+              f"--data.cache={tmp_path / 'c.pt'}", "--trainer.max_epochs=1"]
+    s1, s3 = tmp_path / "s1", tmp_path / "s3"
+    cfg = root / "train" / "configs"
+    main(["fit", "--config", str(cfg / "amortized_multi_robot.yaml"), *common, f"--trainer.default_root_dir={s1}",
+          f"--trainer.logger.init_args.save_dir={s1}"])
+    ck1 = next(s1.rglob("*.ckpt"))
+    cli = main(["fit", "--config", str(cfg / "amortized_multi_robot_limits.yaml"), *common, f"--model.init_from={ck1}",
+                f"--trainer.default_root_dir={s3}", f"--trainer.logger.init_args.save_dir={s3}"])
+    assert cli.model.limit_margin == 0.02 and cli.model.condition_on_robot and len(cli.model.robots) == 5
+    model = AmortizedGenerator.load_from_checkpoint(str(next(s3.rglob("*.ckpt"))), map_location="cpu")
+    assert model.limit_margin == 0.02
+    stage1 = AmortizedGenerator.load_from_checkpoint(str(ck1), map_location="cpu")
+    assert not torch.equal(model.net[0].weight, stage1.net[0].weight)
+    torch.testing.assert_close(model.rf_std, stage1.rf_std)   # the same five arms, the same feature scales

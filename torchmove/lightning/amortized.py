@@ -37,6 +37,7 @@ from ..generation.projection import project_box_hyperplane_slab
 __all__ = ["AmortizedGenerator", "AmortizedData", "robot_features"]
 
 _NORM_SEED = 2_147_483_647   # requests that set the input standardisation (never a training seed)
+_FEATURE_SCALE_FLOOR = 0.05   # robot features that (nearly) agree over the served robots: 0.05 -> one unit
 
 
 def robot_features(robot, dtype=None) -> torch.Tensor:
@@ -130,6 +131,8 @@ class AmortizedGenerator(LightningModule):
         hidden, depth: hidden layer width and number of hidden layers.
         delta: weight-box margin as in :func:`torchmove.generate`.
         limit_weight: weight of the squared joint-limit violation (rad², summed over joints, mean over instants).
+        limit_margin: the training penalty's limits are the robot's shrunk by this margin (rad), so held-out
+            requests less often end past the real ones (0: the robot's limits).
         lr: Adam learning rate. condition_on_robot: the robot's :func:`robot_features` are inputs.
         distill_weight: weight of the squared error to the target normalised weights (batches with "u").
         likelihood_weight: weight of ``-log P / M`` (the naturalness loss).
@@ -151,7 +154,7 @@ class AmortizedGenerator(LightningModule):
                  limit_weight: float = 100.0, lr: float = 1e-3, depth: int = 2, condition_on_robot: bool = False,
                  distill_weight: float = 0.0, likelihood_weight: float = 1.0, robots: Optional[Sequence] = None,
                  dtype: str = "float64", output: str = "tangent", pretrain_epochs: int = 0,
-                 inference_dtype: str = "float32", init_from: Optional[str] = None):
+                 inference_dtype: str = "float32", init_from: Optional[str] = None, limit_margin: float = 0.0):
         require_lightning()
         super().__init__()
         if not (isinstance(primitive, str) or hasattr(primitive, "basis")):
@@ -160,7 +163,8 @@ class AmortizedGenerator(LightningModule):
         for name, v in (("hidden", hidden), ("depth", depth)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ParameterError(f"{name} is {v!r}; expected an integer >= 1")
-        for name, v, lo in (("delta", delta, 0.0), ("lr", lr, None), ("limit_weight", limit_weight, 0.0)):
+        for name, v, lo in (("delta", delta, 0.0), ("lr", lr, None), ("limit_weight", limit_weight, 0.0),
+                            ("limit_margin", limit_margin, 0.0)):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and \
                 (v > 0 if lo is None else v >= lo)
             if not ok:
@@ -176,6 +180,7 @@ class AmortizedGenerator(LightningModule):
         self.robots = [load_robot(r, rdt) for r in (list(robots) if robots else [robot])]
         self.robot = load_robot(robot, rdt) if robot is not None else self.robots[0]
         self.delta, self.limit_weight, self.lr = float(delta), float(limit_weight), float(lr)
+        self.limit_margin = float(limit_margin)
         self.distill_weight, self.likelihood_weight = float(distill_weight), float(likelihood_weight)
         self.condition_on_robot = bool(condition_on_robot)
         if output not in ("tangent", "full"):
@@ -197,6 +202,14 @@ class AmortizedGenerator(LightningModule):
         self.register_buffer("in_mean", x.mean(0))
         self.register_buffer("in_std", x.std(0).clamp(min=1e-3))
         n_in = 2 * J + (3 * J + 1 if self.condition_on_robot else 0)
+        if self.condition_on_robot:
+            # the robot features standardised over the robots it serves: the arms differ by ~0.1 in a few
+            # features (proportions, reach, a limit), which raw would barely move the first layer; features
+            # that (nearly) agree over them get the floor scale; one robot: centred on it, unscaled
+            f = torch.stack([robot_features(rb, dt) for rb in self.robots])
+            std = f.std(0, correction=0).clamp(min=_FEATURE_SCALE_FLOOR) if f.shape[0] > 1 else torch.ones_like(f[0])
+            self.register_buffer("rf_mean", f.mean(0))
+            self.register_buffer("rf_std", std)
         layers, width = [], n_in
         for _ in range(int(depth)):
             layers += [nn.Linear(width, hidden), nn.SiLU()]
@@ -249,6 +262,7 @@ class AmortizedGenerator(LightningModule):
                 f = f.expand(q_start.shape[0], -1) if f.dim() == 1 else f
             else:
                 f = robot_features(rb, q_start.dtype).to(q_start.device).expand(q_start.shape[0], -1)
+            f = (f - self.rf_mean.to(q_start)) / self.rf_std.to(q_start)
             x = torch.cat([x, f], -1)
         return x
 
@@ -303,7 +317,13 @@ class AmortizedGenerator(LightningModule):
         W1, b1 = lin[0].weight.to(device), lin[0].bias.to(device)
         mean, std = self.in_mean.to(device, wdt), self.in_std.to(device, wdt)
         Wq = W1[:, : 2 * J] / std
-        first = (Wq.t(), b1 - Wq @ mean, W1[:, 2 * J:].t() if self.condition_on_robot else None)
+        b1 = b1 - Wq @ mean
+        Wf = None
+        if self.condition_on_robot:   # W ((f - rf_mean) / rf_std) on the raw features
+            Wf = W1[:, 2 * J:] / self.rf_std.to(device, wdt)
+            b1 = b1 - Wf @ self.rf_mean.to(device, wdt)
+            Wf = Wf.t()
+        first = (Wq.t(), b1, Wf)
         hidden = [(m.weight.to(device).t(), m.bias.to(device)) for m in lin[1:-1]]
         Wo, bo = lin[-1].weight.to(device), lin[-1].bias.to(device)
         eye = torch.eye(p, dtype=wdt, device=device).expand(J, p, p)
@@ -394,6 +414,13 @@ class AmortizedGenerator(LightningModule):
                 "feasible": (viol <= tol) & torch.isfinite(ll), "weights": w}
 
     # ---------------------------------------------------------------- training
+    def on_load_checkpoint(self, checkpoint) -> None:
+        # a conditioned network saved before the robot features were standardised saw them raw
+        sd = checkpoint.get("state_dict", {})
+        if self.condition_on_robot and "rf_mean" not in sd and "net.0.weight" in sd:
+            sd["rf_mean"] = torch.zeros_like(self.rf_mean)
+            sd["rf_std"] = torch.ones_like(self.rf_std)
+
     def setup(self, stage: str) -> None:
         if stage != "fit" or self.init_from is None:
             return
@@ -424,7 +451,7 @@ class AmortizedGenerator(LightningModule):
                                     lim[:, 1].expand(gi.numel(), -1), self.delta)
             u = self.normalised_weights(qs[gi], qg[gi], rb)
             q = problem.q(u)
-            viol = problem.constraint(q).clamp(min=0)
+            viol = (problem.constraint(q) + self.limit_margin).clamp(min=0)
             loss = self.limit_weight * (viol ** 2).sum((-1, -2)).mean(-1)
             need_ll = self.likelihood_weight > 0 or stage != "train"
             if need_ll:
