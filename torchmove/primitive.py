@@ -623,11 +623,15 @@ class MovementPrimitive(nn.Module):
         ``continuity`` weighs the squared joint steps between instants against the posture match (see
         :func:`~torchmove.retarget.retarget_trajectories`): near the robot's own shoulder singularities or
         its limits a humanlike posture can ask for a near-instant flip of a joint, which no few-component
-        basis represents. The basis keeps at least the component count of this primitive's rule, and more
-        (the same count for every moving joint, up to N - 1) until every retargeted demonstration projected
-        onto it stays within the robot's limits to ``limit_tol`` rad (where the limits bind over a long
-        stretch the clipped demonstrations have kinks that few components overshoot); the count reached
-        and the remaining overshoot are in ``info["retarget"]``.
+        basis represents. Where the limits bind over a stretch, the clipped demonstrations have kinks that
+        few components overshoot, and a request on such a stretch may have no weights meeting the limits;
+        so while some demonstration's own request (its start and goal) has none (the exact LP of
+        :mod:`torchmove.generation.feasible`), the overshooting joint sides are held a little inside their
+        limits and the demonstrations solved again (:func:`torchmove.retarget.fit_within_limits`). The
+        basis keeps at least the component count of this primitive's rule, and more (the same count for
+        every moving joint, up to N - 1) until every retargeted demonstration projected onto it stays
+        within the robot's limits to ``limit_tol`` rad; the count reached, the remaining overshoot and the
+        margins are in ``info["retarget"]``.
 
         Returns a new primitive whose ``demonstrator`` is ``robot``, whose ``demonstrations`` are the
         retargeted ones, whose ``training_log_likelihood`` is this primitive's (the HMM's training range)
@@ -657,7 +661,7 @@ class MovementPrimitive(nn.Module):
         info = dict(self.info)
         lim = dst.joint_limits.to(torch.float64)
 
-        def fit(k):
+        def fit(k, q):
             if info.get("n_components") is not None:
                 return PCABasis.fit(q, n_components=min(max(int(info["n_components"]), k), q.shape[0] - 1),
                                     degree=info.get("degree", "auto"), fit_tol=info.get("fit_tol", 1e-3))
@@ -665,17 +669,13 @@ class MovementPrimitive(nn.Module):
                                        max(int(info.get("min_components") or defaults.N_COMPONENTS), k),
                                        info.get("degree", "auto"), float(info.get("fit_tol", 1e-3)))
 
-        def overshoot(b):
-            qp = b.trajectory(b.project(q))
-            return float(torch.maximum(qp - lim[:, 1], lim[:, 0] - qp).clamp_min(0).max())
+        def resolve(margin):
+            return rt.retarget_trajectories(q_src, self.demonstrator.to(torch.float64), dst,
+                                            correspondence=correspondence, wrist_posture=wrist_posture,
+                                            base_rotation=R, direction_weight=direction_weight,
+                                            continuity=continuity, limit_margin=margin, init=q)
 
-        basis = fit(0)
-        k = basis.n_components
-        over = overshoot(basis)
-        while over > limit_tol and k < q.shape[0] - 1:
-            k += 1
-            basis = fit(k)
-            over = overshoot(basis)
+        basis, q, over, margin, rounds = rt.fit_within_limits(q, fit, lim, float(limit_tol), resolve, q.shape[0] - 1)
         basis = basis.to(self.dtype)
         hmm = _rotated_hmm(self.hmm, R)
         hdt = self.hmm_dtype
@@ -695,7 +695,7 @@ class MovementPrimitive(nn.Module):
             "wrist_posture": {k: float(v) for k, v in (wrist_posture or {}).items()},
             "direction_weight": float(direction_weight), "continuity": float(continuity),
             "limit_tol": float(limit_tol), "n_components": int(basis.n_components),
-            "projected_limit_overshoot": over,
+            "projected_limit_overshoot": over, "limit_margin": margin.tolist(), "margin_rounds": int(rounds),
             "hand_error_median": float(err.median()), "hand_error_max": float(err.max()),
             "replay_log_likelihood": [float(v) for v in replay],
         }

@@ -356,11 +356,13 @@ def _posture_solve(arm: _Arm, targets, base: torch.Tensor, x0: torch.Tensor, *, 
 
 
 def _posture_polish(arm: _Arm, targets, held: torch.Tensor, X: torch.Tensor, *, w_dir: float, smooth: float,
-                    iters: int) -> torch.Tensor:
+                    iters: int, lo: torch.Tensor | None = None, hi: torch.Tensor | None = None) -> torch.Tensor:
     """Posture matching of whole trajectories X (N, M, n) at once with a smoothness term over time (weight
-    ``smooth`` on the squared joint steps; see :func:`_lm_smooth`); targets (N, M, 3) each."""
+    ``smooth`` on the squared joint steps; see :func:`_lm_smooth`); targets (N, M, 3) each; within the arm
+    joints' limits, or within lo, hi (n,) where given."""
     h_t, u_t, f_t = targets
-    lo, hi = arm.lo[arm.arm_cols], arm.hi[arm.arm_cols]
+    lo = arm.lo[arm.arm_cols] if lo is None else lo
+    hi = arm.hi[arm.arm_cols] if hi is None else hi
     N, M, _ = X.shape
     base = held.expand(N, M, held.shape[-1])
 
@@ -542,7 +544,7 @@ def match_boundary(q: Any, from_robot: Any, to_robot: Any, *, match: str = "auto
 def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, correspondence: Any = None,
                           wrist_posture: Mapping[str, float] | None = None, base_rotation: Any = None,
                           direction_weight: float = 0.1, continuity: float = 0.1, n_starts: int = 16,
-                          iterations: int = 30) -> torch.Tensor:
+                          iterations: int = 30, limit_margin: Any = None, init: Any = None) -> torch.Tensor:
     """Carry joint trajectories q (N, M, J_from) of ``from_robot`` into ``to_robot``'s joint space.
 
     Posture matching (default): per instant, ``to_robot``'s arm joints (those that move the wrist centre)
@@ -562,6 +564,13 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
     bare robot joint name means sign +1, offset 0) — the named robot joints are
     ``sign * q_source + offset`` (clipped into the limits), the others held as above; no matching.
 
+    ``limit_margin`` (J_to, 2) rad, >= 0 (lower, upper side; or (J_to,) for both): the matched joints are
+    kept this far inside ``to_robot``'s limits (a side's margin is capped so that at least half of the
+    joint's range remains); the held joints and their values are unaffected. ``init`` (N, M, J_to): an
+    earlier result for the same q to start from (only the whole-trajectory solve runs, from ``init``
+    moved into the tightened limits: how :meth:`torchmove.MovementPrimitive.retarget` pulls the
+    demonstrations off the limits its basis overshoots).
+
     Returns:
         (N, M, J_to) tensor (float64).
     """
@@ -578,15 +587,26 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
     N, M, _ = q.shape
     arm_d = _Arm(dst, base_rotation)
     held = arm_d.default_held(wrist_posture)
+    lo_m, hi_m = _tightened(arm_d, limit_margin, dst)
+    if init is not None:
+        init = _as_q(init, dst, "init").to(_F64)
+        if tuple(init.shape) != (N, M, dst.dof):
+            raise ShapeError(f"init has shape {tuple(init.shape)}; expected ({N}, {M}, {dst.dof}) (an earlier "
+                             f"result of retarget_trajectories for the same q)")
     if correspondence is not None:
         pairs = _parse_correspondence(correspondence, src, dst)
         out = held.expand(N, M, dst.dof).clone()
         for s, d, sign, off in pairs:
             out[..., d] = sign * q[..., s] + off
-        return torch.minimum(torch.maximum(out, arm_d.lo), arm_d.hi)
+        return torch.minimum(torch.maximum(out, lo_m), hi_m)
     arm_s = _Arm(src)
     with torch.no_grad():
         h_t, u_t, f_t = arm_s.points(q)                       # (N, M, 3) each
+        if init is not None:   # only the whole-trajectory solve, from init inside the tightened limits
+            X = init[..., arm_d.arm_cols]
+            X = _posture_polish(arm_d, (h_t, u_t, f_t), held, X, w_dir=direction_weight, smooth=continuity,
+                                iters=iterations, lo=lo_m[arm_d.arm_cols], hi=hi_m[arm_d.arm_cols])
+            return _finish(arm_d, held, X, N, M, dst.dof)
         base = held.expand(N, dst.dof).clone()
 
         # the first instant's local minima from several starts, each tracked through the whole movement (a
@@ -614,8 +634,12 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
         # jump of up to 2 pi in a shoulder joint near a singularity or a limit), which no few-component
         # basis reconstructs and which then leaves the projected demonstrations outside the limits
         X = _posture_polish(arm_d, (h_t, u_t, f_t), held, X, w_dir=direction_weight, smooth=continuity,
-                            iters=iterations)
-    out = held.expand(N, M, dst.dof).clone()
+                            iters=iterations, lo=lo_m[arm_d.arm_cols], hi=hi_m[arm_d.arm_cols])
+    return _finish(arm_d, held, X, N, M, dst.dof)
+
+
+def _finish(arm_d: _Arm, held: torch.Tensor, X: torch.Tensor, N: int, M: int, dof: int) -> torch.Tensor:
+    out = held.expand(N, M, dof).clone()
     out[..., arm_d.arm_cols] = X
     free = ~(torch.isfinite(arm_d.lo) & torch.isfinite(arm_d.hi))
     if bool(free.any()) and M > 1:   # unwrap continuous joints: steps taken modulo 2 pi
@@ -623,6 +647,36 @@ def retarget_trajectories(q: Any, from_robot: Any, to_robot: Any, *, corresponde
         d = torch.atan2(torch.sin(d), torch.cos(d))
         out[:, 1:, free] = out[:, :1, free] + d.cumsum(1)
     return out
+
+
+def _tightened(arm_d: _Arm, margin: Any, robot) -> tuple[torch.Tensor, torch.Tensor]:
+    """The limits (lo, hi) (J,) with ``margin`` (J, 2) / (J,) / None taken off the matched joints' finite
+    sides; a side's margin is at most a quarter of the joint's range (half of the range remains)."""
+    lo, hi = arm_d.lo.clone(), arm_d.hi.clone()
+    if margin is None:
+        return lo, hi
+    J = lo.numel()
+    try:
+        m = torch.as_tensor(margin, dtype=_F64)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ParameterError(f"limit_margin could not be read as numbers ({exc}); expected ({J}, 2) rad") from exc
+    if m.dim() == 1 and m.numel() == J:
+        m = m[:, None].expand(J, 2)
+    if tuple(m.shape) != (J, 2):
+        raise ShapeError(f"limit_margin has shape {tuple(m.shape)}; expected ({J}, 2) (lower, upper margin per "
+                         f"joint of robot {robot.name!r}, rad) or ({J},)")
+    require_finite(m, "limit_margin")
+    if bool((m < 0).any()):
+        raise ParameterError("limit_margin has negative entries; expected margins >= 0 rad (inside the limits)")
+    span = hi - lo
+    ok = torch.isfinite(span)
+    cap = torch.where(ok, 0.25 * span, torch.zeros_like(span))
+    on = torch.zeros(J, dtype=torch.bool)
+    on[arm_d.arm_cols] = True
+    on = on & ok
+    lo = torch.where(on, lo + torch.minimum(m[:, 0], cap), lo)
+    hi = torch.where(on, hi - torch.minimum(m[:, 1], cap), hi)
+    return lo, hi
 
 
 def hand_error(q_to: Any, to_robot: Any, q_from: Any, from_robot: Any, base_rotation: Any = None) -> torch.Tensor:
@@ -671,3 +725,76 @@ def hand_floor(q_from: Any, from_robot: Any, to_robot: Any, *, base_rotation: An
 
         _, cost = _lm(fun, x0.reshape(B * K, -1), lo, hi, iterations)
         return cost.reshape(B, K).amin(-1).clamp_min(0).sqrt().reshape(shape)
+
+
+# ------------------------------------------------------------------------------ basis within limits
+MARGIN_ROUNDS = 6      # re-solves with wider margins before components are added
+MARGIN_GAIN = 0.25     # a side's margin grows by this multiple of its projected overshoot per round
+MARGIN_MIN_STEP = 1e-3  # ... and by at least this much (rad)
+
+
+def limit_overshoot(basis, q: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
+    """(J, 2): per joint the largest amount by which the trajectories q (N, M, J) projected onto ``basis``
+    fall below the lower (column 0) / rise above the upper (column 1) limit of ``limits`` (J, 2) (rad; 0
+    where they stay within)."""
+    with torch.no_grad():
+        qp = basis.trajectory(basis.project(q)).to(_F64)
+        lim = limits.to(_F64)
+        lo = (lim[:, 0] - qp).amax((0, 1)).clamp_min(0)
+        hi = (qp - lim[:, 1]).amax((0, 1)).clamp_min(0)
+    return torch.nan_to_num(torch.stack([lo, hi], -1), nan=0.0)
+
+
+def own_requests_infeasible(basis, q: torch.Tensor, limits: torch.Tensor, delta: float = 0.3,
+                            tol: float = 1e-9) -> torch.Tensor:
+    """(J,) bool: joints for which some demonstration's own request (its start and goal, q (N, M, J)) has no
+    weights in ``basis``'s weight box (margin ``delta``) meeting ``limits`` (J, 2): the exact LP of
+    :mod:`torchmove.generation.feasible` per (demonstration, joint)."""
+    from .generation.feasible import least_violation
+    from .generation.problem import build_problem
+
+    with torch.no_grad():
+        b = basis.to(_F64)
+        lim = limits.to(_F64)
+        N = q.shape[0]
+        qs, qg = q[:, 0].to(_F64), q[:, -1].to(_F64)
+        prob = build_problem(b, qs, qg, lim[:, 0].expand(N, -1), lim[:, 1].expand(N, -1), delta)
+        lv = least_violation(prob)                                   # (N, J)
+    return (lv > tol).any(0)
+
+
+def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: float, resolve, max_k: int):
+    """A basis ``fit(k, q)`` (k: the least component count) of the retargeted demonstrations q (N, M, J) for
+    which every demonstration's own request (start, goal) has weights in the box meeting ``limits`` (J, 2),
+    and whose projection of them stays within the limits to ``limit_tol`` rad.
+
+    Where the limits bind over a stretch, the matched (clipped) demonstrations have kinks that a
+    few-component basis overshoots, and a request whose boundary values lie on such a stretch can then have
+    no weights meeting the limits. So, up to :data:`MARGIN_ROUNDS` times, while some demonstration's own
+    request is infeasible (the exact LP of :mod:`torchmove.generation.feasible`), the demonstrations are
+    solved again (``resolve(margin (J, 2)) -> q``, warm-started) with the overshooting sides of those joints
+    held ``margin`` inside their limits, the margin grown each round by :data:`MARGIN_GAIN` times the
+    side's overshoot (at least :data:`MARGIN_MIN_STEP`); the posture elsewhere is unchanged. Then, while
+    the projection overshoots by more than ``limit_tol``, components are added (up to ``max_k``). Returns
+    (basis, q, overshoot (float, rad), margin (J, 2), rounds)."""
+    J = q.shape[-1]
+    margin = torch.zeros(J, 2, dtype=_F64)
+    basis = fit(0, q)
+    rounds = 0
+    for rounds in range(MARGIN_ROUNDS + 1):
+        bad = own_requests_infeasible(basis, q, limits)
+        if not bool(bad.any()) or rounds == MARGIN_ROUNDS:
+            break
+        over = limit_overshoot(basis, q, limits)
+        side = bad[:, None] & (over > 0)
+        side = torch.where(side.any(-1, keepdim=True), side, bad[:, None].expand(J, 2))
+        margin = margin + side.to(_F64) * torch.clamp(MARGIN_GAIN * over, min=MARGIN_MIN_STEP)
+        q = resolve(margin)
+        basis = fit(0, q)
+    o = float(limit_overshoot(basis, q, limits).max())
+    k = basis.n_components
+    while o > limit_tol and k < max_k:
+        k += 1
+        basis = fit(k, q)
+        o = float(limit_overshoot(basis, q, limits).max())
+    return basis, q, o, margin, rounds
