@@ -153,8 +153,10 @@ def main(a):
            f"(torch {torch.__version__}, CPU, float64, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}). "
            "Each primitive is learned on `human_arm` with the library defaults and retargeted with "
            "`prim.retarget(robot, base_rotation=R)` (posture matching with the default smoothness "
-           "`continuity=0.1`, wrists held at 0; the basis gets more components until every projected "
-           "demonstration is within the limits to `limit_tol=0.02` rad). "
+           "`continuity=0.1`, wrists held at 0; while a demonstration's own request has no weights meeting the "
+           "limits (exact LP) or the projected demonstrations overshoot a limit by more than `limit_tol=0.02` "
+           "rad, the overshooting joint sides are held a margin inside their limits and the demonstrations "
+           "solved again, up to 6 rounds; only then are components added). "
            f"Requests: B = {a.requests} per robot and movement in one batched `tm.generate` call (default "
            "settings): the retargeted demonstrations' own start/goal pairs, then convex combinations of two "
            "demonstrations' starts and (independently) of two goals. The figures show the demonstrations' own "
@@ -164,7 +166,8 @@ def main(a):
            "its limits (per-instant hand least squares); excess = median of (error - floor), the acceptance "
            "quantity (<= 0.02); LL = log-likelihood under the (unchanged) HMM, training range = the human "
            "demonstrations'; p = components per moving joint; overshoot = the largest limit violation of "
-           "the demonstrations projected onto the retargeted basis (rad); not ok = the statuses of the "
+           "the demonstrations projected onto the retargeted basis (rad); margin = the largest margin a joint side "
+           "was held inside its limit (rad); not ok = the statuses of the "
            "infeasible or widened requests (count); above replay = the fraction of the demonstrations' own "
            "requests whose generated LL exceeds that demonstration's retargeted replay (paired).", "",
            "Joint limits are exact: a request that ends past a limit is moved to the nearest point (per joint, "
@@ -202,6 +205,7 @@ def main(a):
             rows.append([mv, f"{float(res.feasible.double().mean()) * 100:.1f} %",
                          ", ".join(f"{k_} {v_}" for k_, v_ in bad.items()) or "-",
                          str(info["n_components"]), f"{info['projected_limit_overshoot']:.3f}",
+                         f"{max(max(m_) for m_ in info['limit_margin']):.3f}",
                          f"{float(res.boundary_error.max()):.1e}", f"{float(res.limit_violation.max()):.1e}",
                          f"{float(err.median()):.4f}", f"{float(floor.median()):.4f}",
                          f"{float((err - floor).median()):.4f}",
@@ -212,9 +216,9 @@ def main(a):
         out += [f"## {name}: `{robot.name}`, {robot.dof} joints, reach {robot.reach:.3f} m", "",
                 f"Arm joints (matched): {rt.arm_joints(robot)}; held: "
                 f"{[n for n in robot.joint_names if n not in rt.arm_joints(robot)]}.", "",
-                "| movement | feasible | not ok | p | overshoot (rad) | max boundary err (rad) | max limit viol. (rad) | "
+                "| movement | feasible | not ok | p | overshoot (rad) | margin (rad) | max boundary err (rad) | max limit viol. (rad) | "
                 "hand error | floor | excess (median) | training LL range | retargeted replay LL (median) | "
-                "generated LL (median) | above replay | retarget s | ms / request |", "|" + "---|" * 16]
+                "generated LL (median) | above replay | retarget s | ms / request |", "|" + "---|" * 17]
         out += ["| " + " | ".join(r_) + " |" for r_ in rows]
         fig_path = Path(a.write).parent / f"real_robots_{name}.png"
         fig_path.parent.mkdir(parents=True, exist_ok=True)

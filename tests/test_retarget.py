@@ -13,7 +13,7 @@ import torch
 
 import torchmove as tm
 from torchmove import retarget as rt
-from torchmove.errors import IncompatibleError, ParameterError, ShapeError
+from torchmove.errors import IncompatibleError, NonFiniteError, ParameterError, ShapeError
 from torchmove.primitive import MovementPrimitive
 
 torch.set_num_threads(1)
@@ -237,3 +237,59 @@ def test_retarget_romeo_hand_raise_is_smooth_within_limits_and_generates(prim):
     assert float(res.boundary_error.max()) <= 1e-9
     lo_ll = float(prim.training_log_likelihood.min())
     assert float(res.log_likelihood.median()) >= max(lo_ll, float(torch.tensor(info["replay_log_likelihood"]).median()))
+
+
+# ------------------------------------------------------------------------ basis within the limits
+def test_limit_margin_keeps_the_matched_joints_inside_and_bad_margins_are_rejected(human):
+    h3 = tm.robots.load("humanoid3").with_limits(shoulder_abduction=(-0.5, 2.5))
+    q = tm.data.synthetic("hand_raise", n=2, seed=1).to_tensor()
+    base = rt.retarget_trajectories(q, human, h3, n_starts=4, iterations=10)
+    hi = float(h3.joint_limits[0, 1])
+    assert float(base[..., 0].max()) >= hi - 1e-9          # the limit binds
+    m = torch.zeros(4, 2, dtype=F64)
+    m[0, 1] = 0.05
+    again = rt.retarget_trajectories(q, human, h3, iterations=10, limit_margin=m, init=base)
+    assert float(again[..., 0].max()) <= hi - 0.05 + 1e-12
+    lim = h3.joint_limits
+    assert bool(((again >= lim[:, 0]) & (again <= lim[:, 1])).all())
+    # where the margin does not bind the posture is the same solve
+    assert float((again - base)[:, :, 3].abs().median()) < 0.05
+    # a margin larger than a quarter of the range is capped there
+    big = rt.retarget_trajectories(q, human, h3, iterations=2, limit_margin=torch.full((4,), 10.0, dtype=F64),
+                                   init=base)
+    span = lim[:, 1] - lim[:, 0]
+    assert bool((big <= lim[:, 1] - 0.25 * span + 1e-12).all()) and bool((big >= lim[:, 0] + 0.25 * span - 1e-12).all())
+    with pytest.raises(ShapeError, match="limit_margin"):
+        rt.retarget_trajectories(q, human, h3, limit_margin=torch.zeros(3, 2), init=base)
+    with pytest.raises(ParameterError, match="limit_margin"):
+        rt.retarget_trajectories(q, human, h3, limit_margin=-m, init=base)
+    with pytest.raises(NonFiniteError, match="limit_margin"):
+        rt.retarget_trajectories(q, human, h3, limit_margin=m * float("nan"), init=base)
+    with pytest.raises(ShapeError, match="init"):
+        rt.retarget_trajectories(q, human, h3, init=base[:, :50])
+
+
+def test_retarget_holds_binding_limits_off_so_every_demonstrations_request_is_feasible(human, monkeypatch):
+    # humanoid3 with its abduction capped below the raise's top: the clipped demonstrations have a kink that
+    # the 4-component basis overshoots, and one demonstration's own request then has no weights meeting the
+    # limits (12.5 % infeasible); held a margin inside that limit, all are feasible with the same basis size
+    p = MovementPrimitive.learn(tm.data.synthetic("hand_raise", n=8, seed=0), human)
+    h3 = tm.robots.load("humanoid3").with_limits(shoulder_abduction=(-0.5, 2.5))
+    lim = h3.joint_limits.double()
+    with monkeypatch.context() as mp:
+        mp.setattr(rt, "MARGIN_ROUNDS", 0)
+        r0 = p.retarget(h3)
+    q0 = r0.demonstrations.double()
+    assert bool(rt.own_requests_infeasible(r0.basis, q0, lim).any())
+    r = p.retarget(h3)
+    info = r.info["retarget"]
+    q = r.demonstrations.double()
+    assert info["margin_rounds"] >= 1 and info["limit_margin"][0][1] > 0 and info["limit_margin"][3] == [0.0, 0.0]
+    assert info["n_components"] == r0.info["retarget"]["n_components"]
+    assert not bool(rt.own_requests_infeasible(r.basis, q, lim).any())
+    assert info["projected_limit_overshoot"] <= 0.02
+    assert float(q[..., 0].max()) <= float(lim[0, 1]) - info["limit_margin"][0][1] + 1e-12
+    res = tm.generate(r, h3, q[:, 0], q[:, -1])
+    assert bool(res.feasible.all()), res.status
+    assert float(res.limit_violation.max()) <= 1e-4 and float(res.boundary_error.max()) <= 1e-9
+    assert info["hand_error_median"] < 0.02

@@ -771,11 +771,14 @@ def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: flo
     Where the limits bind over a stretch, the matched (clipped) demonstrations have kinks that a
     few-component basis overshoots, and a request whose boundary values lie on such a stretch can then have
     no weights meeting the limits. So, up to :data:`MARGIN_ROUNDS` times, while some demonstration's own
-    request is infeasible (the exact LP of :mod:`torchmove.generation.feasible`), the demonstrations are
-    solved again (``resolve(margin (J, 2)) -> q``, warm-started) with the overshooting sides of those joints
-    held ``margin`` inside their limits, the margin grown each round by :data:`MARGIN_GAIN` times the
-    side's overshoot (at least :data:`MARGIN_MIN_STEP`); the posture elsewhere is unchanged. Then, while
-    the projection overshoots by more than ``limit_tol``, components are added (up to ``max_k``). Returns
+    request is infeasible (the exact LP of :mod:`torchmove.generation.feasible`) or the projection
+    overshoots a limit by more than ``limit_tol``, the demonstrations are solved again (``resolve(margin
+    (J, 2)) -> q``, warm-started) with the overshooting sides of those joints held ``margin`` inside their
+    limits, the margin grown each round by :data:`MARGIN_GAIN` times the side's overshoot (at least
+    :data:`MARGIN_MIN_STEP`); the posture away from those limits is unchanged. Only then, while the
+    projection still overshoots by more than ``limit_tol``, are components added (up to ``max_k``): more
+    components mean more weights per request and many more optimiser iterations in generation (iCub's
+    DHP19 raise: 9 components, ~150 evaluations per request, against 4 and ~31 with margins). Returns
     (basis, q, overshoot (float, rad), margin (J, 2), rounds)."""
     J = q.shape[-1]
     margin = torch.zeros(J, 2, dtype=_F64)
@@ -783,11 +786,12 @@ def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: flo
     rounds = 0
     for rounds in range(MARGIN_ROUNDS + 1):
         bad = own_requests_infeasible(basis, q, limits)
-        if not bool(bad.any()) or rounds == MARGIN_ROUNDS:
-            break
         over = limit_overshoot(basis, q, limits)
+        far = over > limit_tol
+        if not (bool(bad.any()) or bool(far.any())) or rounds == MARGIN_ROUNDS:
+            break
         side = bad[:, None] & (over > 0)
-        side = torch.where(side.any(-1, keepdim=True), side, bad[:, None].expand(J, 2))
+        side = torch.where(side.any(-1, keepdim=True), side, bad[:, None].expand(J, 2)) | far
         margin = margin + side.to(_F64) * torch.clamp(MARGIN_GAIN * over, min=MARGIN_MIN_STEP)
         q = resolve(margin)
         basis = fit(0, q)
