@@ -88,13 +88,17 @@ def kkt_step(H, g, free, bind_s, a, gs):
     bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
     # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
     # slab) normal on its block as columns 1 + j (and 1 + J + j)
-    jj = torch.arange(J, device=g.device)
-    R = torch.zeros(A, J, p, 1 + 2 * J, dtype=dt, device=g.device)
+    # (the slab columns only where some request holds a slab: otherwise they are exactly zero columns,
+    # whose multipliers are exactly zero, and are left out: one synchronisation, cheaper than the solves)
+    ns = 2 if bool(bind_s.any()) else 1
+    R = torch.zeros(A, J, p, 1 + ns * J, dtype=dt, device=g.device)
     R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
-    R[:, jj, :, 1 + jj] = v.transpose(0, 1)
-    R[:, jj, :, 1 + J + jj] = w.transpose(0, 1)
-    unused = torch.cat([(v * v).sum(-1) == 0, (w * w).sum(-1) == 0], -1)
-    return _schur_step(R.view(A, n, 1 + 2 * J), L, unused, bad, pg.reshape(A, n))
+    R[..., 1:1 + J].diagonal(dim1=1, dim2=3).copy_(v.transpose(1, 2))      # (A, p, J) view: column 1 + j
+    unused = (v * v).sum(-1) == 0
+    if ns == 2:
+        R[..., 1 + J:].diagonal(dim1=1, dim2=3).copy_(w.transpose(1, 2))
+        unused = torch.cat([unused, (w * w).sum(-1) == 0], -1)
+    return _schur_step(R.view(A, n, 1 + ns * J), L, unused, bad, pg.reshape(A, n))
 
 
 def newton_step(problem, u, g, H, act, idx):
@@ -188,16 +192,17 @@ def _kkt_step_rows(H, g, free, bind_s, E, gs):
 def _schur_step(R: torch.Tensor, L: torch.Tensor, unused: torch.Tensor, bad: torch.Tensor,
                 pg: torch.Tensor) -> torch.Tensor:
     """The KKT step from the Cholesky factor L (A, n, n) of the free block and R = [g | C] (A, n, 1 + m)
-    (gradient, constraint columns): Schur complement S = C^T H^-1 C (unused rows get a unit diagonal),
-    multipliers, step; rows whose factorisations failed or whose step is not finite take -pg (A, n)."""
-    C = R[..., 1:]
-    X = torch.cholesky_solve(R, L)
-    Xg, XC = X[..., :1], X[..., 1:]
-    S = C.transpose(1, 2) @ XC                         # (A, m, m)
+    (gradient, constraint columns): with Y = L⁻¹ R = [y | Y_C], the Schur complement S = C^T H^-1 C =
+    Y_Cᵀ Y_C (unused rows get a unit diagonal), the multipliers μ = −S⁻¹ Y_Cᵀ y and the step
+    d = −L⁻ᵀ (y + Y_C μ); rows whose factorisations failed or whose step is not finite take -pg (A, n)."""
+    Y = torch.linalg.solve_triangular(L, R, upper=False)
+    y, YC = Y[..., :1], Y[..., 1:]
+    YCt = YC.transpose(1, 2)
+    S = YCt @ YC                                       # (A, m, m)
     S.diagonal(dim1=-2, dim2=-1).add_(unused.to(S.dtype))
     LS, info_s = torch.linalg.cholesky_ex(S)
     bad = bad | (info_s != 0)
-    mu = -torch.cholesky_solve(C.transpose(1, 2) @ Xg, LS)
-    d = -(Xg + XC @ mu)[..., 0]
+    mu = -torch.cholesky_solve(YCt @ y, LS)
+    d = -torch.linalg.solve_triangular(L.transpose(1, 2), y + YC @ mu, upper=True)[..., 0]
     ok = ~bad & torch.isfinite(d).all(-1)
     return torch.where(ok[:, None], d, -pg)
