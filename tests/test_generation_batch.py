@@ -64,14 +64,12 @@ def test_request_alone_equals_in_batch(method, seed, B, pick):
     torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10, rtol=0)
     assert one.status[0] == big.status[b]
     assert bool(one.feasible[0]) == bool(big.feasible[b])
-    if method == "adam" or bool(one.feasible[0]):
-        assert int(one.request_steps[0]) == int(big.request_steps[b])
-    # else (quasi-newton, infeasible): the iterations end in stall tests at the rounding floor of a
-    # violation no weights remove, where a last-bit difference of the batched small-matrix products can
-    # end the run a few evaluations earlier or later (seed 11352, B 12, pick 7: 27 vs 34 steps, weights
-    # 3.7e-12 apart); the result itself is still required to agree above
-    if method == "adam":   # Adam's contractions are row-independent: the same iterates, bit for bit
-        assert torch.equal(one.weights[0], big.weights[b])
+    # both optimisers' contractions are row-independent (element-wise products and sums over a contiguous
+    # last dimension, lower-triangular solves, per-matrix factorisations): the same iterates, bit for bit
+    # (before, the quasi-Newton steps used batched products with a transposed operand and upper-triangular
+    # solves, which round differently for a batch of one: seed 11352, B 12, pick 7 took 27 vs 34 steps)
+    assert int(one.request_steps[0]) == int(big.request_steps[b])
+    assert torch.equal(one.weights[0], big.weights[b])
 
 
 def test_adam_batch_check_detects_rounding_level_dependence(monkeypatch):
@@ -88,3 +86,47 @@ def test_adam_batch_check_detects_rounding_level_dependence(monkeypatch):
     monkeypatch.setattr(adam, "_trajectories", batch_dependent)
     big, one, b = _alone_and_in_batch("adam", 2786, 4, 0)
     assert not torch.equal(one.weights[0], big.weights[b])
+
+
+
+def test_quasi_newton_linear_algebra_is_row_independent():
+    """The quasi-Newton step's pieces give a row the same bits alone as in a batch (the property test above
+    depends on it; a batched product or solve whose rounding depends on the batch size would fail here)."""
+    from test_generation_batch import _batch as _b   # noqa: F401 (same module; keeps the import local)
+    from torchmove.generation.problem import build_problem
+    from torchmove.generation.optim import kkt
+    from torchmove.generation.optim.quasi_newton import _bfgs_update
+    prim = FakePrimitive()
+    qs, qg, lim = _batch(5, 12)
+    prob = build_problem(prim.basis, qs, qg, lim[..., 0], lim[..., 1], 0.3)
+    A = 12
+    M, J, p = prob.D.shape
+    n = J * p
+    gen = torch.Generator().manual_seed(1)
+    u = prob.project(0.5 * torch.randn(A, J, p, generator=gen, dtype=F64)).x
+    g = torch.randn(A, n, generator=gen, dtype=F64)
+    X = torch.randn(A, n, n, generator=gen, dtype=F64)
+    H = X @ X.transpose(1, 2) + n * torch.eye(n, dtype=F64)
+    idx = torch.arange(A)
+    eps = torch.full((A,), 1e-3, dtype=F64)
+    act = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps)
+    q = prob.q(u, idx)
+    fns = {
+        "q": lambda s: prob.q(u[s], idx[s]),
+        "q_T": lambda s: prob.q_T(u[s], idx[s]).permute(2, 0, 1),
+        "grad_u": lambda s: prob.grad_u(q[s]),
+        "grad_u_T": lambda s: prob.grad_u_T(q[s].permute(2, 1, 0).contiguous()),
+        "kkt_step": lambda s: kkt.kkt_step(H[s], g[s], act.free[s], act.bind_s[s], prob.a_u, prob.g_u),
+        "newton_step": lambda s: kkt.newton_step(prob, u[s], g[s], H[s], kkt.ActiveSet(*(t[s] for t in act)), idx[s]),
+        "bfgs": lambda s: _bfgs_update(H[s], u.reshape(A, n)[s], g[s], torch.ones(A, dtype=torch.bool)[s],
+                                       torch.zeros(A, dtype=torch.bool)[s], torch.eye(n, dtype=F64)),
+    }
+    for name, f in fns.items():
+        big = f(slice(None))
+        for b in range(A):
+            assert torch.equal(f(slice(b, b + 1))[0], big[b]), (name, b)
+    # and the step is the KKT step (not vacuous: it moves, keeps the rows and the fixed weights)
+    d = fns["kkt_step"](slice(None)).reshape(A, J, p)
+    assert float(d.abs().max()) > 1e-6
+    assert float(((prob.a_u * d).sum(-1)).abs().max()) < 1e-12
+    assert bool((d[~act.free] == 0).all())

@@ -120,13 +120,19 @@ class Problem:
     def q(self, u: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Trajectories (A, M, J) of normalised weights u (A, J, p) for requests idx (A,) (None = all)."""
         qs = self.q_start if idx is None else self.q_start[idx]
-        # per joint a (A, p) @ (p, M) product (a row's result is bitwise the same alone or in a batch)
-        return qs[:, None, :] + self.base + torch.bmm(u.transpose(0, 1), self._D_jpm).permute(1, 2, 0)
+        # the sum over the p components written out (element-wise operations only: a row's result is bitwise
+        # the same alone or in a batch, which a matrix product whose size is the batch does not guarantee)
+        D = self.D
+        acc = u[:, None, :, 0] * D[:, :, 0]
+        for i in range(1, D.shape[-1]):
+            acc = acc + u[:, None, :, i] * D[:, :, i]
+        return (qs[:, None, :] + self.base) + acc
 
     def grad_u(self, grad_q: torch.Tensor) -> torch.Tensor:
         """Gradient (A, J, p) w.r.t. u of a function of q = :meth:`q` (u), from its gradient grad_q (A, M, J)
         w.r.t. q (q is linear in u: d q_tj / d u_ji = D_tji)."""
-        return torch.bmm(grad_q.permute(2, 0, 1), self._D_jmp).permute(1, 0, 2)
+        # a sum over the contiguous last dimension (the M instants), the same for every row
+        return (_standard(grad_q.transpose(1, 2))[:, :, None, :] * self._D_jpm).sum(-1)
 
     def __post_init__(self):
         self._D_jpm = self.D.permute(1, 2, 0).contiguous()   # (J, p, M)
@@ -136,11 +142,17 @@ class Problem:
     # batch-last layout (J, M, A) of the fused objective (:class:`torchmove.generation.objective.FusedObjective`)
     def q_T(self, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """:meth:`q` in the layout (J, M, A)."""
-        return self.q_start[idx].t().unsqueeze(1) + self._base_T + torch.bmm(self._D_jmp, u.permute(1, 2, 0))
+        uT = u.permute(1, 2, 0)                                   # (J, p, A)
+        D = self._D_jmp                                           # (J, M, p)
+        acc = D[:, :, 0, None] * uT[:, None, 0, :]
+        for i in range(1, D.shape[-1]):                           # element-wise (row-independent, see q)
+            acc = acc + D[:, :, i, None] * uT[:, None, i, :]
+        return (self.q_start[idx].t().unsqueeze(1) + self._base_T) + acc
 
     def grad_u_T(self, grad_qT: torch.Tensor) -> torch.Tensor:
         """:meth:`grad_u` of a gradient in the layout (J, M, A); returns (A, J, p)."""
-        return torch.bmm(grad_qT.transpose(1, 2), self._D_jmp).permute(1, 0, 2)
+        # the sum over the M instants as a reduction over the contiguous last dimension (row-independent)
+        return (_standard(grad_qT.permute(2, 0, 1))[:, :, None, :] * self._D_jpm).sum(-1)
 
     def violation_T(self, qT: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """:meth:`violation` (A,) of trajectories in the layout (J, M, A)."""
@@ -202,6 +214,13 @@ class Problem:
         c = u * self.scale
         off = self.q_start - self.mean0 - (c * self.comp0).sum(-1)
         return torch.cat([c, off[..., None]], -1)
+
+
+def _standard(x: torch.Tensor) -> torch.Tensor:
+    """x copied into the standard row-major strides (``contiguous()`` keeps the strides of a size-1 dimension
+    as they are, and with a batch of one those odd strides change the order of a later reduction: the same
+    request would round differently alone than in a batch)."""
+    return torch.empty(x.shape, dtype=x.dtype, device=x.device).copy_(x)
 
 
 _SHARED = ("base", "D", "scale", "lo_u", "hi_u", "a_u", "g_u", "mean0", "comp0", "via_t")

@@ -195,14 +195,26 @@ def _schur_step(R: torch.Tensor, L: torch.Tensor, unused: torch.Tensor, bad: tor
     (gradient, constraint columns): with Y = L⁻¹ R = [y | Y_C], the Schur complement S = C^T H^-1 C =
     Y_Cᵀ Y_C (unused rows get a unit diagonal), the multipliers μ = −S⁻¹ Y_Cᵀ y and the step
     d = −L⁻ᵀ (y + Y_C μ); rows whose factorisations failed or whose step is not finite take -pg (A, n)."""
-    Y = torch.linalg.solve_triangular(L, R, upper=False)
+    A, n = R.shape[:2]
+    # L⁻¹ by one lower-triangular solve (then every product below is a sum over a contiguous last
+    # dimension): batched products with a transposed operand, and batched upper-triangular solves, round
+    # differently for a batch of one than in a larger batch, so the same request would take different
+    # steps alone and in a batch; these operations do not
+    eye = torch.eye(n, dtype=R.dtype, device=R.device).expand(A, n, n)
+    Li = torch.linalg.solve_triangular(L, eye, upper=False)           # (A, n, n) L⁻¹
+    Y = torch.linalg.solve_triangular(L, R.contiguous(), upper=False)
     y, YC = Y[..., :1], Y[..., 1:]
-    YCt = YC.transpose(1, 2)
-    S = YCt @ YC                                       # (A, m, m)
+    YCt = YC.transpose(1, 2).contiguous()             # (A, m, n)
+    S = (YCt[:, :, None, :] * YCt[:, None, :, :]).sum(-1)   # (A, m, m)
     S.diagonal(dim1=-2, dim2=-1).add_(unused.to(S.dtype))
     LS, info_s = torch.linalg.cholesky_ex(S)
     bad = bad | (info_s != 0)
-    mu = -torch.cholesky_solve(YCt @ y, LS)
-    d = -torch.linalg.solve_triangular(L.transpose(1, 2), y + YC @ mu, upper=True)[..., 0]
+    m = S.shape[-1]
+    LSi = torch.linalg.solve_triangular(LS, torch.eye(m, dtype=S.dtype, device=S.device).expand(A, m, m),
+                                        upper=False)                     # (A, m, m) LS⁻¹
+    w = (LSi * (YCt * y.transpose(1, 2)).sum(-1)[:, None, :]).sum(-1)    # LS⁻¹ Y_Cᵀ y
+    mu = -(LSi.transpose(1, 2).contiguous() * w[:, None, :]).sum(-1, keepdim=True)   # −S⁻¹ Y_Cᵀ y
+    z = y + (YC * mu.transpose(1, 2)).sum(-1, keepdim=True)
+    d = -(Li.transpose(1, 2).contiguous() * z.transpose(1, 2)).sum(-1)   # −L⁻ᵀ z
     ok = ~bad & torch.isfinite(d).all(-1)
     return torch.where(ok[:, None], d, -pg)
