@@ -139,3 +139,12 @@ def test_per_request_tangents_run_orthonormal(monkeypatch):
     assert seen and all(c is None for c in seen)
     if all(same):
         pytest.skip("this LAPACK's batched eigh happens to be row-independent here: the guard is optional")
+
+
+def test_non_finite_curvature_falls_back_to_the_orthonormal_basis():
+    B = 2
+    prim, robot, prob, pen, u, w, nu = _setup(B)
+    n = 9
+    C = torch.full((n, n), float("nan"), dtype=F64)
+    T = adam.whitening(prob, lambda u_, idx: C.expand(u_.shape[0], n, n).clone(), u)
+    assert torch.equal(T, adam.whitening(prob, None, u))

@@ -111,12 +111,16 @@ def test_quasi_newton_linear_algebra_is_row_independent():
     eps = torch.full((A,), 1e-3, dtype=F64)
     act = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps)
     q = prob.q(u, idx)
+    bind_slab = act.bind_s.clone()
+    bind_slab[0, 0] = True
     fns = {
         "q": lambda s: prob.q(u[s], idx[s]),
         "q_T": lambda s: prob.q_T(u[s], idx[s]).permute(2, 0, 1),
         "grad_u": lambda s: prob.grad_u(q[s]),
         "grad_u_T": lambda s: prob.grad_u_T(q[s].permute(2, 1, 0).contiguous()),
         "kkt_step": lambda s: kkt.kkt_step(H[s], g[s], act.free[s], act.bind_s[s], prob.a_u, prob.g_u),
+        # one request holds a slab: the others get (zero) slab columns in the batch, none alone
+        "kkt_step_slab": lambda s: kkt.kkt_step(H[s], g[s], act.free[s], bind_slab[s], prob.a_u, prob.g_u),
         "newton_step": lambda s: kkt.newton_step(prob, u[s], g[s], H[s], kkt.ActiveSet(*(t[s] for t in act)), idx[s]),
         "bfgs": lambda s: _bfgs_update(H[s], u.reshape(A, n)[s], g[s], torch.ones(A, dtype=torch.bool)[s],
                                        torch.zeros(A, dtype=torch.bool)[s], torch.eye(n, dtype=F64)),

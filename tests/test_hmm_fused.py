@@ -280,6 +280,22 @@ def test_gradient_buffer_reuse_saves_the_copy():
 
 
 @needs_ext
+def test_gradient_cache_keeps_the_most_recently_freed_block():
+    """After one large batch, smaller batches' gradients (under half its size) are what the cache keeps,
+    not the large block that they never reuse."""
+    m = _frozen(random_model(7, 6, "left-right", "full", seed=13))
+    big, _ = m.sample(4000, 100, generator=torch.Generator().manual_seed(13))
+    fused.release_cache()
+    for n in (4000, 1000, 1000):
+        x = big[:n].to(torch.float64).clone().requires_grad_(True)
+        m.log_prob(x).sum().backward()
+        x.grad = None
+        del x
+    kept = fused.release_cache()
+    assert 1000 * 100 * 6 * 8 <= kept < 2000 * 100 * 6 * 8
+
+
+@needs_ext
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("D,T", [(6, 100), (3, 17), (5, 9)])
 def test_tile_packing_equals_the_strided_path(dtype, D, T):

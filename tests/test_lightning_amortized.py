@@ -256,6 +256,24 @@ def test_init_from_starts_a_fit_from_a_checkpoints_network(prim, tmp_path):
         AmortizedGenerator(prim, "humanoid2", hidden=8, init_from=3)
 
 
+def test_init_from_keeps_the_checkpoints_feature_statistics(prim, tmp_path):
+    """A conditioned network fine-tuned from a checkpoint keeps the feature standardisation its first layer
+    learned on (another robot set's statistics, or raw features for a checkpoint saved before them)."""
+    src = AmortizedGenerator(prim, "humanoid2", hidden=8, condition_on_robot=True, robots=["humanoid2", "kibo"])
+    _randomise(src, 0.3, seed=5)
+    ck = tmp_path / "c.ckpt"
+    torch.save({"state_dict": src.state_dict()}, ck)
+    model = AmortizedGenerator(prim, "humanoid2", hidden=8, condition_on_robot=True,
+                               robots=["humanoid2", "humanoid3", "kibo"], init_from=str(ck))
+    assert not torch.equal(model.rf_mean, src.rf_mean)      # this robot set's own statistics differ
+    model.setup("fit")
+    assert torch.equal(model.rf_mean, src.rf_mean) and torch.equal(model.rf_std, src.rf_std)
+    old = {k: v for k, v in src.state_dict().items() if not k.startswith("rf_")}   # before standardisation
+    torch.save({"state_dict": old}, ck)
+    model.setup("fit")
+    assert bool((model.rf_mean == 0).all()) and bool((model.rf_std == 1).all())
+
+
 FIVE = ["human_arm", "humanoid1", "humanoid2", "humanoid3", "kibo"]
 
 

@@ -341,6 +341,8 @@ def test_select_trajectory_prior_nested_is_the_generate_path(map_setup):
     assert abs(scores[(10.0, 0.0, 0.0)] - float(torch.tensor(errs).median())) < 1e-9
     with pytest.raises(ShapeError, match="primitives"):
         select_trajectory_prior(prim, robot, candidates=cands, nested=True, primitives=subs[:-1])
+    with pytest.raises(ParameterError, match="hmms"):
+        select_trajectory_prior(prim, robot, candidates=cands, nested=True, primitives=subs, hmms=[None] * len(subs))
 
 
 def test_leave_one_out_primitives_bad_inputs(map_setup):

@@ -278,7 +278,8 @@ def test_retarget_holds_binding_limits_off_so_every_demonstrations_request_is_fe
     lim = h3.joint_limits.double()
     with monkeypatch.context() as mp:
         mp.setattr(rt, "MARGIN_ROUNDS", 0)
-        r0 = p.retarget(h3)
+        with pytest.warns(tm.errors.TorchmoveWarning, match="no weights in the box meeting the limits"):
+            r0 = p.retarget(h3)                # without margins: said, not silent
     q0 = r0.demonstrations.double()
     assert bool(rt.own_requests_infeasible(r0.basis, q0, lim).any())
     r = p.retarget(h3)

@@ -622,7 +622,8 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     (the fused path) exactly as the prediction outside the selection is made, so n influences nothing of
     its own prediction. Cost: N ``learn`` runs on N - 1 demonstrations plus N x len(candidates)
     single-request generations (one primitive per inner fold, so not one batch). ``primitives``: the
-    relearned primitives if already computed. Measured (``benchmarks/predict_humans.py --nested``, 60
+    relearned primitives if already computed (``refit_hmm`` and ``hmms`` do not apply: every inner fold
+    relearns its HMM). Measured (``benchmarks/predict_humans.py --nested``, 60
     outer folds): it does not predict better than the default on these sets (better on the DHP19 raises,
     0.0409 vs 0.0494; equal on curls and hand_raise; worse on letters S, Z and figure3): with 9 inner
     folds the choice is dominated by selection noise, not by the leak of the shared basis.
@@ -639,6 +640,9 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     q = q.to(robot.dtype)
     N, G = q.shape[0], len(cands)
     if nested:
+        if hmms is not None:
+            raise ParameterError("select_trajectory_prior(nested=True) relearns basis and HMM per inner fold: "
+                                 "pass primitives= (leave_one_out_primitives) instead of hmms=")
         if primitives is None:
             primitives = leave_one_out_primitives(primitive, robot)
         elif len(primitives) != N:

@@ -26,13 +26,14 @@ frame*: ``base_rotation`` (3, 3) maps the target robot's base-frame coordinates 
 from __future__ import annotations
 
 import math
+import warnings
 import xml.etree.ElementTree as ET
 from numbers import Real
 from typing import Any, Mapping, NamedTuple
 
 import torch
 
-from .errors import IncompatibleError, ParameterError, ShapeError, require_finite
+from .errors import IncompatibleError, ParameterError, ShapeError, TorchmoveWarning, require_finite
 
 __all__ = ["Match", "base_rotation", "match_boundary", "retarget_trajectories", "hand_floor",
            "arm_joints", "hand_error"]
@@ -782,6 +783,8 @@ def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: flo
     (basis, q, overshoot (float, rad), margin (J, 2), rounds)."""
     J = q.shape[-1]
     margin = torch.zeros(J, 2, dtype=_F64)
+    span = (limits[:, 1] - limits[:, 0]).to(_F64)
+    cap = torch.where(torch.isfinite(span), 0.25 * span, torch.zeros_like(span))[:, None].expand(J, 2)
     basis = fit(0, q)
     rounds = 0
     for rounds in range(MARGIN_ROUNDS + 1):
@@ -793,6 +796,7 @@ def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: flo
         side = bad[:, None] & (over > 0)
         side = torch.where(side.any(-1, keepdim=True), side, bad[:, None].expand(J, 2)) | far
         margin = margin + side.to(_F64) * torch.clamp(MARGIN_GAIN * over, min=MARGIN_MIN_STEP)
+        margin = torch.minimum(margin, cap)       # what _tightened applies: the reported margin is the used one
         q = resolve(margin)
         basis = fit(0, q)
     o = float(limit_overshoot(basis, q, limits).max())
@@ -801,4 +805,10 @@ def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: flo
         k += 1
         basis = fit(k, q)
         o = float(limit_overshoot(basis, q, limits).max())
+    still = own_requests_infeasible(basis, q, limits)
+    if bool(still.any()):
+        warnings.warn(f"retarget: after {rounds} margin round(s) and {k} components, some retargeted "
+                      "demonstrations' own start/goal requests have no weights in the box meeting the limits "
+                      f"of joint(s) {still.nonzero().flatten().tolist()}; generate reports such requests as "
+                      "limits_violated", TorchmoveWarning)
     return basis, q, o, margin, rounds

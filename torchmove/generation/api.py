@@ -255,7 +255,8 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
             curv = _prior.with_prior_curvature(curv, prior, prior_weight, prob, M)
         if method == "adam":
             res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                           history_fn=hist_fn, hand=hand, fused=fast, curvature=curv)
+                           history_fn=hist_fn, hand=hand, fused=fast,
+                           curvature=curv if paper else None)   # (measured with the paper's objective only)
         else:
             res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
                               history_fn=hist_fn, curvature=curv, fused=fast, hand=hand)

@@ -16,8 +16,8 @@ using namespace tmhmm;
 // The gradient output of a large batch (N T D values, 48 MB at N = 10,000, T = 100, D = 6 in float64) is
 // above glibc's largest mmap threshold (32 MB), so every call would get fresh pages from the OS and fault
 // them in one by one (on this machine that cost more than the whole backward recursion). The memory of the
-// last freed gradient is therefore kept (one block, at least 4 MiB; release_cache() frees it) and reused by
-// the next call of a size within a factor 2. Smaller outputs come from torch's allocator as before.
+// last freed gradient is therefore kept (one block, the most recently freed one, at least 4 MiB;
+// release_cache() frees it) and reused by the next call of a size within a factor 2. Smaller outputs come from torch's allocator as before.
 struct BlockCache {
     std::mutex mu;
     void* p = nullptr;
@@ -53,7 +53,9 @@ void block_give(void* p, size_t n) {
     {
         std::lock_guard<std::mutex> lk(c.mu);
         if (!c.p) { c.p = p; c.n = n; return; }
-        if (n > c.n) { std::swap(p, c.p); std::swap(n, c.n); }   // keep the larger block
+        // keep the most recently freed block: it matches the current batch size, whereas keeping the
+        // largest would hold one huge block that later, smaller gradients never reuse
+        std::swap(p, c.p); std::swap(n, c.n);
     }
     std::free(p);
 }

@@ -433,6 +433,16 @@ class AmortizedGenerator(LightningModule):
         except RuntimeError as e:
             raise ParameterError(f"init_from {self.init_from!r}: its network does not match this one's shape "
                                  f"(hidden, depth, condition_on_robot): {e}") from None
+        if self.condition_on_robot:
+            # the first layer learned on the features as *that* network standardised them (raw, in a
+            # checkpoint from before the standardisation): keep its statistics, not this robot set's
+            mean = state.get("rf_mean", torch.zeros_like(self.rf_mean))
+            std = state.get("rf_std", torch.ones_like(self.rf_std))
+            if mean.shape != self.rf_mean.shape or std.shape != self.rf_std.shape:
+                raise ParameterError(f"init_from {self.init_from!r}: its robot features have shape "
+                                     f"{tuple(mean.shape)}, this network's {tuple(self.rf_mean.shape)}")
+            self.rf_mean.copy_(mean.to(self.rf_mean))
+            self.rf_std.copy_(std.to(self.rf_std))
 
     def _loss(self, batch, stage: str):
         if isinstance(batch, (list, tuple)):

@@ -90,7 +90,7 @@ def whitening(problem, curvature, u0: torch.Tensor, power: float = 0.5) -> torch
     Nf[:, jj, :, jj, :] = N.transpose(0, 1)
     Nf = Nf.reshape(-1, n, n)
     C = None if curvature is None else curvature(u0, torch.arange(B, device=u0.device)).to(u0.dtype)
-    if C is None:
+    if C is None or not bool(torch.isfinite(C).all()):   # no (usable) curvature: the orthonormal basis
         return Nf
     if Nf.shape[0] == 1 and bool((C == C[:1]).all()):   # one matrix for every request (the usual case)
         C = C[:1]
@@ -261,7 +261,7 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
                     va = torch.where(sw[:, None], torch.zeros_like(va), va)
                     ta = torch.where(sw, torch.zeros_like(ta), ta)
                     restart = restart | sw
-            if bool(switch.any()):   # whitened phase solved: on to the orthonormal coordinates, whose projected
+            if bool(switch.any()):   # curvature phase solved: on to the orthonormal coordinates, whose projected
                 # fixed points are the constrained optimum's also where box bounds are active; the accepted
                 # iterate is evaluated again there and Adam's moments start afresh
                 last[idx] = last[idx] | switch

@@ -88,17 +88,16 @@ def kkt_step(H, g, free, bind_s, a, gs):
     bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
     # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
     # slab) normal on its block as columns 1 + j (and 1 + J + j)
-    # (the slab columns only where some request holds a slab: otherwise they are exactly zero columns,
-    # whose multipliers are exactly zero, and are left out: one synchronisation, cheaper than the solves)
-    ns = 2 if bool(bind_s.any()) else 1
-    R = torch.zeros(A, J, p, 1 + ns * J, dtype=dt, device=g.device)
+    # (the slab columns always, also where no request holds a slab and they are exactly zero: with them
+    # only when some request holds one, a request's system would have 1 + J columns alone and 1 + 2J in a
+    # batch, and the triangular solves and sums round differently for different column counts)
+    R = torch.zeros(A, J, p, 1 + 2 * J, dtype=dt, device=g.device)
     R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
     R[..., 1:1 + J].diagonal(dim1=1, dim2=3).copy_(v.transpose(1, 2))      # (A, p, J) view: column 1 + j
     unused = (v * v).sum(-1) == 0
-    if ns == 2:
-        R[..., 1 + J:].diagonal(dim1=1, dim2=3).copy_(w.transpose(1, 2))
-        unused = torch.cat([unused, (w * w).sum(-1) == 0], -1)
-    return _schur_step(R.view(A, n, 1 + ns * J), L, unused, bad, pg.reshape(A, n))
+    R[..., 1 + J:].diagonal(dim1=1, dim2=3).copy_(w.transpose(1, 2))
+    unused = torch.cat([unused, (w * w).sum(-1) == 0], -1)
+    return _schur_step(R.view(A, n, 1 + 2 * J), L, unused, bad, pg.reshape(A, n))
 
 
 def newton_step(problem, u, g, H, act, idx):
