@@ -86,18 +86,35 @@ def kkt_step(H, g, free, bind_s, a, gs):
     Hr = torch.where(f[:, :, None] & f[:, None, :], H, eye)   # identity rows / columns for fixed weights
     L, info = torch.linalg.cholesky_ex(Hr)
     bad = info != 0   # those rows take -pg at the end (their factor is not used: rows are independent)
-    # right-hand sides (A, n, 1 + 2J): the gradient on the free weights, then joint j's hyperplane (and
-    # slab) normal on its block as columns 1 + j (and 1 + J + j)
-    # (the slab columns always, also where no request holds a slab and they are exactly zero: with them
-    # only when some request holds one, a request's system would have 1 + J columns alone and 1 + 2J in a
-    # batch, and the triangular solves and sums round differently for different column counts)
-    R = torch.zeros(A, J, p, 1 + 2 * J, dtype=dt, device=g.device)
-    R[..., 0] = torch.where(free, g.reshape(A, J, p), 0.0)
-    R[..., 1:1 + J].diagonal(dim1=1, dim2=3).copy_(v.transpose(1, 2))      # (A, p, J) view: column 1 + j
-    unused = (v * v).sum(-1) == 0
-    R[..., 1 + J:].diagonal(dim1=1, dim2=3).copy_(w.transpose(1, 2))
-    unused = torch.cat([unused, (w * w).sum(-1) == 0], -1)
-    return _schur_step(R.view(A, n, 1 + 2 * J), L, unused, bad, pg.reshape(A, n))
+    # right-hand sides (B, n, 1 + ns J): the gradient on the free weights, then joint j's hyperplane (and
+    # slab) normal on its block as columns 1 + j (and 1 + J + j). The slab columns only for the requests
+    # that hold a slab (ns = 2), solved as their own sub-batch: a request's system then has the same
+    # columns alone as in any batch (1 + J columns alone but 1 + 2J in a batch where another request held a
+    # slab would round differently), and the common case, no slab anywhere, skips them
+    gf = torch.where(free, g.reshape(A, J, p), 0.0)
+    pgf = pg.reshape(A, n)
+
+    def step(rows, ns):
+        B = A if rows is None else rows.numel()
+        sel = (lambda t: t) if rows is None else (lambda t: t[rows])
+        vv, ww = sel(v), sel(w)
+        R = torch.zeros(B, J, p, 1 + ns * J, dtype=dt, device=g.device)
+        R[..., 0] = sel(gf)
+        R[..., 1:1 + J].diagonal(dim1=1, dim2=3).copy_(vv.transpose(1, 2))   # (B, p, J) view: column 1 + j
+        unused = (vv * vv).sum(-1) == 0
+        if ns == 2:
+            R[..., 1 + J:].diagonal(dim1=1, dim2=3).copy_(ww.transpose(1, 2))
+            unused = torch.cat([unused, (ww * ww).sum(-1) == 0], -1)
+        return _schur_step(R.view(B, n, 1 + ns * J), sel(L), unused, sel(bad), sel(pgf))
+
+    has = bind_s.any(-1)
+    if not bool(has.any()):
+        return step(None, 1)
+    d = torch.empty(A, n, dtype=dt, device=g.device)
+    for rows, ns in (((~has).nonzero().flatten(), 1), (has.nonzero().flatten(), 2)):
+        if rows.numel():
+            d[rows] = step(rows, ns)
+    return d
 
 
 def newton_step(problem, u, g, H, act, idx):
