@@ -62,14 +62,19 @@ def test_evaluation_is_row_independent_bit_for_bit():
             assert torch.equal(a[sub], b)
 
 
+def _random_curvature(n, seed):
+    """A random SPD matrix C (n, n) and the curvature callable sharing it over the requests."""
+    g = torch.Generator().manual_seed(seed)
+    R = torch.randn(n, n, generator=g, dtype=F64)
+    C = R @ R.T + 0.1 * torch.eye(n, dtype=F64)
+    return C, (lambda u_, idx: C.expand(u_.shape[0], n, n).clone())
+
+
 def test_whitening_identity_on_tangent_space(monkeypatch):
     B = 3
     prim, robot, prob, pen, u, w, nu = _setup(B)
     n = 9
-    g = torch.Generator().manual_seed(0)
-    R = torch.randn(n, n, generator=g, dtype=F64)
-    C = R @ R.T + 0.1 * torch.eye(n, dtype=F64)
-    curv = lambda u_, idx: C.expand(u_.shape[0], n, n).clone()   # noqa: E731
+    C, curv = _random_curvature(n, seed=0)
     # with the default floor the curvature seen in z is at most 1 (flat directions are not blown up)
     Gf = adam.whitening(prob, curv, u)[0]
     evf = torch.linalg.eigvalsh(Gf.T @ C @ Gf)
@@ -95,10 +100,7 @@ def test_curvature_power_scales_the_eigenbasis():
     B = 2
     prim, robot, prob, pen, u, w, nu = _setup(B)
     n = 9
-    g = torch.Generator().manual_seed(1)
-    R = torch.randn(n, n, generator=g, dtype=F64)
-    C = R @ R.T + 0.1 * torch.eye(n, dtype=F64)
-    curv = lambda u_, idx: C.expand(u_.shape[0], n, n).clone()   # noqa: E731
+    C, curv = _random_curvature(n, seed=1)
     N0 = adam.whitening(prob, None, u)[0]
     T0 = adam.whitening(prob, curv, u, power=0.0)[0]
     P0, Pr = N0 @ N0.T, T0 @ T0.T                      # the same tangent space

@@ -32,12 +32,13 @@ objective, unchanged.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
 import torch
 
-from .errors import ParameterError, ShapeError, require_finite
+from .errors import GenerationWarning, ParameterError, ShapeError, require_finite
 
 __all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective", "PriorFusedObjective",
            "prior_hessian_u", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight",
@@ -564,7 +565,7 @@ def cross_validated_log_likelihood(primitive: Any, robot: Any = None, hmms: Opti
         return torch.stack([h.log_prob(feats[n]) for n, h in enumerate(hmms)])
 
 
-def _nested_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, cands: list, joint_limits: Any,
+def _nested_hand_errors(robot: Any, q: torch.Tensor, cands: list, joint_limits: Any,
                         shrinkage: float, eps: float, primitives: list) -> torch.Tensor:
     """(G, N) hand-path errors of the fully nested selection: demonstration n predicted by ``primitives[n]``
     (basis and HMM learned without n) through ``torchmove.generate``'s own path, with the trajectory prior of
@@ -577,10 +578,6 @@ def _nested_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, cands: list
     reach = robot.reach
     with torch.no_grad():
         hand_true = robot.fk(q) / reach                                       # (N, M, 3)
-    import warnings
-
-    from .errors import GenerationWarning
-
     for n in range(N):   # one primitive per inner fold; the candidates of a fold are one request each
         sub = primitives[n]
         qs, qg = q[n, 0][None], q[n, -1][None]
@@ -647,7 +644,7 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
             primitives = leave_one_out_primitives(primitive, robot)
         elif len(primitives) != N:
             raise ShapeError(f"primitives has {len(primitives)} entries; expected one per stored demonstration ({N})")
-        err = _nested_hand_errors(primitive, robot, q, cands, joint_limits, shrinkage, eps, primitives)
+        err = _nested_hand_errors(robot, q, cands, joint_limits, shrinkage, eps, primitives)
         scores = {c: float(err[g].median()) for g, c in enumerate(cands)}
         best = min(range(G), key=lambda g: (scores[cands[g]], g))
         return cands[best], scores

@@ -799,13 +799,13 @@ def fit_within_limits(q: torch.Tensor, fit, limits: torch.Tensor, limit_tol: flo
         margin = torch.minimum(margin, cap)       # what _tightened applies: the reported margin is the used one
         q = resolve(margin)
         basis = fit(0, q)
-    o = float(limit_overshoot(basis, q, limits).max())
-    k = basis.n_components
+    o = float(over.max())                     # bad and over are those of this basis (the loop's last check)
+    k = k0 = basis.n_components
     while o > limit_tol and k < max_k:
         k += 1
         basis = fit(k, q)
         o = float(limit_overshoot(basis, q, limits).max())
-    still = own_requests_infeasible(basis, q, limits)
+    still = bad if k == k0 else own_requests_infeasible(basis, q, limits)
     if bool(still.any()):
         warnings.warn(f"retarget: after {rounds} margin round(s) and {k} components, some retargeted "
                       "demonstrations' own start/goal requests have no weights in the box meeting the limits "

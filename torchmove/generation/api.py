@@ -251,12 +251,13 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
         if prior is not None and fast is not None:   # --- weight prior: fused value/gradient
             fast = _prior.PriorFusedObjective(fast, prior, prior_weight, basis, dtype, device)
         curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
-        if prior is not None:   # --- weight prior: its constant Hessian added to the curvature
+        # --- weight prior: its constant Hessian added to the curvature (Adam uses a curvature only with the
+        # paper's objective, the case it was measured on)
+        if prior is not None and (paper or method != "adam"):
             curv = _prior.with_prior_curvature(curv, prior, prior_weight, prob, M)
         if method == "adam":
             res = optimise(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
-                           history_fn=hist_fn, hand=hand, fused=fast,
-                           curvature=curv if paper else None)   # (measured with the paper's objective only)
+                           history_fn=hist_fn, hand=hand, fused=fast, curvature=curv)
         else:
             res = optimise_qn(prob, objective, u0, steps=steps, lr=float(lr), tol=float(tol), progress=progress,
                               history_fn=hist_fn, curvature=curv, fused=fast, hand=hand)

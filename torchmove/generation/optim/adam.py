@@ -307,13 +307,9 @@ def optimise(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Te
 
 
 def _trajectories(problem, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """q (A, M, J) of normalised weights u (A, J, p): the sum over components written out (element-wise
-    operations only, so a row's value does not depend on the other rows)."""
-    D = problem.D                                                    # (M, J, p)
-    acc = u[:, None, :, 0] * D[:, :, 0]
-    for i in range(1, D.shape[-1]):
-        acc = acc + u[:, None, :, i] * D[:, :, i]
-    return (problem.q_start[idx][:, None, :] + problem.base) + acc
+    """q (A, M, J) of normalised weights u (A, J, p): :meth:`Problem.q`, whose sum over the components is
+    written out element-wise (a row's value does not depend on the other rows)."""
+    return problem.q(u, idx)
 
 
 def _evaluate(problem, objective, fused, pen, D_jpm, u, idx, w, nu):
