@@ -364,3 +364,24 @@ def test_via_hand_reaches_generate(prim_path, tmp_path, capsys):
     with np.load(out) as z:
         assert float(z["via_hand_error"][0]) <= 0.01
         assert np.abs(z["q"][0, 0] - qs).max() <= 1e-9
+
+
+def test_method_adam_reaches_generate(prim_path, tmp_path, capsys):
+    """--method adam runs the product card's optimiser: its result is the Python API's with method="adam"
+    (the CLI's own default, quasi-Newton, takes far fewer steps); a misspelt method is refused (exit 2)."""
+    prim = tm.MovementPrimitive.load(prim_path)
+    qs, qg = [0.1, 0, 0, 0], [2.9, 0.1, -0.5, 0.05]
+    out = tmp_path / "a.npz"
+    rc = cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05",
+                   "--method", "adam", "--out", str(out), "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    ref = tm.generate(prim, "humanoid1", torch.tensor([qs], dtype=prim.dtype), torch.tensor([qg], dtype=prim.dtype),
+                      method="adam")
+    with np.load(out) as z:
+        assert np.abs(z["q"] - ref.q.numpy()).max() <= 1e-9
+        assert int(z["request_steps"][0]) == int(ref.request_steps[0]) > 40
+    capsys.readouterr()
+    assert cli_main(["generate", str(prim_path), "--start", "0.1,0,0,0", "--goal", "2.9,0.1,-0.5,0.05",
+                     "--method", "Adam", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--method" in err and "adam" in err, err

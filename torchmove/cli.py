@@ -633,6 +633,8 @@ def _generate_kwargs(args, prim, generate) -> dict:
         kwargs["strict_box"] = True
     if args.seed is not None:
         kwargs["generator"] = torch.Generator().manual_seed(args.seed)
+    if args.method is not None:
+        kwargs["method"] = args.method
     return kwargs
 
 
@@ -850,6 +852,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="never widen the weight box for a request whose boundary values it cannot reach")
     g.add_argument("--seed", type=_int_in(0, 2**32 - 1, "a seed"), default=None,
                    help="seed for random initialisations (default: none needed)")
+    g.add_argument("--method", choices=("quasi-newton", "adam"), default=None,
+                   help="optimiser: quasi-newton (default, ~28 evaluations per request) or adam (projected "
+                        "Adam, the product card's optimiser, ~110 steps per request)")
     g.add_argument("--out", default="movements.npz", help="results file, .npz, written exactly here "
                    "(default movements.npz)")
     g.add_argument("--plot", default=None, help="also save a figure (.png/.pdf/.svg): hand paths over the "
