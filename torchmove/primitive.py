@@ -584,6 +584,40 @@ class MovementPrimitive(nn.Module):
         q, robot = self._check(q, robot)
         return log_likelihood(self.hmm, robot, q, self.duration)
 
+    def cross_validated_log_likelihood(self) -> torch.Tensor:
+        """(N,) each stored training demonstration's log-likelihood under the HMM refitted without it
+        (:func:`torchmove.prior.cross_validated_log_likelihood`): the range a new demonstration of the same
+        movement is comparable with (``training_log_likelihood`` is in-sample, hence optimistic).
+        Computed on first use (N HMM fits with the primitive's EM settings) and kept for this object.
+
+        Raises:
+            ParameterError: the primitive stores fewer than 3 training demonstrations.
+        """
+        cached = getattr(self, "_cv_log_likelihood", None)
+        if cached is None:
+            from .prior import cross_validated_log_likelihood
+
+            if self.demonstrations is None:
+                raise ParameterError("the primitive stores no training demonstrations (a format-1 file?), so "
+                                     "its cross-validated scores cannot be computed; expected a primitive "
+                                     "made by MovementPrimitive.learn")
+            cached = cross_validated_log_likelihood(self, self.demonstrator).to(self.dtype)
+            self._cv_log_likelihood = cached
+        return cached
+
+    def typicality(self, q: Any, robot: Any = None) -> torch.Tensor:
+        """How typical of the demonstrations trajectories q (..., M, J) are: conformal p-values (...,) of
+        their log-likelihood against :meth:`cross_validated_log_likelihood`
+        (:func:`torchmove.typicality.conformal_p_value`). A typical movement gets ``p <= alpha`` with
+        probability <= alpha; the smallest value is ``1 / (N + 1)`` (below every training take). Useful to
+        flag generated or recorded movements outside the human range (e.g. ``p <= 0.1``) with a known
+        error rate. Not differentiable (a rank); use :meth:`log_likelihood` as a loss."""
+        from .typicality import conformal_p_value
+
+        with torch.no_grad():
+            ll = self.log_likelihood(q, robot)
+        return conformal_p_value(ll, self.cross_validated_log_likelihood().to(ll.device))
+
     def weight_prior(self, shrinkage: float = 0.2, eps: float = 1e-4):
         """The demonstrations' weight distribution (:func:`torchmove.prior.weight_prior` of the stored
         training demonstrations on this primitive's basis), for ``generate(..., prior=...)``.

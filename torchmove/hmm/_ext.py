@@ -2,8 +2,8 @@
 
 The kernel is compiled with ``torch.utils.cpp_extension.load`` on first use (never at import), once per
 process under a lock; the build is cached by torch (``TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``) under a name that includes a hash of the source and the flags, so an
-edited source or another instruction set gets its own build. The vector code targets AVX2 + FMA when
+``~/.cache/torch_extensions``) under a name that includes a hash of the source, the flags and the
+source folder, so an edited source, another instruction set or another install gets its own build. The vector code targets AVX2 + FMA when
 the running CPU has them (the name records it) and SSE2 otherwise; no ``-march=native``.
 
 If the extension is disabled (environment ``TORCHMOVE_NO_EXT=1``) or cannot be built (no compiler, no
@@ -57,7 +57,10 @@ def _build():
         with open(p, "rb") as f:
             src += f.read()
     flags = _flags()
-    tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()).hexdigest()[:12]
+    # the source folder is in the name too: two installs of the same source (two checkouts, two virtual
+    # environments) each keep their own build instead of rebuilding over each other's ninja files
+    tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()
+                       + _HERE.encode()).hexdigest()[:12]
     name = f"torchmove_hmm_{tag}"
     if not _cached(cpp_extension, name):
         print("torchmove: compiling the fused C++ HMM kernel (once per machine and torch version, about a "
