@@ -47,17 +47,19 @@ import torchmove as tm
 from torchmove import baselines
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
 from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
-                             leave_one_out_hmms, leave_one_out_primitives, select_trajectory_prior,
-                             trajectory_prior)
+                             leave_one_out_hmms, leave_one_out_primitives, prediction_box_margin,
+                             select_trajectory_prior, trajectory_prior)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
 HMM_KW = {"min_covar": 0.05}
 FOLD_LOG = os.environ.get("PREDICT_HUMANS_FOLD_LOG")   # optional per-fold JSON lines
 MAX_FOLDS = None   # --folds: only the first folds (development runs)
+FOLD_START = 0   # --fold-start: skip the folds before this one (a run split over processes, one fold log)
 CANDIDATES = TRAJECTORY_PRIOR_CANDIDATES   # ours' (weight, velocity, acceleration) options (chosen per fold)
 COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case-studies docs/case_studies.md"
 NESTED = False   # --nested: ours' selection fully nested (basis and HMM relearned per inner fold)
+BOX = "0.3"   # --box: ours' weight box, "loo" (torchmove.prior.prediction_box_margin) or a fixed delta ("0.3")
 
 
 # ------------------------------------------------------------------------------------------- data sets
@@ -150,17 +152,21 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     # --nested: basis and HMM relearned per inner fold, the inner prediction made by tm.generate as the outer one)
     subs = leave_one_out_primitives(prim, robot) if NESTED else None
     hmms = [s.hmm for s in subs] if NESTED else leave_one_out_hmms(prim, robot)
+    # ours' weight box: by default the margin that holds the training takes left out of the basis fit
+    delta = prediction_box_margin(prim) if BOX == "loo" else float(BOX)
     sel, scores = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, nested=NESTED,
-                                          primitives=subs if NESTED else None, hmms=None if NESTED else hmms)
+                                          primitives=subs if NESTED else None, hmms=None if NESTED else hmms,
+                                          delta=delta)
     preds = {}
     if any(sel):
         tp = trajectory_prior(prim.basis, prim.demonstrations, *sel, duration=prim.duration)
-        preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=tp, prior_weight=1.0).q[0]
+        preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=tp, prior_weight=1.0, delta=delta).q[0]
     else:
         preds["ours"] = None
     preds["paper"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
     if preds["ours"] is None:   # the paper's objective was selected
-        preds["ours"] = preds["paper"]
+        preds["ours"] = preds["paper"] if delta == 0.3 else tm.generate(prim, robot, qs, qg, joint_limits=lim,
+                                                                         delta=delta).q[0]
     preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
     for name, fn in baselines.CRITERIA.items():
         preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
@@ -172,7 +178,7 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
         train_ll = prim.training_log_likelihood.numpy()
         cv_ll = cross_validated_log_likelihood(prim, robot, hmms).numpy()
     return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel), \
-        [[list(c), v] for c, v in scores.items()]
+        [[list(c), v] for c, v in scores.items()], delta
 
 
 def one_fold(args) -> dict:
@@ -186,14 +192,14 @@ def one_fold(args) -> dict:
     train, test = demos[keep], demos[[i]]   # as Demonstrations.leave_one_out
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        e, held, tr, sel, scores = fold(train, test, robot, n_states, map_weights)
+        e, held, tr, sel, scores, delta = fold(train, test, robot, n_states, map_weights)
     rec = {"set": name, "fold": i, "errors": e, "held_ok": bool(held >= np.quantile(tr[0], 0.05)),
            "held_cv": bool(held >= np.quantile(tr[1], 0.05)), "held_ll": held, "train_ll": tr[0].tolist(),
-           "cv_ll": tr[1].tolist(), "prior_weight": sel, "inner_scores": scores, "seconds": time.perf_counter() - t0}
+           "cv_ll": tr[1].tolist(), "prior_weight": sel, "inner_scores": scores, "box_delta": delta, "seconds": time.perf_counter() - t0}
     if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
         with open(FOLD_LOG, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
-    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, hand ours {e['ours']['hand']:.4f} "
+    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, delta {delta:.2f}, hand ours {e['ours']['hand']:.4f} "
           f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours'):.4f}", file=sys.stderr, flush=True)
     return rec
 
@@ -205,7 +211,8 @@ def summarise(name: str, folds: list, n_demos: int) -> dict:
     res = {m: {k: float(np.median([f["errors"][m][k] for f in folds])) for k in folds[0]["errors"][m]} for m in methods}
     return {"n": len(folds), "median": res, "held_out_above_q05": float(np.mean([f["held_ok"] for f in folds])),
             "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
-            "prior_weights": [f["prior_weight"] for f in folds], "seconds": float(sum(f["seconds"] for f in folds)),
+            "prior_weights": [f["prior_weight"] for f in folds], "box_deltas": [f.get("box_delta") for f in folds],
+            "seconds": float(sum(f["seconds"] for f in folds)),
             "partial": len(folds) < n_demos}
 
 
@@ -218,7 +225,7 @@ def run(quick: bool, map_weights, jobs: int = 1, only: str | None = None) -> dic
     n_folds = max(len(d) for d, _ in chosen.values())
     if MAX_FOLDS is not None:
         n_folds = min(n_folds, MAX_FOLDS)
-    tasks = [(name, demos, n_states, map_weights, i) for i in range(n_folds)
+    tasks = [(name, demos, n_states, map_weights, i) for i in range(FOLD_START, n_folds)
              for name, (demos, n_states) in chosen.items() if i < len(demos)]
     if jobs > 1:
         import multiprocessing as mp
@@ -283,6 +290,12 @@ def markdown(results: dict) -> str:
               + ("fully nested: basis and HMM relearned per inner fold; " if NESTED else "HMM refitted per inner fold; ")
               + "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
     lines += [f"- {n}: " + " ".join(_fmt(c) for c in results[n].get("prior_weights", [])) for n in names]
+    if any(d is not None for n in names for d in results[n].get("box_deltas", [])):
+        lines += ["", "Weight-box margin delta of ours per fold (`generate(delta=)`, |c_i| <= p_i,max (1 + delta); the "
+                  "paper column and the baselines keep generate's 0.3; `torchmove.prior.prediction_box_margin`: the "
+                  "margin that holds every training take left out of the basis fit, at least 0.3):", ""]
+        lines += [f"- {n}: " + " ".join("-" if d is None else f"{d:.2f}" for d in results[n].get("box_deltas", []))
+                  for n in names]
     lines += ["", f"CPU time per set (s, 1 thread, sum over the folds): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
 
@@ -370,12 +383,16 @@ def main(argv=None) -> None:
     ap.add_argument("--jobs", type=int, default=1, help="processes (one set each, 1 thread each)")
     ap.add_argument("--sets", default=None, help="comma-separated substrings: only the sets whose name has one")
     ap.add_argument("--folds", type=int, default=None, help="only the first N folds per set (development runs)")
+    ap.add_argument("--fold-start", type=int, default=0, help="skip the folds before this one (split a run over "
+                    "processes that append to one PREDICT_HUMANS_FOLD_LOG; render with --from-fold-log)")
     ap.add_argument("--case-studies", default=None, help="also write the summary section into this file "
                     "(docs/case_studies.md)")
     ap.add_argument("--nested", action="store_true", help="ours' selection fully nested: basis and HMM relearned "
                     "per inner fold (select_trajectory_prior(nested=True))")
     ap.add_argument("--candidates", default=None, help="ours' candidates, 'w,v,a;w,v,a;...' (default: "
                     "torchmove.prior.TRAJECTORY_PRIOR_CANDIDATES)")
+    ap.add_argument("--box", default="0.3", help="ours' weight-box margin: 'loo' (torchmove.prior."
+                    "prediction_box_margin) or a fixed delta (default 0.3, generate's default)")
     ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
@@ -384,12 +401,20 @@ def main(argv=None) -> None:
     elif a.from_fold_log:
         res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
-        global MAX_FOLDS, NESTED, CANDIDATES, COMMAND
-        if argv is None and (a.nested or a.candidates or a.out != str(REPO / "docs" / "predict_humans.md")):
+        global MAX_FOLDS, NESTED, CANDIDATES, COMMAND, BOX, FOLD_START
+        if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.out != str(REPO / "docs" / "predict_humans.md")):
             COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans " + " ".join(
                 f"'{x}'" if ";" in x or " " in x else x for x in sys.argv[1:])
         MAX_FOLDS = a.folds
+        FOLD_START = a.fold_start
         NESTED = a.nested
+        if a.box != "loo":
+            try:
+                if not float(a.box) >= 0:
+                    raise ValueError
+            except ValueError:
+                ap.error(f"--box {a.box!r}: expected 'loo' or a number >= 0")
+        BOX = a.box
         if a.candidates:
             CANDIDATES = tuple(tuple(float(x) for x in c.split(",")) for c in a.candidates.split(";") if c.strip())
         res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs, a.sets)

@@ -7,7 +7,7 @@ import torch
 import torchmove as tm
 from torchmove.basis import PCABasis
 from torchmove.errors import ParameterError, ShapeError
-from torchmove.prior import conditioned_weights, map_objective, weight_prior
+from torchmove.prior import conditioned_weights, map_objective, trajectory_weights, weight_prior
 
 F64 = torch.float64
 
@@ -66,7 +66,7 @@ def test_map_objective_value_and_gradient(basis, demos):
     idx = torch.arange(3)
     f = map_objective(pr, weight=2.0)(prim, robot)(q, idx)
     ll = prim.log_likelihood(q, robot)
-    manual = (-ll + 2.0 * 0.5 * pr.mahalanobis2(prim.basis.project(q))) / prim.M
+    manual = (-ll + 2.0 * 0.5 * pr.mahalanobis2(trajectory_weights(prim.basis, q))) / prim.M
     torch.testing.assert_close(f, manual)
     f.sum().backward()
     assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
@@ -100,7 +100,7 @@ def test_fused_prior_value_and_gradient_match_autograd(map_setup, demos):
     fused = PriorFusedObjective(None, pr, 3.0, prim.basis, F64, q.device)
     f, g = fused.value_and_grad(q.permute(2, 1, 0).contiguous())
     qq = q.clone().requires_grad_(True)
-    ref = 3.0 * 0.5 * pr.mahalanobis2(prim.basis.project(qq)) / prim.M
+    ref = 3.0 * 0.5 * pr.mahalanobis2(trajectory_weights(prim.basis, qq)) / prim.M
     (gr,) = torch.autograd.grad(ref.sum(), qq)
     torch.testing.assert_close(f, ref.detach(), rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(g.permute(2, 1, 0), gr, rtol=1e-8, atol=1e-12)
@@ -223,7 +223,7 @@ def test_trajectory_prior_is_the_sum_of_its_terms(basis, demos):
     rec = basis.trajectory(basis.project(q))
     refs = [criterion_objective(n)(Prim, None)(rec, None).median() for n in ("MAV", "MAA")]
     x = (q[:3] + 0.05 * torch.randn(q[:3].shape, dtype=F64, generator=torch.Generator().manual_seed(0))).requires_grad_()
-    want = lam * 0.5 * demo.mahalanobis2(basis.project(x)) / M + mv * criterion_objective("MAV")(Prim, None)(x, None) / refs[0] \
+    want = lam * 0.5 * demo.mahalanobis2(trajectory_weights(basis, x)) / M + mv * criterion_objective("MAV")(Prim, None)(x, None) / refs[0] \
         + ma * criterion_objective("MAA")(Prim, None)(x, None) / refs[1]
     gwant, = torch.autograd.grad(want.sum(), x)
     f, g = PriorFusedObjective(None, tp, 1.0, basis, F64, "cpu").value_and_grad(x.detach().permute(2, 1, 0).contiguous())

@@ -17,7 +17,9 @@ MAP objective (:func:`map_objective`), minimised per request by
 
     f(q) = -log p_HMM(features(q)) / M + weight * 0.5 (w(q) - mean)^T cov^-1 (w(q) - mean) / M
 
-with ``w(q) = basis.project(q)`` (linear in q). The prior term's Hessian in the weights is the constant
+with ``w(q) = trajectory_weights(basis, q)`` (linear in q): the exact weights of eq. (3) of the
+trajectory, i.e. the optimiser's own weights (``basis.project`` would re-project them with an error:
+``project(trajectory(w)) != w``). The prior term's Hessian in the weights is the constant
 ``weight * cov^-1 / M``.
 
 The fast path: ``torchmove.generate(primitive, robot, q_s, q_g, prior=primitive.weight_prior(),
@@ -41,9 +43,10 @@ import torch
 from .errors import GenerationWarning, ParameterError, ShapeError, require_finite
 
 __all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective", "PriorFusedObjective",
-           "prior_hessian_u", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight",
+           "prior_hessian_u", "trajectory_weights", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight",
            "smoothness_quadratic", "trajectory_prior", "TRAJECTORY_PRIOR_CANDIDATES", "select_trajectory_prior",
-           "leave_one_out_hmms", "leave_one_out_primitives", "cross_validated_log_likelihood"]
+           "leave_one_out_hmms", "leave_one_out_primitives", "cross_validated_log_likelihood",
+           "prediction_box_margin"]
 
 
 @dataclass
@@ -149,17 +152,18 @@ def conditioned_weights(basis: Any, prior: WeightPrior, q_start: Any, q_goal: An
 
 def map_objective(prior: WeightPrior, weight: float = 1.0) -> Callable:
     """``objective_factory`` for ``torchmove.generation.solve``: the MAP objective of the module docstring,
-    ``-LL(q) / M + weight * 0.5 * mahalanobis2(project(q)) / M`` per request (minimised)."""
+    ``-LL(q) / M + weight * 0.5 * mahalanobis2(trajectory_weights(q)) / M`` per request (minimised)."""
     if not float(weight) >= 0:
         raise ParameterError(f"weight = {weight}; expected a number >= 0")
 
     def factory(primitive: Any, robot: Any) -> Callable:
         M = int(primitive.M)
         basis = primitive.basis
+        rows = _rows_cache(basis)
 
         def objective(q: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
             ll = primitive.log_likelihood(q, robot).to(q.dtype)
-            w = basis.project(q)
+            w = trajectory_weights(basis, q, rows(q))
             return (-ll + float(weight) * 0.5 * prior.mahalanobis2(w)) / M + float(weight) * prior.smooth_value(q)
 
         return objective
@@ -169,24 +173,55 @@ def map_objective(prior: WeightPrior, weight: float = 1.0) -> Callable:
 
 # ------------------------------------------------------------------------------ MAP in the fast path
 def _projection_rows(basis: Any, dtype: torch.dtype, device: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """``basis.project`` as a linear map per joint: L (J, p + 1, M) and the mean m (J, M) with
-    ``w_j = L_j (q_j - m_j)`` (component rows: the least-squares pseudo-inverse; offset row: the mean
-    residual ``1/M 1^T (I - C_j pinv_j)``)."""
-    pinv = basis._project_pinv.to(dtype=dtype, device=device)            # (J, p, M)
+    """The exact inverse of eq. (3) at the M instants, per joint: L (J, p + 1, M) and the mean m (J, M) with
+    ``w_j = L_j (q_j - m_j)`` for every trajectory ``q = basis.trajectory(w)`` (unmasked slots; masked slots
+    get 0, as their weights are 0): ``L_j = pinv([B_j, 1])``, the joint least-squares left inverse of the
+    trajectory map (components and offset together), computed in float64 with a cut-off far below any
+    basis's conditioning.
+
+    ``basis.project`` is *not* this map: it fits the components first and the offset from the residual, so
+    ``project(trajectory(w)) != w`` wherever a component has a nonzero time average (~0.02 rad on the pbdlib
+    letters). The prior is a distribution over weights, and generation optimises weights, so the prior is
+    evaluated on the optimiser's own weights (:func:`trajectory_weights`); the demonstrations' weights (the
+    prior's mean and covariance) stay ``basis.project`` of the recorded trajectories (they are not in the
+    range of eq. 3)."""
     mean_t, comp_t = basis.evaluate(None)
-    mean_t, comp_t = mean_t.to(dtype=dtype, device=device), comp_t.to(dtype=dtype, device=device)
-    M = mean_t.shape[0]
-    C = comp_t.permute(1, 0, 2)                                           # (J, M, p)
-    eye = torch.eye(M, dtype=dtype, device=device)
-    off = (eye - torch.bmm(C, pinv)).mean(-2, keepdim=True)               # (J, 1, M)
-    return torch.cat([pinv, off], -2), mean_t.t().contiguous()
+    f64 = torch.float64
+    C = comp_t.to(f64).permute(1, 0, 2)                                   # (J, M, p)
+    J, M, p = C.shape
+    T = torch.cat([C, torch.ones(J, M, 1, dtype=f64, device=C.device)], -1)   # (J, M, p + 1)
+    keep = torch.cat([basis.component_mask.to(C.device), torch.ones(J, 1, dtype=torch.bool, device=C.device)], -1)
+    L = torch.linalg.pinv(T, rtol=1e-12) * keep[..., None]               # (J, p + 1, M)
+    return L.to(dtype=dtype, device=device), mean_t.t().contiguous().to(dtype=dtype, device=device)
+
+
+def _rows_cache(basis: Any) -> Callable:
+    """``rows(q)``: :func:`_projection_rows` of ``basis`` for q's dtype and device, computed once per pair."""
+    cache: dict = {}
+
+    def rows(q: torch.Tensor) -> tuple:
+        key = (q.dtype, q.device)
+        if key not in cache:
+            cache[key] = _projection_rows(basis, q.dtype, q.device)
+        return cache[key]
+
+    return rows
+
+
+def trajectory_weights(basis: Any, q: torch.Tensor, rows: Optional[tuple] = None) -> torch.Tensor:
+    """Weights (..., J, p + 1) of trajectories q (..., M, J) by the exact inverse of eq. (3)
+    (:func:`_projection_rows`): ``trajectory_weights(basis, basis.trajectory(w)) == w`` (masked slots 0),
+    unlike ``basis.project``. Linear and differentiable in q; the prior's terms are evaluated on these.
+    ``rows``: :func:`_projection_rows`'s result for q's dtype and device, if already computed."""
+    L, m = _projection_rows(basis, q.dtype, q.device) if rows is None else rows
+    return torch.einsum("jkm,...mj->...jk", L, q - m.t())
 
 
 class PriorFusedObjective:
     """``value_and_grad(qT (J, M, A)) -> (f (A,), df/dqT (J, M, A))`` of
-    ``base(qT) + weight * 0.5 * mahalanobis2(project(q)) / M``: a
+    ``base(qT) + weight * 0.5 * mahalanobis2(trajectory_weights(q)) / M``: a
     :class:`~torchmove.generation.objective.FusedObjective` (or None: the prior alone) plus the weight
-    prior, in the same batch-last layout. The prior term is a quadratic in q (``project`` is linear), so
+    prior, in the same batch-last layout. The prior term is a quadratic in q (the weights are linear in q), so
     its value and gradient are two small batched products per call."""
 
     def __init__(self, base: Any, prior: WeightPrior, weight: float, basis: Any, dtype: torch.dtype, device: Any):
@@ -241,11 +276,12 @@ def prior_hessian_u(prior: WeightPrior, weight: float, problem: Any, M: int) -> 
 
 def with_prior(objective: Callable, basis: Any, prior: WeightPrior, weight: float) -> Callable:
     """A generation objective ``(q (A, M, J), idx) -> (A,)`` plus the weight prior term
-    ``weight * 0.5 * mahalanobis2(project(q)) / M`` (the generic autograd path of the MAP objective)."""
+    ``weight * 0.5 * mahalanobis2(trajectory_weights(q)) / M`` (the generic autograd path of the MAP objective)."""
     M = int(basis.M)
+    rows = _rows_cache(basis)
 
     def objective_map(q: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        return objective(q, idx) + float(weight) * (0.5 * prior.mahalanobis2(basis.project(q)) / M
+        return objective(q, idx) + float(weight) * (0.5 * prior.mahalanobis2(trajectory_weights(basis, q, rows(q))) / M
                                                     + prior.smooth_value(q))
 
     return objective_map
@@ -302,14 +338,14 @@ def _leave_one_out_priors(basis: Any, q: torch.Tensor, shrinkage: float, eps: fl
 
 
 def _loo_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, demo: torch.Tensor, factory: Callable,
-                     joint_limits: Any) -> torch.Tensor:
+                     joint_limits: Any, delta: float = 0.3) -> torch.Tensor:
     """Normalised hand-path errors (R,) of the movements generated, in one batch under the objectives of
     ``factory``, for the requests r = the start/goal of demonstration ``demo[r]`` of q (N, M, J), against
     that demonstration (mean over the M instants of |hand - hand_n| / reach)."""
     from .generation import solve
 
     res = solve(primitive, robot, q[demo, 0], q[demo, -1], joint_limits=joint_limits, objective_factory=factory,
-                history="objective")
+                history="objective", delta=delta)
     with torch.no_grad():
         return (robot.fk(res.q) / robot.reach - robot.fk(q[demo]) / robot.reach).norm(dim=-1).mean(-1)
 
@@ -352,13 +388,14 @@ def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10
     lam = torch.tensor(cands, dtype=q.dtype).repeat_interleave(N)        # (G N,) request r: weight r // N
     demo = torch.arange(N).repeat(G)                                      # demonstration r % N
     M = int(primitive.M)
+    rows = _rows_cache(basis)
 
     def factory(prim, rb):
         base = log_likelihood_objective(prim, rb)
 
         def objective(qq, idx):
             n = demo[idx.cpu()]
-            d = basis.project(qq).reshape(qq.shape[0], -1) - means[n].to(qq.dtype)
+            d = trajectory_weights(basis, qq, rows(qq)).reshape(qq.shape[0], -1) - means[n].to(qq.dtype)
             m2 = torch.einsum("ak,akl,al->a", d, precs[n].to(qq.dtype), d)
             return base(qq, idx) + lam[idx.cpu()].to(qq.dtype) * 0.5 * m2 / M
         return objective
@@ -432,7 +469,7 @@ def trajectory_prior(basis: Any, q: Any, weight: float = 1.0, velocity: float = 
     plus the minimum joint velocity / acceleration energies (weights ``velocity``, ``acceleration``), for
     ``generate(..., prior=..., prior_weight=1)``. The generation objective becomes::
 
-        -log P / M + weight * 0.5 * mahalanobis2(project(q)) / M + velocity * E_1(q) / E_1ref
+        -log P / M + weight * 0.5 * mahalanobis2(w(q)) / M + velocity * E_1(q) / E_1ref
                    + acceleration * E_2(q) / E_2ref
 
     ``E_o`` the mean squared joint velocity (o = 1, rad²/s²) or acceleration (o = 2, rad²/s⁴) of the
@@ -566,7 +603,7 @@ def cross_validated_log_likelihood(primitive: Any, robot: Any = None, hmms: Opti
 
 
 def _nested_hand_errors(robot: Any, q: torch.Tensor, cands: list, joint_limits: Any,
-                        shrinkage: float, eps: float, primitives: list) -> torch.Tensor:
+                        shrinkage: float, eps: float, primitives: list, delta: float = 0.3) -> torch.Tensor:
     """(G, N) hand-path errors of the fully nested selection: demonstration n predicted by ``primitives[n]``
     (basis and HMM learned without n) through ``torchmove.generate``'s own path, with the trajectory prior of
     candidate g built from that primitive's basis and demonstrations ((0, 0, 0): no prior, the paper's
@@ -587,9 +624,10 @@ def _nested_hand_errors(robot: Any, q: torch.Tensor, cands: list, joint_limits: 
                 if w > 0 or v > 0 or a > 0:
                     tp = trajectory_prior(sub.basis, sub.demonstrations, w, v, a, duration=float(sub.duration),
                                           shrinkage=shrinkage, eps=eps)
-                    res = generate(sub, robot, qs, qg, joint_limits=joint_limits, prior=tp, prior_weight=1.0)
+                    res = generate(sub, robot, qs, qg, joint_limits=joint_limits, prior=tp, prior_weight=1.0,
+                                   delta=delta)
                 else:
-                    res = generate(sub, robot, qs, qg, joint_limits=joint_limits)
+                    res = generate(sub, robot, qs, qg, joint_limits=joint_limits, delta=delta)
             with torch.no_grad():
                 hp = robot.fk(res.q.detach().to(q.dtype)) / reach
                 err[g, n] = (hp[0] - hand_true[n]).norm(dim=-1).mean().to(torch.float64)
@@ -599,7 +637,7 @@ def _nested_hand_errors(robot: Any, q: torch.Tensor, cands: list, joint_limits: 
 def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJECTORY_PRIOR_CANDIDATES,
                             joint_limits: Any = None, refit_hmm: bool = True, shrinkage: float = 0.2,
                             eps: float = 1e-4, hmms: Optional[list] = None, nested: bool = False,
-                            primitives: Optional[list] = None) -> tuple[tuple, dict]:
+                            primitives: Optional[list] = None, delta: float = 0.3) -> tuple[tuple, dict]:
     """Choose the trajectory prior (:func:`trajectory_prior`'s ``(weight, velocity, acceleration)``) that
     predicts held-out demonstrations best, by leave-one-out inside the training set.
 
@@ -629,6 +667,10 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     q = getattr(primitive, "demonstrations", None)
     if q is None or q.shape[0] < 3:
         raise ParameterError("select_trajectory_prior needs a primitive that stores >= 3 training demonstrations")
+    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not math.isfinite(float(delta)) \
+            or float(delta) < 0:
+        raise ParameterError(f"delta = {delta!r}; expected a finite weight-box margin >= 0")
+    delta = float(delta)
     cands = [tuple(float(x) for x in c) for c in candidates]
     if not cands or any(len(c) != 3 or not all(math.isfinite(x) and x >= 0 for x in c) for c in cands):
         raise ParameterError(f"candidates = {candidates!r}; expected (weight, velocity, acceleration) triples of "
@@ -644,7 +686,7 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
             primitives = leave_one_out_primitives(primitive, robot)
         elif len(primitives) != N:
             raise ShapeError(f"primitives has {len(primitives)} entries; expected one per stored demonstration ({N})")
-        err = _nested_hand_errors(robot, q, cands, joint_limits, shrinkage, eps, primitives)
+        err = _nested_hand_errors(robot, q, cands, joint_limits, shrinkage, eps, primitives, delta)
         scores = {c: float(err[g].median()) for g, c in enumerate(cands)}
         best = min(range(G), key=lambda g: (scores[cands[g]], g))
         return cands[best], scores
@@ -668,6 +710,7 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
         hmms = leave_one_out_hmms(primitive, robot)
     elif len(hmms) != N:
         raise ShapeError(f"hmms has {len(hmms)} models; expected one per stored demonstration ({N})")
+    rows = _rows_cache(basis)
 
     def factory(prim, rb):
         def objective(qq, idx):
@@ -678,13 +721,56 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
             for k in torch.unique(n).tolist():
                 sel = (n == k).nonzero().squeeze(-1).to(qq.device)
                 ll = ll.index_add(0, sel, hmms[k].log_prob(f[sel].to(torch.float64)).to(qq.dtype))
-            d = basis.project(qq).reshape(qq.shape[0], -1).to(torch.float64) - means[i]
+            d = trajectory_weights(basis, qq, rows(qq)).reshape(qq.shape[0], -1).to(torch.float64) - means[i]
             m2 = torch.einsum("ak,akl,al->a", d, precs[i], d).to(qq.dtype)
             sm = torch.einsum("amj,amn,anj->a", qq, smooth[i].to(qq.dtype), qq) / M
             return (-ll + 0.5 * m2) / M + sm
         return objective
 
-    err = _loo_hand_errors(primitive, robot, q, demo_of, factory, joint_limits)
+    err = _loo_hand_errors(primitive, robot, q, demo_of, factory, joint_limits, delta)
     scores = {c: float(err[g * N:(g + 1) * N].median()) for g, c in enumerate(cands)}
     best = min(range(G), key=lambda g: (scores[cands[g]], g))
     return cands[best], scores
+
+
+def prediction_box_margin(primitive: Any, floor: float = 0.3) -> float:
+    """The weight-box margin ``delta`` (``generate(..., delta=)``) that holds the weights people's movements
+    occupy, measured by leave-one-out inside the training set.
+
+    The generator's box is ``|c_i| <= p_i,max (1 + delta)``, ``p_i,max`` the largest training weight of
+    component i. A new demonstration was not in the PCA fit, so its weights on the components exceed the
+    training maxima often (with ~10 demonstrations, in most leave-one-out folds on the benchmark's sets for
+    ``delta`` = 0.3): the generator then cannot produce the person's movement, nor the ProMP conditioned mean.
+    This refits the basis without each stored demonstration k (the primitive's component count and degree),
+    projects k onto it, and returns the margin that holds every such held-out demonstration:
+    ``max(floor, max_k max_i |c_k,i| / p_i,max^(-k) - 1)`` over the unmasked components.
+
+    Args:
+        primitive: a :class:`~torchmove.primitive.MovementPrimitive` that stores >= 4 demonstrations.
+        floor: the smallest margin returned (default ``generate``'s 0.3), finite >= 0.
+    """
+    from .basis import PCABasis
+
+    if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not math.isfinite(float(floor)) \
+            or float(floor) < 0:
+        raise ParameterError(f"floor = {floor!r}; expected a finite margin >= 0")
+    q = getattr(primitive, "demonstrations", None)
+    p = int(primitive.basis.n_components)
+    if q is None or q.shape[0] < p + 3:
+        n = None if q is None else q.shape[0]
+        raise ParameterError(f"prediction_box_margin refits the basis without each stored demonstration: it needs a "
+                             f"primitive that stores >= {p + 3} demonstrations ({p} components); it stores {n}")
+    q = q.to(torch.float64)
+    N = q.shape[0]
+    worst = 0.0
+    for k in range(N):
+        keep = [i for i in range(N) if i != k]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            b = PCABasis.fit(q[keep], n_components=p, degree=int(primitive.basis.degree))
+        c = b.project(q[k])[..., :p].abs()
+        pm = b.projection_max_
+        ok = b.component_mask & (pm > 0)
+        if bool(ok.any()):
+            worst = max(worst, float((c[ok] / pm[ok]).max()))
+    return max(float(floor), worst - 1.0)
