@@ -17,7 +17,10 @@ Methods:
   velocity / acceleration terms (fused path), with ``(weight, velocity, acceleration)`` chosen per fold
   by ``torchmove.prior.select_trajectory_prior`` among CANDIDATES (leave-one-out inside the training set,
   the HMM refitted per inner fold; ``--nested``: basis and HMM relearned per inner fold; the held-out take
-  is never used). (0, 0, 0) is the paper's objective;
+  is never used). The prior's weight term is evaluated on the generated trajectory's own weights
+  (``torchmove.prior.trajectory_weights``). ``--box loo``: ours' weight box from
+  ``torchmove.prior.prediction_box_margin`` instead of generate's delta = 0.3 (measured worse:
+  docs/predict_humans_box.md). (0, 0, 0) is the paper's objective;
   large velocity / acceleration / weight reproduce MAV / MAA / the ProMP mean;
 * paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
 * eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
@@ -290,7 +293,7 @@ def markdown(results: dict) -> str:
               + ("fully nested: basis and HMM relearned per inner fold; " if NESTED else "HMM refitted per inner fold; ")
               + "candidates " + ", ".join(_fmt(c) for c in CANDIDATES) + "; (0, 0, 0) is the paper's objective):", ""]
     lines += [f"- {n}: " + " ".join(_fmt(c) for c in results[n].get("prior_weights", [])) for n in names]
-    if any(d is not None for n in names for d in results[n].get("box_deltas", [])):
+    if any(d is not None and abs(d - 0.3) > 1e-12 for n in names for d in results[n].get("box_deltas", [])):
         lines += ["", "Weight-box margin delta of ours per fold (`generate(delta=)`, |c_i| <= p_i,max (1 + delta); the "
                   "paper column and the baselines keep generate's 0.3; `torchmove.prior.prediction_box_margin`: the "
                   "margin that holds every training take left out of the basis fit, at least 0.3):", ""]

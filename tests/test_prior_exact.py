@@ -40,6 +40,21 @@ def test_trajectory_weights_invert_eq3_exactly(setup):
     torch.testing.assert_close(w32.double(), w, atol=2e-4, rtol=0)
 
 
+def test_trajectory_weights_bad_inputs(setup):
+    from torchmove.errors import ParameterError, ShapeError
+
+    _, _, prim = setup
+    b = prim.basis
+    with pytest.raises(ShapeError, match=r"expected \(\.\.\., 50, 4\)"):
+        trajectory_weights(b, torch.zeros(2, 49, 4, dtype=F64))
+    with pytest.raises(ShapeError, match="expected"):
+        trajectory_weights(b, torch.zeros(50, dtype=F64))
+    with pytest.raises(ParameterError, match="floating-point"):
+        trajectory_weights(b, torch.zeros(50, 4, dtype=torch.int64))
+    with pytest.raises(ParameterError, match="floating-point"):
+        trajectory_weights(b, [[0.0] * 4] * 50)
+
+
 def test_fused_prior_gradient_matches_finite_differences(setup):
     demos, _, prim = setup
     tp = trajectory_prior(prim.basis, prim.demonstrations, 7.0, 2.0, 0.5, duration=prim.duration)
@@ -122,9 +137,9 @@ def test_prediction_box_margin_holds_every_left_out_demonstration(setup):
     assert prediction_box_margin(prim) == max(0.3, delta)   # generate's default is the floor
     with pytest.raises(ParameterError, match="floor"):
         prediction_box_margin(prim, floor=-1.0)
-    few = tm.MovementPrimitive.learn(tm.data.synthetic("hand_raise", n=5, seed=3, M=50), tm.robots.load("human_arm"),
+    few = tm.MovementPrimitive.learn(tm.data.synthetic("hand_raise", n=4, seed=3, M=50), tm.robots.load("human_arm"),
                                      n_states=3, n_components=3, M=50)
-    with pytest.raises(ParameterError, match=">= 6 demonstrations"):
+    with pytest.raises(ParameterError, match=">= 5 demonstrations"):
         prediction_box_margin(few)
 
 

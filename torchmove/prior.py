@@ -213,6 +213,12 @@ def trajectory_weights(basis: Any, q: torch.Tensor, rows: Optional[tuple] = None
     (:func:`_projection_rows`): ``trajectory_weights(basis, basis.trajectory(w)) == w`` (masked slots 0),
     unlike ``basis.project``. Linear and differentiable in q; the prior's terms are evaluated on these.
     ``rows``: :func:`_projection_rows`'s result for q's dtype and device, if already computed."""
+    if not isinstance(q, torch.Tensor) or not q.is_floating_point():
+        raise ParameterError(f"q is {type(q).__name__}{'' if not isinstance(q, torch.Tensor) else ' of ' + str(q.dtype)}; "
+                             f"expected a floating-point tensor (..., M, J) of joint trajectories")
+    if q.dim() < 2 or tuple(q.shape[-2:]) != (int(basis.M), int(basis.n_joints)):
+        raise ShapeError(f"q has shape {tuple(q.shape)}; expected (..., {int(basis.M)}, {int(basis.n_joints)}) = "
+                         f"(..., the basis's M instants, joints)")
     L, m = _projection_rows(basis, q.dtype, q.device) if rows is None else rows
     return torch.einsum("jkm,...mj->...jk", L, q - m.t())
 
@@ -510,7 +516,9 @@ def trajectory_prior(basis: Any, q: Any, weight: float = 1.0, velocity: float = 
 #: demonstrations' mean (the ProMP conditioned mean), minimum joint velocity (MAV) or acceleration (MAA),
 #: with the HMM breaking near-ties. (Intermediate mixtures were chosen often by the inner loop and
 #: generalised worse: more candidates, more selection noise with ~10 demonstrations; adding (0, 100, 0), the
-#: best fixed option on the DHP19 raises, raised the nested selection's raise error from 0.0409 to 0.0423.)
+#: best fixed option on the DHP19 raises, raised the nested selection's raise error from 0.0409 to 0.0423;
+#: both measured with the earlier re-projected weight term.) With the exact weight term (1000, 0, 0) is
+#: the conditioned mean wherever the weight box does not bind (letter S: to < 1e-5 rad on 6 of 10 folds).
 TRAJECTORY_PRIOR_CANDIDATES = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (1000.0, 0.0, 0.0), (0.0, 1000.0, 0.0),
                                (0.0, 0.0, 1000.0))
 
@@ -659,7 +667,7 @@ def select_trajectory_prior(primitive: Any, robot: Any = None, candidates=TRAJEC
     single-request generations (one primitive per inner fold, so not one batch). ``primitives``: the
     relearned primitives if already computed (``refit_hmm`` and ``hmms`` do not apply: every inner fold
     relearns its HMM). Measured (``benchmarks/predict_humans.py --nested``, 60
-    outer folds): it does not predict better than the default on these sets (better on the DHP19 raises,
+    outer folds, with the earlier re-projected weight term, before :func:`trajectory_weights`): it does not predict better than the default on these sets (better on the DHP19 raises,
     0.0409 vs 0.0494; equal on curls and hand_raise; worse on letters S, Z and figure3): with 9 inner
     folds the choice is dominated by selection noise, not by the leak of the shared basis.
     """
@@ -756,10 +764,10 @@ def prediction_box_margin(primitive: Any, floor: float = 0.3) -> float:
         raise ParameterError(f"floor = {floor!r}; expected a finite margin >= 0")
     q = getattr(primitive, "demonstrations", None)
     p = int(primitive.basis.n_components)
-    if q is None or q.shape[0] < p + 3:
+    if q is None or q.shape[0] < p + 2:
         n = None if q is None else q.shape[0]
         raise ParameterError(f"prediction_box_margin refits the basis without each stored demonstration: it needs a "
-                             f"primitive that stores >= {p + 3} demonstrations ({p} components); it stores {n}")
+                             f"primitive that stores >= {p + 2} demonstrations ({p} components); it stores {n}")
     q = q.to(torch.float64)
     N = q.shape[0]
     worst = 0.0
