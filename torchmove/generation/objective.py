@@ -23,6 +23,7 @@ import torch
 
 from ..hmm import inference as _inf
 from ..kinematics import fd_velocity_grad_add, fd_velocity_into
+from ..kinematics import traj as _traj
 
 __all__ = ["log_likelihood", "log_likelihood_objective", "FusedObjective", "fused_objective",
            "gauss_newton_curvature"]
@@ -67,19 +68,25 @@ class FusedObjective:
         self.reach = float(reach)
         self.M = int(M)
         self.h = 0.5 * (M - 1) / float(duration)      # 1 / (2 dt)
+        self._stages = isinstance(getattr(kernel, "stages", None), tuple) and hasattr(kernel, "dof")
 
     def value_and_grad(self, qT: torch.Tensor):
         J, M, A = qT.shape
         inv_r = 1.0 / self.reach
         h = self.h
-        v, saved = self.kernel.forward(qT.reshape(J, M * A), save=True)
-        xt = torch.empty(M, 6, A, dtype=qT.dtype, device=qT.device)
-        for c in range(3):
-            if isinstance(v[c], torch.Tensor):
-                torch.mul(v[c].view(M, A), inv_r, out=xt[:, c])
-            else:
-                xt[:, c].fill_(float(v[c]) * inv_r)
-        fd_velocity_into(xt[:, :3], h, xt[:, 3:])
+        # the C++ passes (kinematics.traj) where they apply: features and their backward in one pass each
+        fast = self._stages and J == self.kernel.dof and _traj.available(qT)
+        if fast:
+            xt, saved = _traj.features(self.kernel, qT, self.reach, h)
+        else:
+            v, saved = self.kernel.forward(qT.reshape(J, M * A), save=True)
+            xt = torch.empty(M, 6, A, dtype=qT.dtype, device=qT.device)
+            for c in range(3):
+                if isinstance(v[c], torch.Tensor):
+                    torch.mul(v[c].view(M, A), inv_r, out=xt[:, c])
+                else:
+                    xt[:, c].fill_(float(v[c]) * inv_r)
+            fd_velocity_into(xt[:, :3], h, xt[:, 3:])
         hmm = self.hmm
         lengths = torch.full((A,), M, dtype=torch.long, device=qT.device)
         with torch.enable_grad():
@@ -93,6 +100,8 @@ class FusedObjective:
             (gx,) = torch.autograd.grad(ll.sum(), x)
         with torch.no_grad():
             f = ll.detach() * (-1.0 / M)
+            if fast:    # non-finite entries of gx count as 0 there, as nan_to_num below
+                return f, _traj.features_backward(self.kernel, gx, saved, J, h, -inv_r / M)
             if not torch.isfinite(gx.sum()):   # one reduction; the element-wise clean-up only when needed
                 gx = torch.nan_to_num(gx, nan=0.0, posinf=0.0, neginf=0.0)
             # d f / d positions: the position rows plus the transposed velocity stencil, then / reach

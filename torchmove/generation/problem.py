@@ -29,6 +29,7 @@ from typing import Optional
 
 import torch
 
+from ..kinematics import traj as _traj
 from .box_scale import min_box_scale
 from .projection import hyperplane_range, project_box_hyperplane_slab, project_box_rows_slab
 
@@ -138,10 +139,18 @@ class Problem:
         self._D_jpm = self.D.permute(1, 2, 0).contiguous()   # (J, p, M)
         self._D_jmp = self.D.permute(1, 0, 2).contiguous()   # (J, M, p)
         self._base_T = self.base.t().unsqueeze(-1).contiguous()   # (J, M, 1)
+        self._base_jm = self._base_T[..., 0]                      # (J, M)
+
+    def _fast(self, t: torch.Tensor) -> bool:
+        """Whether q_T / grad_u_T of t take the C++ passes (kinematics.traj)."""
+        return t.dtype == self.D.dtype == self.q_start.dtype and t.device == self.D.device and _traj.available(t) \
+            and not self.D.requires_grad
 
     # batch-last layout (J, M, A) of the fused objective (:class:`torchmove.generation.objective.FusedObjective`)
     def q_T(self, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """:meth:`q` in the layout (J, M, A)."""
+        if self._fast(u):
+            return _traj.q_T(u, self._D_jmp, self._base_jm, self.q_start[idx])
         uT = u.permute(1, 2, 0)                                   # (J, p, A)
         D = self._D_jmp                                           # (J, M, p)
         acc = D[:, :, 0, None] * uT[:, None, 0, :]
@@ -151,6 +160,8 @@ class Problem:
 
     def grad_u_T(self, grad_qT: torch.Tensor) -> torch.Tensor:
         """:meth:`grad_u` of a gradient in the layout (J, M, A); returns (A, J, p)."""
+        if self._fast(grad_qT):
+            return _traj.grad_u_T(grad_qT, self._D_jmp)
         # the sum over the M instants as a reduction over the contiguous last dimension (row-independent)
         return (_standard(grad_qT.permute(2, 0, 1))[:, :, None, :] * self._D_jpm).sum(-1)
 

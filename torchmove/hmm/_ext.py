@@ -1,4 +1,5 @@
-"""Lazy loader of the optional fused C++ HMM kernel (``_fused.cpp`` + ``_fused_core.h``).
+"""Lazy loader of the optional fused C++ HMM kernel (``_fused.cpp`` + ``_fused_core.h``), built together with
+the generation objective's trajectory passes (``_traj.cpp``, used through :mod:`torchmove.kinematics.traj`).
 
 The kernel is compiled with ``torch.utils.cpp_extension.load`` on first use (never at import), once per
 process under a lock; the build is cached by torch (``TORCH_EXTENSIONS_DIR``, by default
@@ -26,6 +27,7 @@ __all__ = ["get", "status", "reset"]
 _HERE = os.path.dirname(os.path.abspath(__file__))
 _SRC = os.path.join(_HERE, "_fused.cpp")
 _CORE = os.path.join(_HERE, "_fused_core.h")
+_TRAJ = os.path.join(_HERE, "_traj.cpp")      # the generation objective's trajectory passes (kinematics.traj)
 _LOCK = threading.Lock()
 _STATE = {"tried": False, "module": None, "why": None}
 
@@ -53,7 +55,7 @@ def _build():
     from torch.utils import cpp_extension
     cpp_extension.verify_ninja_availability()          # raises RuntimeError naming ninja
     src = b""
-    for p in (_SRC, _CORE):
+    for p in (_SRC, _CORE, _TRAJ):
         with open(p, "rb") as f:
             src += f.read()
     flags = _flags()
@@ -62,7 +64,7 @@ def _build():
     if not _cached(cpp_extension, name):
         print("torchmove: compiling the fused C++ HMM kernel (once per machine and torch version, about a "
               "minute; TORCHMOVE_NO_EXT=1 skips it)", file=sys.stderr, flush=True)
-    return cpp_extension.load(name=name, sources=[_SRC], extra_cflags=flags, verbose=False)
+    return cpp_extension.load(name=name, sources=[_SRC, _TRAJ], extra_cflags=flags, verbose=False)
 
 
 def _cached(cpp_extension, name: str) -> bool:

@@ -10,6 +10,8 @@
 
 #include "_fused_core.h"
 
+namespace tmtraj { void bind(pybind11::module& m); }   // _traj.cpp: the generation objective's trajectory passes
+
 namespace {
 using namespace tmhmm;
 
@@ -226,4 +228,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("hmm_forward", &hmm_forward, "fused Gaussian-HMM log normaliser");
     m.def("hmm_forward_grad", &hmm_forward_grad, "log normaliser and its gradient in one pass");
     m.def("release_cache", &release_cache, "free the kept gradient block; returns its size in bytes");
+    tmtraj::bind(m);
 }
