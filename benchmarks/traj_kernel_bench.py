@@ -58,10 +58,18 @@ def main(argv=None):
         with traj.python_only():
             return one()
 
+    xt, _ = traj.features(fo.kernel, prob.q_T(u, idx), fo.reach, fo.h)
+    lengths = torch.full((B,), M, dtype=torch.long)
+
+    def hmm_only():     # the HMM part, the same in both paths
+        with torch.enable_grad():
+            x = xt.detach().requires_grad_(True)
+            torch.autograd.grad(fo.hmm.log_prob_time_major(x, lengths).sum(), x)
+
     res = {"C++": one(), "Python": py()}
-    ts = {"C++": [], "Python": []}
+    ts = {"C++": [], "Python": [], "HMM": []}
     for _ in range(args.reps):
-        for name, fn in (("C++", one), ("Python", py)):
+        for name, fn in (("C++", one), ("Python", py), ("HMM", hmm_only)):
             t0 = time.perf_counter()
             fn()
             ts[name].append(time.perf_counter() - t0)
@@ -69,7 +77,10 @@ def main(argv=None):
     (fc, gqc, guc), (fp, gqp, gup) = res["C++"], res["Python"]
     print(f"\n## 1. one evaluation (q_T + value_and_grad + grad_u_T), B = {B}, M = {M}, J = {J}, p = {p}, "
           f"median of {args.reps}")
-    print(f"C++ {1e3 * med['C++']:.1f} ms, Python {1e3 * med['Python']:.1f} ms, ratio {med['Python'] / med['C++']:.2f}x")
+    print(f"C++ {1e3 * med['C++']:.1f} ms, Python {1e3 * med['Python']:.1f} ms, ratio {med['Python'] / med['C++']:.2f}x; "
+          f"of which the HMM (the same in both) {1e3 * med['HMM']:.1f} ms: the rest C++ "
+          f"{1e3 * (med['C++'] - med['HMM']):.1f} ms, Python {1e3 * (med['Python'] - med['HMM']):.1f} ms, ratio "
+          f"{(med['Python'] - med['HMM']) / max(med['C++'] - med['HMM'], 1e-9):.2f}x")
     print(f"max |f diff| {float((fc - fp).abs().max()):.2e} (|f| max {float(fp.abs().max()):.2e}); "
           f"max |dq diff| {float((gqc - gqp).abs().max()):.2e} (max {float(gqp.abs().max()):.2e}); "
           f"max |du diff| {float((guc - gup).abs().max()):.2e} (max {float(gup.abs().max()):.2e})", flush=True)

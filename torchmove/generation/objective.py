@@ -24,6 +24,7 @@ import torch
 from ..hmm import inference as _inf
 from ..kinematics import fd_velocity_grad_add, fd_velocity_into
 from ..kinematics import traj as _traj
+from ..kinematics.kernel import PositionKernel
 
 __all__ = ["log_likelihood", "log_likelihood_objective", "FusedObjective", "fused_objective",
            "gauss_newton_curvature"]
@@ -68,7 +69,7 @@ class FusedObjective:
         self.reach = float(reach)
         self.M = int(M)
         self.h = 0.5 * (M - 1) / float(duration)      # 1 / (2 dt)
-        self._stages = isinstance(getattr(kernel, "stages", None), tuple) and hasattr(kernel, "dof")
+        self._stages = isinstance(kernel, PositionKernel)    # the stages the C++ passes evaluate
 
     def value_and_grad(self, qT: torch.Tensor):
         J, M, A = qT.shape

@@ -477,10 +477,10 @@ at::Tensor grad_u_t(const at::Tensor& g_, const at::Tensor& D_) {
     const int64_t J = g.size(0), M = g.size(1), A = g.size(2), p = D.size(2);
     TORCH_CHECK(D.size(0) == J && D.size(1) == M, "traj_grad_u: shapes do not match");
     const int64_t nb = (A + WS - 1) / WS;
-    at::Tensor outT = at::empty({J, p, A}, g.options());
+    at::Tensor out = at::empty({A, J, p}, g.options());
     const S* gp = g.data_ptr<S>();
     const S* Dp = D.data_ptr<S>();
-    S* op = outT.data_ptr<S>();
+    S* op = out.data_ptr<S>();
     at::parallel_for(0, J * nb, 8, [&](int64_t r0, int64_t r1) {
         std::vector<V> acc((size_t)p);
         for (int64_t r = r0; r < r1; ++r) {
@@ -495,13 +495,13 @@ at::Tensor grad_u_t(const at::Tensor& g_, const at::Tensor& D_) {
                 if (m == 0) for (int64_t i = 0; i < p; ++i) acc[(size_t)i] = gv * d[i];
                 else for (int64_t i = 0; i < p; ++i) acc[(size_t)i] = acc[(size_t)i] + gv * d[i];
             }
-            for (int64_t i = 0; i < p; ++i) {
-                S* dst = op + (j * p + i) * A + a0;
-                for (int l = 0; l < n; ++l) dst[l] = acc[(size_t)i][l];
+            for (int l = 0; l < n; ++l) {
+                S* dst = op + ((a0 + l) * J + j) * p;
+                for (int64_t i = 0; i < p; ++i) dst[i] = acc[(size_t)i][l];
             }
         }
     });
-    return outT.permute({2, 0, 1}).contiguous();
+    return out;
 }
 
 void check_cpu_float(const at::Tensor& t, const char* what) {
