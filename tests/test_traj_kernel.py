@@ -205,6 +205,24 @@ def test_backward_finite_differences_and_nonfinite_gradient():
 
 
 @needs_ext
+@pytest.mark.parametrize("dtype", [F64, F32])
+def test_backward_recomputing_from_q_is_bitwise_the_kept_one(dtype):
+    """``save=False``: no kept cosines and sines, the backward recomputes them from qT with the forward's code
+    (less memory); the same bits."""
+    robot, _, _ = random_chain(4)
+    M, A, h = 6, 7, 2.0
+    qT = trajectories(robot, A, M, seed=8, dtype=dtype)
+    gx = torch.randn(M, 6, A, generator=torch.Generator().manual_seed(9), dtype=F64).to(dtype)
+    tab = traj.stage_table(robot.kernel)
+    x1, kept = _ext().traj_features(qT, tab, 1.0 / robot.reach, h)
+    x2, q = _ext().traj_features(qT, tab, 1.0 / robot.reach, h, save=False)
+    assert kept.dim() == 5 and q.shape == qT.shape and torch.equal(x1, x2)
+    d1 = _ext().traj_backward(gx, kept, tab, robot.dof, h, 0.7)
+    d2 = _ext().traj_backward(gx, q, tab, robot.dof, h, 0.7)
+    assert torch.equal(d1, d2)
+
+
+@needs_ext
 def test_backward_float32():
     robot = generic_robot()
     M, A, h = 8, 10, 3.0
@@ -402,6 +420,10 @@ def test_bad_inputs_to_the_bindings():
         m.traj_backward(x[:, :5], saved, tab, 4, 1.0, 1.0)
     with pytest.raises(RuntimeError, match="saved does not match"):
         m.traj_backward(torch.zeros(5, 6, 9, dtype=F64), saved, tab, 4, 1.0, 1.0)
+    with pytest.raises(RuntimeError, match="saved does not match"):       # qT of another dtype / shape
+        m.traj_backward(x, qT.to(F32), tab, 4, 1.0, 1.0)
+    with pytest.raises(RuntimeError, match="saved does not match"):
+        m.traj_backward(x, qT[:, :, :2], tab, 4, 1.0, 1.0)
     with pytest.raises(RuntimeError, match="dtypes differ"):
         m.traj_q(torch.zeros(3, 4, 2, dtype=F64), torch.zeros(4, 5, 2, dtype=F32), torch.zeros(4, 5, dtype=F64),
                  torch.zeros(3, 4, dtype=F64))

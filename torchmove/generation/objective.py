@@ -11,7 +11,10 @@ Three forms, all reaching the HMM and the kinematics through their public entry 
   qT (J, M, A), what the kinematics kernel reads, the task features are written directly in the HMM's
   internal layout (M, 6, A), and the backward goes through the same kernels by hand (finite-difference
   stencil transposed, the kernel's analytic backward): no transposes, no autograd graph outside the
-  HMM's two functions. Values equal the generic path's to rounding (tests compare them).
+  HMM's two functions. Values equal the generic path's to rounding (tests compare them). Where
+  :mod:`torchmove.kinematics.traj` applies (a :class:`~torchmove.kinematics.kernel.PositionKernel`, CPU,
+  float32/float64, the C++ extension built), the features and their backward are one C++ pass each
+  (``torchmove/hmm/_traj.cpp``); elsewhere the same steps run as PyTorch operations.
 * :func:`gauss_newton_curvature` — the Gauss-Newton / Fisher-scoring matrix of −log P / M in the
   normalised weights of a generation problem (the quasi-Newton method's initial Hessian model).
 """

@@ -148,7 +148,8 @@ class Problem:
 
     # batch-last layout (J, M, A) of the fused objective (:class:`torchmove.generation.objective.FusedObjective`)
     def q_T(self, u: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """:meth:`q` in the layout (J, M, A)."""
+        """:meth:`q` in the layout (J, M, A) (one C++ pass where :mod:`torchmove.kinematics.traj` applies; the
+        same sum per element, row-independent either way)."""
         if self._fast(u):
             return _traj.q_T(u, self._D_jmp, self._base_jm, self.q_start[idx])
         uT = u.permute(1, 2, 0)                                   # (J, p, A)

@@ -6,7 +6,8 @@
 //                 chain's stages, as kinematics.kernel.PositionKernel) and the finite-difference velocity (as
 //                 kinematics.features.fd_velocity_into), keeping the stages' cosines and sines for the backward
 //   traj_backward dL/dq (J, M, A) from dL/dx (M, 6, A): the transposed stencil, then the kernel's analytic
-//                 backward (the inward vectors are recomputed from the kept cosines and sines)
+//                 backward (the inward vectors are recomputed from the kept cosines and sines, or with
+//                 traj_features(..., save=False) from qT itself by the forward's code: the same bits)
 //
 // Row independence: the batch (A, the last, contiguous dimension) is processed in vectors of W lanes; the tail is
 // padded into a full vector and goes through the same vector code, so every request gets the same operations
@@ -260,53 +261,69 @@ template <> inline void store_d<float>(float* p, Vd v, int n) {
     else for (int l = 0; l < n; ++l) p[l] = h[l];
 }
 
+// ------------------------------------------------------------------------------------------ inward pass
+// The stages from the end link inwards on one block of W lanes at instant m: the hand position (v0, v1, v2)
+// and, per stage k, its cosine and sine (prismatic: the displacement and 0) in cs[2k], cs[2k + 1] and, when vk
+// is given, the inward vector after it in vk[3k..3k+2]. qv, cj, sj: J vectors of scratch.
+template <typename S>
+inline void inward(const std::vector<St>& st, const std::vector<char>& need, const S* qp, int64_t J, int64_t M,
+                   int64_t A, int64_t m, int64_t a0, int n, Vd* qv, Vd* cj, Vd* sj, Vd* cs, Vd* vk,
+                   Vd& v0, Vd& v1, Vd& v2) {
+    for (int64_t j = 0; j < J; ++j) {
+        qv[j] = load_d(qp + (j * M + m) * A + a0, n);
+        if (need[(size_t)j]) vsincos(qv[j], sj[j], cj[j]);
+    }
+    const int K = (int)st.size();
+    v0 = Vd{}; v1 = Vd{}; v2 = Vd{};
+    for (int k = K - 1; k >= 0; --k) {
+        const St& s = st[(size_t)k];
+        v0 = v0 + s.c[0]; v1 = v1 + s.c[1]; v2 = v2 + s.c[2];
+        Vd ph = qv[s.src];
+        if (!s.direct) {
+            ph = ph * s.m;
+            if (s.b != 0.0) ph = ph + s.b;
+        }
+        Vd c, sn;
+        if (s.rev) {
+            if (s.direct) { c = cj[s.src]; sn = sj[s.src]; }
+            else vsincos(ph, sn, c);
+            rotate(s, v0, v1, v2, c, sn, 1.0);
+        } else {
+            v0 = v0 + ph * s.w[0]; v1 = v1 + ph * s.w[1]; v2 = v2 + ph * s.w[2];
+            c = ph; sn = Vd{};
+        }
+        cs[2 * k] = c;
+        cs[2 * k + 1] = sn;
+        if (vk) { vk[3 * k] = v0; vk[3 * k + 1] = v1; vk[3 * k + 2] = v2; }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------- features
 // qT (J, M, A) contiguous; returns x (M, 6, A) and saved (M, nb, K, 2, W) float64
 template <typename S>
-std::vector<at::Tensor> features_t(const at::Tensor& qT_, const std::vector<St>& st, double inv_r, double h) {
+std::vector<at::Tensor> features_t(const at::Tensor& qT_, const std::vector<St>& st, double inv_r, double h,
+                                   bool save) {
     auto qT = qT_.contiguous();
     const int64_t J = qT.size(0), M = qT.size(1), A = qT.size(2);
     const int K = (int)st.size();
     const int64_t nb = (A + W - 1) / W;
     at::Tensor x = empty_out({M, 6, A}, qT.options());
-    at::Tensor saved = empty_out({M, nb, (int64_t)K, 2, (int64_t)W}, qT.options().dtype(at::kDouble));
+    at::Tensor saved = save ? empty_out({M, nb, (int64_t)K, 2, (int64_t)W}, qT.options().dtype(at::kDouble))
+                            : qT;   // without the kept cosines and sines the backward recomputes them from qT
     const S* qp = qT.data_ptr<S>();
     S* xp = x.data_ptr<S>();
-    double* sp = saved.data_ptr<double>();
+    double* sp = save ? saved.data_ptr<double>() : nullptr;
     std::vector<char> need((size_t)J, 0);
     for (const St& s : st)
         if (s.rev && s.direct) need[(size_t)s.src] = 1;
     at::parallel_for(0, M * nb, 16, [&](int64_t b0, int64_t b1) {
-        std::vector<Vd> qv((size_t)J), cj((size_t)J), sj((size_t)J);
+        std::vector<Vd> qv((size_t)J), cj((size_t)J), sj((size_t)J), cs((size_t)(2 * K));
         for (int64_t blk = b0; blk < b1; ++blk) {
             const int64_t m = blk / nb, a0 = (blk % nb) * W;
             const int n = (int)std::min<int64_t>(W, A - a0);
-            for (int64_t j = 0; j < J; ++j) {
-                qv[(size_t)j] = load_d(qp + (j * M + m) * A + a0, n);
-                if (need[(size_t)j]) vsincos(qv[(size_t)j], sj[(size_t)j], cj[(size_t)j]);
-            }
-            double* sv = sp + blk * (int64_t)K * 2 * W;
-            Vd v0 = Vd{}, v1 = Vd{}, v2 = Vd{};
-            for (int k = K - 1; k >= 0; --k) {
-                const St& s = st[(size_t)k];
-                v0 = v0 + s.c[0]; v1 = v1 + s.c[1]; v2 = v2 + s.c[2];
-                Vd ph = qv[(size_t)s.src];
-                if (!s.direct) {
-                    ph = ph * s.m;
-                    if (s.b != 0.0) ph = ph + s.b;
-                }
-                Vd c, sn;
-                if (s.rev) {
-                    if (s.direct) { c = cj[(size_t)s.src]; sn = sj[(size_t)s.src]; }
-                    else vsincos(ph, sn, c);
-                    rotate(s, v0, v1, v2, c, sn, 1.0);
-                } else {
-                    v0 = v0 + ph * s.w[0]; v1 = v1 + ph * s.w[1]; v2 = v2 + ph * s.w[2];
-                    c = ph; sn = Vd{};
-                }
-                std::memcpy(sv + (2 * k) * W, &c, sizeof(Vd));
-                std::memcpy(sv + (2 * k + 1) * W, &sn, sizeof(Vd));
-            }
+            Vd v0, v1, v2;
+            inward<S>(st, need, qp, J, M, A, m, a0, n, qv.data(), cj.data(), sj.data(), cs.data(), nullptr, v0, v1, v2);
+            if (save) std::memcpy(sp + blk * (int64_t)K * 2 * W, cs.data(), sizeof(Vd) * 2 * K);
             store_d(xp + (m * 6 + 0) * A + a0, v0 * inv_r, n);
             store_d(xp + (m * 6 + 1) * A + a0, v1 * inv_r, n);
             store_d(xp + (m * 6 + 2) * A + a0, v2 * inv_r, n);
@@ -341,14 +358,23 @@ at::Tensor backward_t(const at::Tensor& gx_, const at::Tensor& saved_, const std
     const int64_t M = gx.size(0), A = gx.size(2);
     const int K = (int)st.size();
     const int64_t nb = (A + W - 1) / W;
-    TORCH_CHECK(saved.dim() == 5 && saved.size(0) == M && saved.size(1) == nb && saved.size(2) == K &&
-                saved.size(4) == W, "saved does not match gx and the stages");
+    // saved: the kept cosines and sines (M, nb, K, 2, W) float64, or qT (J, M, A) itself (recomputed)
+    const bool kept = saved.dim() == 5;
+    TORCH_CHECK((kept && saved.scalar_type() == at::kDouble && saved.size(0) == M && saved.size(1) == nb &&
+                 saved.size(2) == K && saved.size(3) == 2 && saved.size(4) == W) ||
+                (!kept && saved.dim() == 3 && saved.scalar_type() == gx.scalar_type() && saved.size(0) == J &&
+                 saved.size(1) == M && saved.size(2) == A), "saved does not match gx and the stages");
     at::Tensor dq = empty_out({J, M, A}, gx.options());
     const S* gp = gx.data_ptr<S>();
-    const double* sp = saved.data_ptr<double>();
+    const double* sp = kept ? saved.data_ptr<double>() : nullptr;
+    const S* qp = kept ? nullptr : saved.data_ptr<S>();
+    std::vector<char> need((size_t)J, 0);
+    for (const St& s : st)
+        if (s.rev && s.direct) need[(size_t)s.src] = 1;
     S* dp = dq.data_ptr<S>();
     at::parallel_for(0, M * nb, 16, [&](int64_t b0, int64_t b1) {
-        std::vector<Vd> vk((size_t)K * 3), contrib((size_t)J);
+        std::vector<Vd> vk((size_t)K * 3), contrib((size_t)J), cs((size_t)(2 * K));
+        std::vector<Vd> qv((size_t)J), cj((size_t)J), sj((size_t)J);
         for (int64_t blk = b0; blk < b1; ++blk) {
             const int64_t m = blk / nb, a0 = (blk % nb) * W;
             const int n = (int)std::min<int64_t>(W, A - a0);
@@ -374,18 +400,22 @@ at::Tensor backward_t(const at::Tensor& gx_, const at::Tensor& saved_, const std
                 g[a] = r * scal;
             }
             Vd g0 = g[0], g1 = g[1], g2 = g[2];
-            // the inward vectors v_k again, from the kept cosines and sines
-            const double* sv = sp + blk * (int64_t)K * 2 * W;
-            Vd v0 = Vd{}, v1 = Vd{}, v2 = Vd{};
-            for (int k = K - 1; k >= 0; --k) {
-                const St& s = st[(size_t)k];
-                v0 = v0 + s.c[0]; v1 = v1 + s.c[1]; v2 = v2 + s.c[2];
-                Vd c, sn;
-                std::memcpy(&c, sv + (2 * k) * W, sizeof(Vd));
-                std::memcpy(&sn, sv + (2 * k + 1) * W, sizeof(Vd));
-                if (s.rev) rotate(s, v0, v1, v2, c, sn, 1.0);
-                else { v0 = v0 + c * s.w[0]; v1 = v1 + c * s.w[1]; v2 = v2 + c * s.w[2]; }
-                vk[(size_t)(3 * k)] = v0; vk[(size_t)(3 * k + 1)] = v1; vk[(size_t)(3 * k + 2)] = v2;
+            // the inward vectors v_k again, from the kept cosines and sines or from qT (the forward's code)
+            if (kept) {
+                std::memcpy(cs.data(), sp + blk * (int64_t)K * 2 * W, sizeof(Vd) * 2 * K);
+                Vd v0 = Vd{}, v1 = Vd{}, v2 = Vd{};
+                for (int k = K - 1; k >= 0; --k) {
+                    const St& s = st[(size_t)k];
+                    v0 = v0 + s.c[0]; v1 = v1 + s.c[1]; v2 = v2 + s.c[2];
+                    const Vd c = cs[(size_t)(2 * k)], sn = cs[(size_t)(2 * k + 1)];
+                    if (s.rev) rotate(s, v0, v1, v2, c, sn, 1.0);
+                    else { v0 = v0 + c * s.w[0]; v1 = v1 + c * s.w[1]; v2 = v2 + c * s.w[2]; }
+                    vk[(size_t)(3 * k)] = v0; vk[(size_t)(3 * k + 1)] = v1; vk[(size_t)(3 * k + 2)] = v2;
+                }
+            } else {
+                Vd v0, v1, v2;
+                inward<S>(st, need, qp, J, M, A, m, a0, n, qv.data(), cj.data(), sj.data(), cs.data(), vk.data(),
+                          v0, v1, v2);
             }
             for (int64_t j = 0; j < J; ++j) contrib[(size_t)j] = Vd{};
             for (int k = 0; k < K; ++k) {
@@ -406,12 +436,7 @@ at::Tensor backward_t(const at::Tensor& gx_, const at::Tensor& saved_, const std
                 }
                 if (s.m != 1.0) t = t * s.m;
                 contrib[(size_t)s.src] = contrib[(size_t)s.src] + t;
-                if (s.rev && k < K - 1) {
-                    Vd c, sn;
-                    std::memcpy(&c, sv + (2 * k) * W, sizeof(Vd));
-                    std::memcpy(&sn, sv + (2 * k + 1) * W, sizeof(Vd));
-                    rotate(s, g0, g1, g2, c, sn, -1.0);
-                }
+                if (s.rev && k < K - 1) rotate(s, g0, g1, g2, cs[(size_t)(2 * k)], cs[(size_t)(2 * k + 1)], -1.0);
             }
             for (int64_t j = 0; j < J; ++j) store_d(dp + (j * M + m) * A + a0, contrib[(size_t)j], n);
         }
@@ -509,13 +534,14 @@ void check_cpu_float(const at::Tensor& t, const char* what) {
     TORCH_CHECK(t.scalar_type() == at::kDouble || t.scalar_type() == at::kFloat, what, " must be float32 or float64");
 }
 
-std::vector<at::Tensor> traj_features(const at::Tensor& qT, const at::Tensor& table, double inv_r, double h) {
+std::vector<at::Tensor> traj_features(const at::Tensor& qT, const at::Tensor& table, double inv_r, double h,
+                                      bool save) {
     check_cpu_float(qT, "qT");
     TORCH_CHECK(qT.dim() == 3 && qT.size(1) >= 3, "qT must be (J, M >= 3, A)");
     auto st = stages_of(table);
     for (const St& s : st) TORCH_CHECK(s.src >= 0 && s.src < qT.size(0), "stage source joint out of range");
-    if (qT.scalar_type() == at::kDouble) return features_t<double>(qT, st, inv_r, h);
-    return features_t<float>(qT, st, inv_r, h);
+    if (qT.scalar_type() == at::kDouble) return features_t<double>(qT, st, inv_r, h, save);
+    return features_t<float>(qT, st, inv_r, h, save);
 }
 
 at::Tensor traj_backward(const at::Tensor& gx, const at::Tensor& saved, const at::Tensor& table, int64_t J,
@@ -563,7 +589,9 @@ at::Tensor sincos_test(const at::Tensor& x_) {   // (N,) float64 -> (2, N): sin,
 }
 
 void bind(pybind11::module& m) {
-    m.def("traj_features", &traj_features, "fused FK + finite-difference velocity: x (M, 6, A) and saved state");
+    m.def("traj_features", &traj_features, "fused FK + finite-difference velocity: x (M, 6, A) and saved state",
+          pybind11::arg("qT"), pybind11::arg("table"), pybind11::arg("inv_r"), pybind11::arg("h"),
+          pybind11::arg("save") = true);
     m.def("traj_backward", &traj_backward, "d L / d qT (J, M, A) from d L / d x (M, 6, A)");
     m.def("traj_q", &traj_q, "trajectories qT (J, M, A) of weights u (A, J, p)");
     m.def("traj_grad_u", &traj_grad_u, "d L / d u (A, J, p) from d L / d qT (J, M, A)");
