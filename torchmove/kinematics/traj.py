@@ -73,7 +73,8 @@ def stage_table(kernel) -> torch.Tensor:
 def features(kernel, qT: torch.Tensor, reach: float, h: float, save: bool = True):
     """(x (M, 6, A), saved) for joint values qT (J, M, A), M >= 3; ``h = 1 / (2 dt)``. ``save``: keep the
     stages' cosines and sines (2 float64 per stage and point) for the backward; False: the backward recomputes
-    them from qT (bitwise the same; measured no faster at A = 1,000, M = 100, but less memory)."""
+    them from qT (bitwise the same; measured no faster at A = 1,000, M = 100, but less memory; saved is then qT
+    itself, which must not change before the backward)."""
     x, saved = _module().traj_features(qT, stage_table(kernel), 1.0 / float(reach), float(h), save=bool(save))
     return x, saved
 
