@@ -433,3 +433,29 @@ def test_bad_inputs_to_the_bindings():
     with pytest.raises(RuntimeError, match="shapes do not match"):
         m.traj_grad_u(torch.zeros(4, 5, 3, dtype=F64), torch.zeros(4, 6, 2, dtype=F64))
     assert m.traj_release_cache() >= 0
+
+
+@needs_ext
+def test_threads_give_the_same_bits():
+    """at::parallel_for splits the blocks between threads; each block's arithmetic is the same."""
+    robot, _, _ = random_chain(3)
+    M, A, h = 20, 37, 3.0
+    qT = trajectories(robot, A, M, seed=12)
+    gx = torch.randn(M, 6, A, generator=torch.Generator().manual_seed(13), dtype=F64)
+    prob, u = _problem(B=A)
+    idx = torch.arange(A)
+
+    def run():
+        x, sv = traj.features(robot.kernel, qT, robot.reach, h)
+        q = prob.q_T(u, idx)
+        return x, traj.features_backward(robot.kernel, gx, sv, robot.dof, h, 0.5), q, prob.grad_u_T(q)
+
+    one = run()
+    prev = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        two = run()
+    finally:
+        torch.set_num_threads(prev)
+    for a, b in zip(one, two):
+        assert torch.equal(a, b)
