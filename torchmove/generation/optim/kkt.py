@@ -32,11 +32,16 @@ class ActiveSet(NamedTuple):
     sc: torch.Tensor        # (A, J) slab activity tolerance
 
 
-def active_set(problem, u, g, idx, eps):
+def active_set(problem, u, g, idx, eps, ext=None):
     """Binding set at u (A, J, p) for the gradient g (A, J, p): masked slots and weights at a bound whose
     Lagrangian gradient ``g + λ a`` (λ the goal-hyperplane multiplier on the free weights) points out of
-    the box; an offset slab at its bound binds when the reduced descent direction leaves it."""
+    the box; an offset slab at its bound binds when the reduced descent direction leaves it. Without
+    via-points, on CPU, one call of the C++ kernel when it is available (``ext`` as in :func:`newton_step`)."""
     lo, hi = problem.box(idx)
+    mod = _ext_module(ext, u, g, name="active_set") if problem.n_via == 0 else None
+    if mod is not None:
+        return ActiveSet(*mod.qn_active_set(u, g, lo, hi, problem.a_u, problem.g_u, problem.s_lo[idx],
+                                            problem.s_hi[idx], eps))
     a = problem.a_u
     tiny = torch.finfo(u.dtype).tiny
     slot = hi > lo
@@ -117,10 +122,19 @@ def kkt_step(H, g, free, bind_s, a, gs):
     return d
 
 
-def newton_step(problem, u, g, H, act, idx):
+def newton_step(problem, u, g, H, act, idx, ext=None):
     """Projected-Newton step (A, n) at u (A, J, p): the KKT step on the active set ``act``; a weight at a
     bound that the (non-diagonal) step pushes out of the box, or a slab at its bound that it leaves, then
-    binds too and the step is recomputed (twice at most)."""
+    binds too and the step is recomputed (twice at most).
+
+    Without via-points, on CPU, the whole step (every round) is one call of the C++ kernel
+    (:mod:`~torchmove.generation.optim._qn_ext`; per request in a fixed order, so row-independent) when it
+    is available; ``ext=False`` forces the PyTorch code below (the reference), ``ext=True`` requires the
+    kernel."""
+    mod = _ext_module(ext, H, g, name="newton_step") if problem.n_via == 0 else None
+    if mod is not None:
+        return mod.qn_newton_step(H, g, act.free, act.bind_s, act.at_lo, act.at_hi, act.su, act.s_lo,
+                                  act.s_hi, act.sc, problem.a_u, problem.g_u, 2)
     A, J, p = u.shape
     a, gs = (problem.a_u if problem.n_via == 0 else problem.rows(idx)[0]), problem.g_u
     free, bind_s = act.free, act.bind_s
@@ -138,6 +152,20 @@ def newton_step(problem, u, g, H, act, idx):
         d = d.clone()
         d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a if a.dim() == 2 else a[r], gs)
     return d
+
+
+def _ext_module(ext, *tensors, name="this step"):
+    """The quasi-Newton C++ kernel if it is to be used: ``ext`` None = where usable (CPU, float32/64, built),
+    False = never (the PyTorch code, the reference), True = required (RuntimeError if it is not built)."""
+    if ext is False:
+        return None
+    from . import _qn_ext
+    if ext is None:
+        return _qn_ext.get() if _qn_ext.usable(*tensors) else None
+    mod = _qn_ext.get()
+    if mod is None:
+        raise RuntimeError(f"{name}(ext=True): the quasi-Newton C++ kernel is not available ({_qn_ext.status()})")
+    return mod
 
 
 def reduce(x, fr, a, gs, bind_s):

@@ -58,9 +58,10 @@ import torch
 
 from ..problem import feasibility_tol
 from .best import BestIterate, OptimiseOutput
-from .kkt import active_set, newton_step
+from .kkt import _ext_module, active_set, newton_step
 from .penalty import PENALTY_MAX, LimitPenalty
 from ..limit_repair import repair_limits
+from ..projection import project_box_hyperplane_slab
 
 __all__ = ["optimise_qn", "DEFAULT_STEPS", "FIRST_STEP"]
 
@@ -419,10 +420,14 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
     return obj, gobj, total, gt, viol
 
 
-def _bfgs_update(Hk, s, y, upd0, rescale, eye):
+def _bfgs_update(Hk, s, y, upd0, rescale, eye, ext=None):
     """Powell-damped BFGS update of the models Hk (A, n, n) with steps s and gradient changes y (A, n) on
     the rows ``upd0``; on ``rescale`` rows (the first step without a curvature model) the initial matrix
-    is first re-scaled to yᵀy / sᵀy (Nocedal & Wright 6.20)."""
+    is first re-scaled to yᵀy / sᵀy (Nocedal & Wright 6.20). On CPU one call of the C++ kernel when it is
+    available (per request, fixed order); ``ext=False`` forces the PyTorch code below (the reference)."""
+    mod = _ext_module(ext, Hk, s, y, name="_bfgs_update")
+    if mod is not None:
+        return mod.qn_bfgs_update(Hk, s, y, upd0, rescale)
     sy = _dot(s, y)
     yy = _dot(y, y)
     ss = _dot(s, s)
@@ -481,9 +486,10 @@ def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
 
 
 def _project_trial(problem, y, idx):
-    """:meth:`Problem.project` of trial points y (A, J, p), computed only for the rows that leave the box or
-    a slab or drift off an equality row by more than rounding (the others are feasible as they are:
-    steps keep the hyperplanes to rounding)."""
+    """:meth:`Problem.project` of trial points y (A, J, p), computed only where a point leaves the box or
+    a slab or drifts off an equality row by more than rounding (the others are feasible as they are:
+    steps keep the hyperplanes to rounding): without via-points per (request, joint), each joint's
+    projection being its own problem; with them per request."""
     lo, hi = problem.box(idx)
     a, gs = problem.a_u, problem.g_u
     tol = 8 * torch.finfo(y.dtype).eps
@@ -496,11 +502,20 @@ def _project_trial(problem, y, idx):
         E, e = problem.via_E[idx], problem.via_e[idx]
         Ey = E * y[..., None, :]
         ok = ok & ((Ey.sum(-1) - e).abs() <= tol * (Ey.abs().sum(-1) + e.abs() + 1.0)).all(-1)
-    rows = (~ok.all(-1)).nonzero().flatten()
     out = y
-    if rows.numel() > 0:
-        out = y.clone()
-        out[rows] = problem.project(y[rows], idx[rows]).x
+    if problem.n_via == 0:   # per (request, joint): only the joints that need it (each is its own problem)
+        ra, ja = (~ok).nonzero().unbind(-1)
+        if ra.numel() > 0:
+            out = y.clone()
+            s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
+            lo_p, hi_p = (lo[ja], hi[ja]) if lo.dim() == 2 else (lo[ra, ja], hi[ra, ja])
+            out[ra, ja] = project_box_hyperplane_slab(y[ra, ja], a[ja], r[ra, ja], gs[ja], s_lo[ra, ja],
+                                                      s_hi[ra, ja], lo_p, hi_p).x
+    else:
+        rows = (~ok.all(-1)).nonzero().flatten()
+        if rows.numel() > 0:
+            out = y.clone()
+            out[rows] = problem.project(y[rows], idx[rows]).x
     if getattr(problem, "exact_limits", False):   # the continued optimisation after a limit repair
         out = repair_limits(problem, out, idx)[0]
     return out

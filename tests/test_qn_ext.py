@@ -1,0 +1,186 @@
+"""The quasi-Newton optimiser's C++ kernel (torchmove/generation/optim/_qn.cpp): the same binding set, KKT
+step and BFGS update as the PyTorch reference (kkt.py, quasi_newton._bfgs_update) to rounding, in float64
+and float32; a request gets the same bits alone as in any batch; generate falls back to the PyTorch code
+when the kernel is disabled or fails to build, and ``ext=True`` without it says so."""
+from __future__ import annotations
+
+import pathlib
+import sys
+import warnings
+
+import pytest
+import torch
+
+from torchmove.errors import TorchmoveWarning
+from torchmove.generation import generate
+from torchmove.generation.optim import _qn_ext, kkt
+from torchmove.generation.optim.quasi_newton import _bfgs_update
+from torchmove.generation.problem import build_problem
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from test_generation import FakePrimitive, FakeRobot  # noqa: E402
+from test_generation_batch import _batch  # noqa: E402
+
+F64 = torch.float64
+needs_ext = pytest.mark.skipif(_qn_ext.get() is None, reason=f"quasi-Newton kernel unavailable: {_qn_ext.status()}")
+
+
+def _case(seed, A=40, dtype=F64, widen=False, masked=False):
+    """A problem of A requests (3 joints), points in the set, random gradients, SPD models; some slabs forced
+    to bind; optionally a per-request (widened) box, and a masked slot (lo = hi)."""
+    prim = FakePrimitive()
+    qs, qg, lim = _batch(seed, A)
+    prob = build_problem(prim.basis, qs, qg, lim[..., 0], lim[..., 1], 0.3)
+    if widen:
+        prob.box_scale = 1.0 + torch.rand(A, generator=torch.Generator().manual_seed(seed), dtype=F64)
+    if masked:
+        prob.lo_u = prob.lo_u.clone()
+        prob.hi_u = prob.hi_u.clone()
+        prob.lo_u[1, 2] = prob.hi_u[1, 2] = 0.0
+    M, J, p = prob.D.shape
+    n = J * p
+    gen = torch.Generator().manual_seed(seed + 1)
+    u = prob.project(torch.randn(A, J, p, generator=gen, dtype=F64)).x
+    g = torch.randn(A, n, generator=gen, dtype=F64)
+    X = torch.randn(A, n, n, generator=gen, dtype=F64)
+    H = X @ X.transpose(1, 2) + 0.1 * n * torch.eye(n, dtype=F64)
+    H[3] = -torch.eye(n, dtype=F64)                    # not positive definite: the reduced-gradient step
+    idx = torch.arange(A)
+    eps = torch.full((A,), 1e-1, dtype=F64)
+    cast = lambda t: t.to(dtype)  # noqa: E731
+    if dtype != F64:
+        for name in ("a_u", "g_u", "r", "s_lo", "s_hi", "lo_u", "hi_u"):
+            setattr(prob, name, cast(getattr(prob, name)))
+        if prob.box_scale is not None:
+            prob.box_scale = cast(prob.box_scale)
+    return prob, cast(u), cast(g), cast(H), idx, cast(eps)
+
+
+def _tol(dtype):
+    return 1e-12 if dtype == F64 else 2e-4
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("widen,masked", [(False, False), (True, False), (False, True)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kernel_matches_pytorch_reference(dtype, widen, masked, seed):
+    prob, u, g, H, idx, eps = _case(seed, dtype=dtype, widen=widen, masked=masked)
+    A, J, p = u.shape
+    n = J * p
+    a1 = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps, ext=False)
+    a2 = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps, ext=True)
+    for name, x1, x2 in zip(a1._fields, a1, a2):
+        assert x1.dtype == x2.dtype and x1.shape == x2.shape, name
+        if x1.dtype == torch.bool:
+            assert torch.equal(x1, x2), name
+        else:
+            torch.testing.assert_close(x2, x1, rtol=_tol(dtype), atol=_tol(dtype), msg=name)
+    # not vacuous: some bounds and slabs bind, some weights are fixed
+    bs = a1.bind_s.clone()
+    bs[::3, 0] = True
+    act = a1._replace(bind_s=bs)
+    assert bool((~act.free).any()) and bool(bs.any()) and bool((~bs).any())
+    d1 = kkt.newton_step(prob, u, g, H, act, idx, ext=False)
+    d2 = kkt.newton_step(prob, u, g, H, act, idx, ext=True)
+    assert d2.dtype == dtype
+    torch.testing.assert_close(d2, d1, rtol=_tol(dtype), atol=_tol(dtype))
+    assert float(d1.abs().max()) > 1e-3
+    pg3 = kkt.reduce(g[3:4].reshape(1, J, p), act.free[3:4], prob.a_u, prob.g_u, bs[3:4])[0].reshape(n)
+    assert float((g[3] * d2[3]).sum()) < 0                         # H not positive definite: a descent
+    if not bool(((act.at_lo[3] | act.at_hi[3]) & act.free[3]).any()):   # step, -pg if no bound re-binds
+        torch.testing.assert_close(d2[3], -pg3)
+    # the KKT conditions hold: rows, slabs held, fixed weights unmoved
+    dj = d2.reshape(A, J, p)
+    assert float((prob.a_u * dj).sum(-1).abs().max()) < 1e3 * _tol(dtype)
+    s = torch.randn(A, n, dtype=F64, generator=torch.Generator().manual_seed(seed)).to(dtype)
+    y = (H @ s[..., None])[..., 0] + 0.1 * torch.randn(A, n, dtype=F64).to(dtype)
+    y[5] = -y[5]                                                   # sᵀy < 0: Powell damping
+    upd = torch.rand(A, generator=torch.Generator().manual_seed(seed)) < 0.8
+    res = upd & (torch.arange(A) % 4 == 0)
+    eye = torch.eye(n, dtype=dtype)
+    b1 = _bfgs_update(H, s, y, upd, res, eye, ext=False)
+    b2 = _bfgs_update(H, s, y, upd, res, eye, ext=True)
+    torch.testing.assert_close(b2, b1, rtol=10 * _tol(dtype), atol=10 * _tol(dtype))
+    assert torch.equal(b2[~upd], H[~upd]) and not torch.equal(b2[upd], H[upd])
+
+
+@needs_ext
+def test_kernel_is_row_independent():
+    """A request gets the same bits alone as in the batch from each kernel entry point."""
+    prob, u, g, H, idx, eps = _case(5, A=12)
+    A, J, p = u.shape
+    n = J * p
+    act = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps, ext=True)
+    bs = act.bind_s.clone()
+    bs[0, 0] = True
+    act = act._replace(bind_s=bs)
+    fns = {
+        "active_set": lambda s: kkt.active_set(prob, u[s], g[s].reshape(-1, J, p), idx[s], eps[s], ext=True).pg,
+        "newton_step": lambda s: kkt.newton_step(prob, u[s], g[s], H[s], kkt.ActiveSet(*(t[s] for t in act)),
+                                                 idx[s], ext=True),
+        "bfgs": lambda s: _bfgs_update(H[s], u.reshape(A, n)[s], g[s], torch.ones(A, dtype=torch.bool)[s],
+                                       torch.zeros(A, dtype=torch.bool)[s], torch.eye(n, dtype=F64), ext=True),
+    }
+    for name, f in fns.items():
+        big = f(slice(None))
+        for b in range(A):
+            assert torch.equal(f(slice(b, b + 1))[0], big[b]), (name, b)
+
+
+@pytest.fixture
+def fresh_qn_ext():
+    _qn_ext.reset()
+    yield
+    _qn_ext.reset()
+
+
+def _generate_small():
+    prim, robot = FakePrimitive(), FakeRobot()
+    qs, qg, lim = _batch(3, 10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=UserWarning)
+        return generate(prim, robot, qs, qg, joint_limits=lim)
+
+
+@needs_ext
+def test_disabled_kernel_falls_back_to_pytorch(monkeypatch, fresh_qn_ext):
+    with_ext = _generate_small()
+    _qn_ext.reset()
+    monkeypatch.setenv("TORCHMOVE_NO_EXT", "1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=TorchmoveWarning)   # the explicit opt-out does not warn
+        without = _generate_small()
+    assert _qn_ext.status() == "disabled by TORCHMOVE_NO_EXT"
+    assert without.status == with_ext.status
+    torch.testing.assert_close(without.log_likelihood, with_ext.log_likelihood, rtol=1e-6, atol=1e-6)
+    assert float(without.boundary_error.max()) <= 1e-9
+    prob, u, g, H, idx, eps = _case(0)
+    A, J, p = u.shape
+    act = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps)
+    with pytest.raises(RuntimeError, match="kernel is not available .*TORCHMOVE_NO_EXT"):
+        kkt.newton_step(prob, u, g, H, act, idx, ext=True)
+
+
+def test_build_failure_falls_back_with_one_warning(monkeypatch, fresh_qn_ext):
+    def broken():
+        raise RuntimeError("no compiler here")
+    monkeypatch.setattr(_qn_ext, "_build", broken)
+    monkeypatch.delenv("TORCHMOVE_NO_EXT", raising=False)
+    with pytest.warns(TorchmoveWarning, match="quasi-Newton C\\+\\+ kernel is not available \\(no compiler here\\)"):
+        assert _qn_ext.get() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", category=TorchmoveWarning)   # once per process
+        assert _qn_ext.get() is None
+    res = _generate_small()
+    assert float(res.boundary_error.max()) <= 1e-9
+    assert _qn_ext.status() == "no compiler here"
+
+
+@needs_ext
+def test_kernel_not_used_where_it_does_not_apply():
+    """Tensors that need autograd or another dtype keep the PyTorch path (no error)."""
+    prob, u, g, H, idx, eps = _case(1, A=6)
+    assert _qn_ext.usable(H, g)
+    assert not _qn_ext.usable(H.requires_grad_(True), g)
+    assert not _qn_ext.usable(H.detach().to(torch.float16), g)
