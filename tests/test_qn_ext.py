@@ -4,6 +4,7 @@ and float32; a request gets the same bits alone as in any batch; generate falls 
 when the kernel is disabled or fails to build, and ``ext=True`` without it says so."""
 from __future__ import annotations
 
+import math
 import pathlib
 import sys
 import warnings
@@ -184,3 +185,50 @@ def test_kernel_not_used_where_it_does_not_apply():
     assert _qn_ext.usable(H, g)
     assert not _qn_ext.usable(H.requires_grad_(True), g)
     assert not _qn_ext.usable(H.detach().to(torch.float16), g)
+
+
+@needs_ext
+def test_kernel_caps_the_step_like_pytorch():
+    prob, u, g, H, idx, eps = _case(2)
+    A, J, p = u.shape
+    act = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps)
+    rad = torch.rand(A, generator=torch.Generator().manual_seed(0), dtype=F64) * 0.3
+    d1 = kkt.newton_step(prob, u, g, H, act, idx, ext=False, rad=rad)
+    d2 = kkt.newton_step(prob, u, g, H, act, idx, ext=True, rad=rad)
+    torch.testing.assert_close(d2, d1, rtol=1e-12, atol=1e-12)
+    assert bool((d2.abs().amax(-1) <= rad * (1 + 1e-12)).all())
+    assert bool((d2.abs().amax(-1) >= rad * (1 - 1e-12)).any())     # some steps were cut
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_trial_projection_kernel_matches_projection_py(dtype, monkeypatch):
+    """_project_trial with the kernel (box ∩ hyperplane per pair, the slab cases by projection.py) gives the
+    projection of projection.py: in the set, and the same point to rounding."""
+    from torchmove.generation.optim import quasi_newton as qn
+    prob, u, g, H, idx, eps = _case(4, A=60, dtype=dtype, widen=True)
+    A, J, p = u.shape
+    slab = dtype == F64   # (float32 with this random slab: projection.py's two-row solve meets a singular system)
+    gen = torch.Generator().manual_seed(7)                        # an offset slab that binds (the stand-in's is 0)
+    prob.g_u = torch.randn(J, p, generator=gen, dtype=F64).to(dtype) * slab
+    c = (prob.g_u * u).sum(-1)
+    prob.s_lo, prob.s_hi = c - 0.05, c + 0.05
+    prob.s_hi[::7] = math.inf
+    u = prob.project(u, idx).x
+    y = u + 0.8 * torch.randn(A, J, p, generator=torch.Generator().manual_seed(3), dtype=F64).to(dtype)
+    y[:10] = u[:10]                                               # some already feasible: kept as they are
+    on = qn._project_trial(prob, y, idx)
+    monkeypatch.setattr(qn, "_ext_module", lambda *a, **k: None)
+    off = qn._project_trial(prob, y, idx)
+    torch.testing.assert_close(on, off, rtol=_tol(dtype), atol=10 * _tol(dtype))
+    assert torch.equal(on[:10], y[:10])
+    ref = prob.project(y, idx)
+    lo, hi = prob.box(idx)
+    assert bool(((on >= lo) & (on <= hi)).all())
+    ok = ~ref.empty
+    assert float(((prob.a_u * on).sum(-1) - prob.r[idx])[ok].abs().max()) < 1e3 * _tol(dtype)
+    gx = (prob.g_u * on).sum(-1)
+    assert float((gx - prob.s_hi[idx]).clamp(min=0)[ok].max()) < 1e3 * _tol(dtype)
+    assert float((prob.s_lo[idx] - gx).clamp(min=0)[ok].max()) < 1e3 * _tol(dtype)
+    # not vacuous: the slab bound some projections
+    assert not slab or bool(((gx - prob.s_hi[idx]).abs() < 1e-5).any() | ((gx - prob.s_lo[idx]).abs() < 1e-5).any())

@@ -7,10 +7,13 @@
 //   qn_newton_step : the projected-Newton step of kkt.newton_step (reduce + Cholesky on the free weights +
 //                    Schur complement for the per-joint goal hyperplane and binding slab, twice re-bound)
 //   qn_active_set  : the binding set and reduced gradient of kkt.active_set (no via-points)
+//   qn_project_pairs: projection._project_box_hyperplane per pair, flagging those whose slab then needs the
+//                    slab solve of projection.py
 //   qn_bfgs_update : the Powell-damped BFGS update of quasi_newton._bfgs_update (in place on a copy)
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -184,7 +187,7 @@ void kkt_one(const Shape<T>& sh, const T* H, const T* g, const bool* fr, const b
 template <typename T>
 void newton_rows(const Shape<T>& sh, const T* H, const T* g, const bool* free0, const bool* bind0,
                  const bool* at_lo, const bool* at_hi, const T* su, const T* s_lo, const T* s_hi, const T* sc,
-                 int64_t rounds, T* d, int64_t begin, int64_t end) {
+                 int64_t rounds, const T* rad, T* d, int64_t begin, int64_t end) {
     const int64_t n = sh.n, J = sh.J, p = sh.p;
     Work<T> wk(n, J);
     std::vector<char> fr(n), bs(J);
@@ -214,13 +217,21 @@ void newton_rows(const Shape<T>& sh, const T* H, const T* g, const bool* free0, 
             kkt_one(sh, Hr, gr, reinterpret_cast<const bool*>(fr.data()), reinterpret_cast<const bool*>(bs.data()),
                     dr, wk);
         }
+        if (rad != nullptr) {   // kkt.cap: shortened to the radius in the max norm
+            T dmax = 0;
+            for (int64_t i = 0; i < n; ++i) dmax = std::max(dmax, std::abs(dr[i]));
+            if (dmax > rad[r]) {
+                const T f = rad[r] / dmax;
+                for (int64_t i = 0; i < n; ++i) dr[i] = dr[i] * f;
+            }
+        }
     }
 }
 
 torch::Tensor qn_newton_step(torch::Tensor H, torch::Tensor g, torch::Tensor free, torch::Tensor bind_s,
                              torch::Tensor at_lo, torch::Tensor at_hi, torch::Tensor su, torch::Tensor s_lo,
                              torch::Tensor s_hi, torch::Tensor sc, torch::Tensor a, torch::Tensor gs,
-                             int64_t rounds) {
+                             int64_t rounds, c10::optional<torch::Tensor> rad) {
     TORCH_CHECK(H.device().is_cpu(), "qn_newton_step: CPU tensors only");
     const int64_t A = free.size(0), J = free.size(1), p = free.size(2), n = J * p;
     TORCH_CHECK(J <= 64, "qn_newton_step: at most 64 joints");
@@ -232,7 +243,13 @@ torch::Tensor qn_newton_step(torch::Tensor H, torch::Tensor g, torch::Tensor fre
     su = su.contiguous().to(dt); s_lo = s_lo.contiguous().to(dt); s_hi = s_hi.contiguous().to(dt);
     sc = sc.contiguous().to(dt); a = a.contiguous().to(dt); gs = gs.contiguous().to(dt);
     auto d = torch::empty({A, n}, H.options());
+    torch::Tensor radc;
+    if (rad.has_value()) {
+        radc = rad->contiguous().to(dt);
+        TORCH_CHECK(radc.numel() == A, "qn_newton_step: rad (A,) expected");
+    }
     AT_DISPATCH_FLOATING_TYPES(H.scalar_type(), "qn_newton_step", [&] {
+        const scalar_t* rp = rad.has_value() ? radc.data_ptr<scalar_t>() : nullptr;
         Shape<scalar_t> sh{n, J, p, a.data_ptr<scalar_t>(), gs.data_ptr<scalar_t>()};
         const scalar_t* Hp = H.data_ptr<scalar_t>();
         const scalar_t* gp = g.data_ptr<scalar_t>();
@@ -246,7 +263,7 @@ torch::Tensor qn_newton_step(torch::Tensor H, torch::Tensor g, torch::Tensor fre
         const scalar_t* scp = sc.data_ptr<scalar_t>();
         scalar_t* dp = d.data_ptr<scalar_t>();
         at::parallel_for(0, A, 64, [&](int64_t b, int64_t e) {
-            newton_rows(sh, Hp, gp, fp, bp, lp, hp, sup, slp, shp, scp, rounds, dp, b, e);
+            newton_rows(sh, Hp, gp, fp, bp, lp, hp, sup, slp, shp, scp, rounds, rp, dp, b, e);
         });
     });
     return d;
@@ -440,10 +457,114 @@ std::vector<torch::Tensor> qn_active_set(torch::Tensor u, torch::Tensor g, torch
     return {fr, bs, pg, at_lo, at_hi, s_lo, s_hi, su, sc};
 }
 
+// projection._project_box_hyperplane for one vector (p): breakpoints of the multiplier sorted, the root of
+// S(λ) = a·clip(y − λ a) located among them and solved on its linear piece, then polished twice on the free
+// coordinates. Returns whether the set is empty (to tolerance).
+template <typename T>
+bool box_hyperplane(int64_t p, const T* y, const T* a, T r, const T* lo, const T* hi, T* x, T* bps, T* S) {
+    const T tiny = std::numeric_limits<T>::min();
+    const T tol0 = T(64) * std::numeric_limits<T>::epsilon();
+    const int64_t K = 2 * p;
+    for (int64_t i = 0; i < p; ++i) {
+        const bool nz = a[i] != 0;
+        bps[i] = nz ? (y[i] - hi[i]) / a[i] : T(0);
+        bps[p + i] = nz ? (y[i] - lo[i]) / a[i] : T(0);
+    }
+    std::sort(bps, bps + K);
+    T smin = 0, smax = 0, scale = 0;
+    for (int64_t i = 0; i < p; ++i) {
+        const T u = a[i] * lo[i], v = a[i] * hi[i];
+        smin += std::min(u, v);
+        smax += std::max(u, v);
+        scale += std::abs(a[i]) * std::max(std::abs(lo[i]), std::abs(hi[i]));
+    }
+    scale += std::abs(r) + T(1);
+    const T tol = tol0 * scale;
+    const bool empty = (r > smax + tol) || (r < smin - tol);
+    int64_t count = 0;
+    for (int64_t k = 0; k < K; ++k) {
+        T t = 0;
+        for (int64_t i = 0; i < p; ++i) t += std::min(std::max(y[i] - bps[k] * a[i], lo[i]), hi[i]) * a[i];
+        S[k] = t;
+        count += t >= r;
+    }
+    const int64_t k = std::min(std::max(count - 1, int64_t(0)), K - 2);
+    const T denom = S[k] - S[k + 1];
+    T frac = denom > tiny ? (S[k] - r) / denom : T(0);
+    frac = std::min(std::max(frac, T(0)), T(1));
+    T lam = bps[k] + frac * (bps[k + 1] - bps[k]);
+    if (count == 0) lam = bps[0];
+    if (count == K) lam = bps[K - 1];
+    for (int64_t i = 0; i < p; ++i) x[i] = std::min(std::max(y[i] - lam * a[i], lo[i]), hi[i]);
+    for (int it = 0; it < 2; ++it) {
+        T ax = 0, n2 = 0;
+        for (int64_t i = 0; i < p; ++i) {
+            ax += a[i] * x[i];
+            if (a[i] != 0 && x[i] > lo[i] && x[i] < hi[i]) n2 += a[i] * a[i];
+        }
+        if (!(n2 > tiny) || empty) continue;
+        const T step = (r - ax) / n2;
+        for (int64_t i = 0; i < p; ++i)
+            if (a[i] != 0 && x[i] > lo[i] && x[i] < hi[i]) x[i] = std::min(std::max(x[i] + step * a[i], lo[i]), hi[i]);
+    }
+    return empty;
+}
+
+// The projection of R vectors y (R, p) onto box ∩ hyperplane where it meets the slab (need = false);
+// need = true where it does not (those take the slab solve of projection.py).
+std::vector<torch::Tensor> qn_project_pairs(torch::Tensor y, torch::Tensor a, torch::Tensor r, torch::Tensor g,
+                                            torch::Tensor s_lo, torch::Tensor s_hi, torch::Tensor lo, torch::Tensor hi) {
+    TORCH_CHECK(y.device().is_cpu() && y.dim() == 2, "qn_project_pairs: CPU (R, p) expected");
+    const int64_t R = y.size(0), p = y.size(1);
+    auto dt = y.dtype();
+    y = y.contiguous(); a = a.contiguous().to(dt); r = r.contiguous().to(dt); g = g.contiguous().to(dt);
+    s_lo = s_lo.contiguous().to(dt); s_hi = s_hi.contiguous().to(dt); lo = lo.contiguous().to(dt); hi = hi.contiguous().to(dt);
+    auto x = torch::empty({R, p}, y.options());
+    auto need = torch::empty({R}, y.options().dtype(torch::kBool));
+    AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "qn_project_pairs", [&] {
+        const scalar_t* yp = y.data_ptr<scalar_t>();
+        const scalar_t* ap = a.data_ptr<scalar_t>();
+        const scalar_t* rp = r.data_ptr<scalar_t>();
+        const scalar_t* gp = g.data_ptr<scalar_t>();
+        const scalar_t* slp = s_lo.data_ptr<scalar_t>();
+        const scalar_t* shp = s_hi.data_ptr<scalar_t>();
+        const scalar_t* lp = lo.data_ptr<scalar_t>();
+        const scalar_t* hp = hi.data_ptr<scalar_t>();
+        scalar_t* xp = x.data_ptr<scalar_t>();
+        bool* np = need.data_ptr<bool>();
+        const scalar_t tol0 = scalar_t(64) * std::numeric_limits<scalar_t>::epsilon();
+        at::parallel_for(0, R, 256, [&](int64_t b, int64_t e) {
+            std::vector<scalar_t> bps(2 * p), S(2 * p);
+            for (int64_t q = b; q < e; ++q) {
+                const int64_t o = q * p;
+                const bool empty = box_hyperplane<scalar_t>(p, yp + o, ap + o, rp[q], lp + o, hp + o, xp + o,
+                                                            bps.data(), S.data());
+                scalar_t gx = 0, sg = 0;
+                bool nan = false;
+                for (int64_t i = 0; i < p; ++i) {
+                    nan = nan || std::isnan(yp[o + i]);
+                    gx += gp[o + i] * xp[o + i];
+                    sg += std::abs(gp[o + i]) * std::max(std::abs(lp[o + i]), std::abs(hp[o + i]));
+                }
+                scalar_t sb = std::max(std::abs(slp[q]), std::abs(shp[q]));
+                if (!std::isfinite(sb)) sb = scalar_t(0);
+                const scalar_t tol = tol0 * (sg + sb + scalar_t(1));
+                // the slab violated, the set empty (best effort) or NaN input (its error) -> projection.py
+                np[q] = nan || empty || gx > shp[q] + tol || gx < slp[q] - tol;
+            }
+        });
+    });
+    return {x, need};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-    m.def("qn_newton_step", &qn_newton_step, "projected-Newton KKT step per request (kkt.newton_step)");
+    m.def("qn_newton_step", &qn_newton_step, "projected-Newton KKT step per request (kkt.newton_step)",
+          py::arg("H"), py::arg("g"), py::arg("free"), py::arg("bind_s"), py::arg("at_lo"), py::arg("at_hi"),
+          py::arg("su"), py::arg("s_lo"), py::arg("s_hi"), py::arg("sc"), py::arg("a"), py::arg("gs"),
+          py::arg("rounds"), py::arg("rad") = py::none());
     m.def("qn_active_set", &qn_active_set, "binding set and reduced gradient per request (kkt.active_set)");
+    m.def("qn_project_pairs", &qn_project_pairs, "box-hyperplane projection per (request, joint) pair");
     m.def("qn_bfgs_update", &qn_bfgs_update, "Powell-damped BFGS update per request (quasi_newton._bfgs_update)");
 }

@@ -122,7 +122,7 @@ def kkt_step(H, g, free, bind_s, a, gs):
     return d
 
 
-def newton_step(problem, u, g, H, act, idx, ext=None):
+def newton_step(problem, u, g, H, act, idx, ext=None, rad=None):
     """Projected-Newton step (A, n) at u (A, J, p): the KKT step on the active set ``act``; a weight at a
     bound that the (non-diagonal) step pushes out of the box, or a slab at its bound that it leaves, then
     binds too and the step is recomputed (twice at most).
@@ -130,11 +130,11 @@ def newton_step(problem, u, g, H, act, idx, ext=None):
     Without via-points, on CPU, the whole step (every round) is one call of the C++ kernel
     (:mod:`~torchmove.generation.optim._qn_ext`; per request in a fixed order, so row-independent) when it
     is available; ``ext=False`` forces the PyTorch code below (the reference), ``ext=True`` requires the
-    kernel."""
+    kernel. ``rad`` (A,): the step is then shortened to that max-norm radius (:func:`cap`)."""
     mod = _ext_module(ext, H, g, name="newton_step") if problem.n_via == 0 else None
     if mod is not None:
         return mod.qn_newton_step(H, g, act.free, act.bind_s, act.at_lo, act.at_hi, act.su, act.s_lo,
-                                  act.s_hi, act.sc, problem.a_u, problem.g_u, 2)
+                                  act.s_hi, act.sc, problem.a_u, problem.g_u, 2, rad)
     A, J, p = u.shape
     a, gs = (problem.a_u if problem.n_via == 0 else problem.rows(idx)[0]), problem.g_u
     free, bind_s = act.free, act.bind_s
@@ -151,7 +151,14 @@ def newton_step(problem, u, g, H, act, idx, ext=None):
         bind_s = bind_s | s_out
         d = d.clone()
         d[r] = kkt_step(H[r], g[r], free[r], bind_s[r], a if a.dim() == 2 else a[r], gs)
-    return d
+    return d if rad is None else cap(d, rad)
+
+
+def cap(d, rad):
+    """Steps d (A, n) shortened to the per-request radius rad (A,) in the max norm."""
+    dmax = d.abs().amax(-1)
+    return d * torch.where(dmax > rad, rad / torch.where(dmax > rad, dmax, torch.ones_like(dmax)),
+                           torch.ones_like(dmax))[:, None]
 
 
 def _ext_module(ext, *tensors, name="this step"):

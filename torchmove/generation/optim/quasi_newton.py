@@ -229,7 +229,6 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 Ht[hr] = Hk[hr] + pen.hessian(gcon_h, wa[hr], nu_h)
             if hand is not None:   # its Gauss-Newton Hessian at the current point
                 Ht = Ht + hand.evaluate(u_new, idx, wa, hessian=True)[3]
-            dn = newton_step(problem, u_new, g_new, Ht, act, idx)
             # --- step radius: shrinks to the length of a step accepted after backtracking, grows after a
             # full step that the radius had cut (no repeated long rejected trials in a bad model)
             rad = st.radius[idx]
@@ -238,7 +237,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             rad = torch.where(moved & (al < 1), smax.clamp(min=RADIUS_MIN).minimum(rad), rad)
             rad = torch.where(moved & (al >= 1) & was_cut, (rad * RADIUS_GROWTH).clamp(max=RADIUS_MAX), rad)
             st.radius[idx] = rad
-            dn = _cap(dn, rad)
+            dn = newton_step(problem, u_new, g_new, Ht, act, idx, rad=rad)   # capped to the radius
             # --- state of each request: inner converged -> AL update or finish
             inner = (accept & (small_step | gsmall)) | ls_fail | stalled
             since = st.since_al[idx] + 1
@@ -293,7 +292,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 ga = g_new[ai]
                 act_a = active_set(problem, ua_, ga.reshape(-1, J, p), ri, eps[ai])
                 ra = rad[ai]
-                dn_a = _cap(newton_step(problem, ua_, ga, Ht_a, act_a, ri), ra)
+                dn_a = newton_step(problem, ua_, ga, Ht_a, act_a, ri, rad=ra)
                 one = torch.ones_like(ra)
                 dn_a, tr_a, dp_a = _project_and_fall_back(problem, ua_, ga, dn_a, one, ra, ri,
                                                           torch.ones_like(ra, dtype=torch.bool))
@@ -458,13 +457,6 @@ def _backtrack(al, total, fa, dp, finite):
     return al * a_q.clamp(0.1, 0.5)
 
 
-def _cap(d, rad):
-    """Steps d (A, n) shortened to the per-request radius rad (A,) in the max norm."""
-    dmax = d.abs().amax(-1)
-    return d * torch.where(dmax > rad, rad / torch.where(dmax > rad, dmax, torch.ones_like(dmax)),
-                           torch.ones_like(dmax))[:, None]
-
-
 def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
     """Trial points ``Proj(base + al d)`` (A, J, p) and their predicted change ``gᵀ(trial − base)`` (A,);
     on the ``check`` rows where the projected step is not a descent direction, :func:`_fallback_step`
@@ -509,8 +501,16 @@ def _project_trial(problem, y, idx):
             out = y.clone()
             s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
             lo_p, hi_p = (lo[ja], hi[ja]) if lo.dim() == 2 else (lo[ra, ja], hi[ra, ja])
-            out[ra, ja] = project_box_hyperplane_slab(y[ra, ja], a[ja], r[ra, ja], gs[ja], s_lo[ra, ja],
-                                                      s_hi[ra, ja], lo_p, hi_p).x
+            args = (y[ra, ja], a[ja], r[ra, ja], gs[ja], s_lo[ra, ja], s_hi[ra, ja], lo_p, hi_p)
+            mod = _ext_module(None, y)
+            if mod is None:
+                out[ra, ja] = project_box_hyperplane_slab(*args).x
+            else:   # the kernel; the pairs whose slab binds (or whose set is empty) by projection.py
+                x, need = mod.qn_project_pairs(*args)
+                nr = need.nonzero().flatten()
+                if nr.numel() > 0:
+                    x[nr] = project_box_hyperplane_slab(*(t[nr] for t in args)).x
+                out[ra, ja] = x
     else:
         rows = (~ok.all(-1)).nonzero().flatten()
         if rows.numel() > 0:
