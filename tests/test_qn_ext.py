@@ -232,3 +232,42 @@ def test_trial_projection_kernel_matches_projection_py(dtype, monkeypatch):
     assert float((prob.s_lo[idx] - gx).clamp(min=0)[ok].max()) < 1e3 * _tol(dtype)
     # not vacuous: the slab bound some projections
     assert not slab or bool(((gx - prob.s_hi[idx]).abs() < 1e-5).any() | ((gx - prob.s_lo[idx]).abs() < 1e-5).any())
+
+
+def _qp_case(R=30, p=4, k=3, m=40, seed=0, dtype=F64):
+    """Random QPs min ½‖x − x0‖², E x = e, G x <= h: feasible (h from a feasible point plus slack) except the
+    last two (contradictory rows); an unused all-zero equality row."""
+    gen = torch.Generator().manual_seed(seed)
+    xf = torch.randn(R, p, generator=gen, dtype=F64)
+    E = torch.randn(R, k, p, generator=gen, dtype=F64)
+    E[:, -1] = 0.0                                               # unused row
+    e = (E @ xf[..., None])[..., 0]
+    G = torch.randn(R, m, p, generator=gen, dtype=F64)
+    h = (G @ xf[..., None])[..., 0] + torch.rand(R, m, generator=gen, dtype=F64)
+    G[-2:, 1] = -G[-2:, 0]
+    h[-2:, 1] = -h[-2:, 0] - 1.0                                 # g·x <= h0 and g·x >= h0 + 1
+    x0 = xf + 3 * torch.randn(R, p, generator=gen, dtype=F64)
+    return [t.to(dtype) for t in (x0, E, e, G, h)]
+
+
+@needs_ext
+@pytest.mark.parametrize("seed", [0, 1])
+def test_repair_qp_kernel_matches_pytorch(seed):
+    from torchmove.generation.limit_repair import qp_box_rows_ineq
+    args = _qp_case(seed=seed)
+    x1, c1 = qp_box_rows_ineq(*args, ext=False)
+    x2, c2 = qp_box_rows_ineq(*args, ext=True)
+    # (a problem at the edge of the iteration cap may converge in one and not the other)
+    assert int((c1 != c2).sum()) <= 1
+    assert float(c1[:-2].double().mean()) > 0.8 and not bool(c1[-2:].any() | c2[-2:].any())   # both kinds
+    both = c1 & c2
+    torch.testing.assert_close(x2[both], x1[both], rtol=1e-9, atol=1e-9)
+    x0, E, e, G, h = args
+    assert float(((G @ x2[..., None])[..., 0] - h)[c2].max()) <= 1e-9
+    # each problem alone gets the same bits as in the batch
+    for b in (0, 7, len(x0) - 1):
+        xb, cb = qp_box_rows_ineq(*(t[b:b + 1] for t in args), ext=True)
+        assert torch.equal(xb[0], x2[b]) and bool(cb[0] == c2[b])
+    xf32, cf32 = qp_box_rows_ineq(*(t.float() for t in args), tol=1e-5, ext=True)
+    assert xf32.dtype == torch.float32
+    torch.testing.assert_close(xf32[c1 & cf32].double(), x1[c1 & cf32], rtol=1e-2, atol=1e-2)

@@ -86,10 +86,17 @@ def repair_limits(problem, u: torch.Tensor, idx: torch.Tensor, margin: float = 0
 
 
 def qp_box_rows_ineq(x0: torch.Tensor, E: torch.Tensor, e: torch.Tensor, G: torch.Tensor, h: torch.Tensor,
-                     max_iter: int = MAX_ITER, tol: float = TOL):
+                     max_iter: int = MAX_ITER, tol: float = TOL, ext=None):
     """``min ½‖x − x0‖²  s.t.  E x = e,  G x <= h`` for R independent problems: x0 (R, p), E (R, k, p) (an
     all-zero row with e = 0 is unused), e (R, k), G (R, m, p), h (R, m). Primal-dual interior point with
-    Mehrotra's predictor-corrector, infeasible start at x0. Returns (x (R, p), converged (R,) bool)."""
+    Mehrotra's predictor-corrector, infeasible start at x0. Returns (x (R, p), converged (R,) bool).
+    On CPU one call of the quasi-Newton C++ kernel (the same iteration per problem, each to its own
+    convergence) when it is available; ``ext=False`` forces the PyTorch code below (the reference)."""
+    from .optim.kkt import _ext_module
+    mod = _ext_module(ext, x0, E, e, G, h, name="qp_box_rows_ineq")
+    if mod is not None:
+        x, conv = mod.qn_qp_box_rows_ineq(x0, E, e, G, h, int(max_iter), float(tol), float(FRACTION))
+        return x, conv
     R, p = x0.shape
     dtype = x0.dtype
     used = (E != 0).any(-1)                                          # (R, k)

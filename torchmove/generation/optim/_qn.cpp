@@ -9,6 +9,7 @@
 //   qn_active_set  : the binding set and reduced gradient of kkt.active_set (no via-points)
 //   qn_project_pairs: projection._project_box_hyperplane per pair, flagging those whose slab then needs the
 //                    slab solve of projection.py
+//   qn_qp_box_rows_ineq: the interior-point QP of limit_repair.qp_box_rows_ineq, per problem
 //   qn_bfgs_update : the Powell-damped BFGS update of quasi_newton._bfgs_update (in place on a copy)
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -557,6 +558,174 @@ std::vector<torch::Tensor> qn_project_pairs(torch::Tensor y, torch::Tensor a, to
     return {x, need};
 }
 
+// limit_repair.qp_box_rows_ineq for one problem: min ½‖x − x0‖² s.t. E x = e (k rows), G x <= h (m rows),
+// primal-dual interior point with Mehrotra's predictor-corrector, infeasible start at x0. A problem that
+// cannot move (a failed factorisation, a non-finite step) stays where it is, as in the batched code.
+template <typename T>
+bool ipm_one(int64_t p, int64_t k, int64_t m, const T* x0, const T* E, const T* e, const T* G, const T* h,
+             int64_t max_iter, T tol, T fraction, T* x) {
+    const T tiny = std::numeric_limits<T>::min();
+    const T inf = std::numeric_limits<T>::infinity();
+    std::vector<T> s(m), z(m, T(1)), y(k, T(0)), rd(p), re(k), rp(m), W(m), H(p * p), HiEt(p * k), S(k * k);
+    std::vector<T> rhs(p), tmp(m), dx(p), dy(k), ds(m), dz(m), dsa(m), dza(m), rc(m);
+    std::vector<char> used(k);
+    for (int64_t r = 0; r < k; ++r) {
+        bool u = false;
+        for (int64_t i = 0; i < p; ++i) u = u || E[r * p + i] != 0;
+        used[r] = u;
+    }
+    T gmax = 0, hmax = 0;
+    for (int64_t j = 0; j < m * p; ++j) gmax = std::max(gmax, std::abs(G[j]));
+    for (int64_t j = 0; j < m; ++j) hmax = std::max(hmax, std::abs(h[j]));
+    for (int64_t i = 0; i < p; ++i) x[i] = x0[i];
+    for (int64_t j = 0; j < m; ++j) {
+        T gx = 0;
+        for (int64_t i = 0; i < p; ++i) gx += G[j * p + i] * x[i];
+        s[j] = std::max(h[j] - gx, T(1));
+    }
+    auto max_step = [&](const std::vector<T>& v, const std::vector<T>& dv) {
+        T a = inf;
+        for (int64_t j = 0; j < m; ++j)
+            if (dv[j] < 0) a = std::min(a, -v[j] / dv[j]);
+        return std::min(a, T(1));
+    };
+    bool conv = false;
+    for (int64_t it = 0; it < max_iter; ++it) {
+        T rdmax = 0, remax = 0, rpmax = 0, mu = 0, dxmax = 0, zmax = 0;
+        for (int64_t i = 0; i < p; ++i) {
+            T t = x[i] - x0[i];
+            dxmax = std::max(dxmax, std::abs(t));
+            for (int64_t r = 0; r < k; ++r) t += E[r * p + i] * y[r];
+            for (int64_t j = 0; j < m; ++j) t += G[j * p + i] * z[j];
+            rd[i] = t;
+            rdmax = std::max(rdmax, std::abs(t));
+        }
+        for (int64_t r = 0; r < k; ++r) {
+            T t = 0;
+            for (int64_t i = 0; i < p; ++i) t += E[r * p + i] * x[i];
+            re[r] = t - e[r];
+            remax = std::max(remax, std::abs(re[r]));
+        }
+        for (int64_t j = 0; j < m; ++j) {
+            T t = 0;
+            for (int64_t i = 0; i < p; ++i) t += G[j * p + i] * x[i];
+            rp[j] = t + s[j] - h[j];
+            rpmax = std::max(rpmax, std::abs(rp[j]));
+            mu += s[j] * z[j];
+            zmax = std::max(zmax, std::abs(z[j]));
+        }
+        mu /= T(m);
+        const T scale = T(1) + hmax;
+        const T dscale = T(1) + dxmax + zmax * gmax;
+        if (rdmax <= tol * dscale && remax <= tol * scale && rpmax <= tol * scale && mu <= tol * dscale) {
+            conv = true;
+            break;
+        }
+        for (int64_t j = 0; j < m; ++j) W[j] = z[j] / s[j];
+        for (int64_t a = 0; a < p; ++a)
+            for (int64_t b = 0; b <= a; ++b) {
+                T t = a == b ? T(1) : T(0);
+                for (int64_t j = 0; j < m; ++j) t += G[j * p + a] * W[j] * G[j * p + b];
+                H[a * p + b] = t;
+            }
+        if (!cholesky(H.data(), p)) break;   // cannot move: every later iteration would be the same
+        for (int64_t r = 0; r < k; ++r) {    // HiEt column r = H^-1 E_r
+            for (int64_t i = 0; i < p; ++i) rhs[i] = E[r * p + i];
+            forward(H.data(), rhs.data(), p);
+            backward(H.data(), rhs.data(), p);
+            for (int64_t i = 0; i < p; ++i) HiEt[i * k + r] = rhs[i];
+        }
+        for (int64_t a = 0; a < k; ++a)
+            for (int64_t b = 0; b <= a; ++b) {
+                T t = 0;
+                for (int64_t i = 0; i < p; ++i) t += E[a * p + i] * HiEt[i * k + b];
+                S[a * k + b] = t + ((a == b && !used[a]) ? T(1) : T(0));
+            }
+        if (k > 0 && !cholesky(S.data(), k)) break;
+        // the Newton step for the complementarity target rc (s∘z = rc after the step)
+        auto solve = [&]() {
+            for (int64_t j = 0; j < m; ++j) tmp[j] = (rc[j] - s[j] * z[j] + z[j] * rp[j]) / s[j];
+            for (int64_t i = 0; i < p; ++i) {
+                T t = -rd[i];
+                for (int64_t j = 0; j < m; ++j) t -= G[j * p + i] * tmp[j];
+                rhs[i] = t;
+            }
+            forward(H.data(), rhs.data(), p);
+            backward(H.data(), rhs.data(), p);   // rhs = Hr
+            for (int64_t r = 0; r < k; ++r) {
+                T t = re[r];
+                for (int64_t i = 0; i < p; ++i) t += E[r * p + i] * rhs[i];
+                dy[r] = t;
+            }
+            if (k > 0) {
+                forward(S.data(), dy.data(), k);
+                backward(S.data(), dy.data(), k);
+            }
+            for (int64_t i = 0; i < p; ++i) {
+                T t = rhs[i];
+                for (int64_t r = 0; r < k; ++r) t -= HiEt[i * k + r] * dy[r];
+                dx[i] = t;
+            }
+            for (int64_t j = 0; j < m; ++j) {
+                T t = 0;
+                for (int64_t i = 0; i < p; ++i) t += G[j * p + i] * dx[i];
+                ds[j] = -rp[j] - t;
+                dz[j] = (rc[j] - s[j] * z[j] - z[j] * ds[j]) / s[j];
+            }
+        };
+        for (int64_t j = 0; j < m; ++j) rc[j] = 0;
+        solve();
+        const T a_aff = std::min(max_step(s, ds), max_step(z, dz));
+        T mu_aff = 0;
+        for (int64_t j = 0; j < m; ++j) mu_aff += (s[j] + a_aff * ds[j]) * (z[j] + a_aff * dz[j]);
+        mu_aff /= T(m);
+        T sigma = std::min(std::max(mu_aff / std::max(mu, tiny), T(0)), T(1));
+        sigma = sigma * sigma * sigma;
+        for (int64_t j = 0; j < m; ++j) rc[j] = sigma * mu - ds[j] * dz[j];
+        solve();
+        const T alpha = std::min(fraction * std::min(max_step(s, ds), max_step(z, dz)), T(1));
+        bool fin = alpha > 0;
+        for (int64_t i = 0; i < p && fin; ++i) fin = std::isfinite(dx[i]);
+        for (int64_t r = 0; r < k && fin; ++r) fin = std::isfinite(dy[r]);
+        for (int64_t j = 0; j < m && fin; ++j) fin = std::isfinite(ds[j]) && std::isfinite(dz[j]);
+        if (!fin) break;
+        for (int64_t i = 0; i < p; ++i) x[i] += alpha * dx[i];
+        for (int64_t r = 0; r < k; ++r) y[r] += alpha * dy[r];
+        for (int64_t j = 0; j < m; ++j) {
+            s[j] += alpha * ds[j];
+            z[j] += alpha * dz[j];
+        }
+    }
+    return conv;
+}
+
+std::vector<torch::Tensor> qn_qp_box_rows_ineq(torch::Tensor x0, torch::Tensor E, torch::Tensor e, torch::Tensor G,
+                                               torch::Tensor h, int64_t max_iter, double tol, double fraction) {
+    TORCH_CHECK(x0.device().is_cpu() && x0.dim() == 2 && E.dim() == 3 && G.dim() == 3,
+                "qn_qp_box_rows_ineq: CPU x0 (R, p), E (R, k, p), G (R, m, p) expected");
+    const int64_t R = x0.size(0), p = x0.size(1), k = E.size(1), m = G.size(1);
+    auto dt = x0.dtype();
+    x0 = x0.contiguous(); E = E.contiguous().to(dt); e = e.contiguous().to(dt);
+    G = G.contiguous().to(dt); h = h.contiguous().to(dt);
+    auto x = torch::empty({R, p}, x0.options());
+    auto conv = torch::empty({R}, x0.options().dtype(torch::kBool));
+    AT_DISPATCH_FLOATING_TYPES(x0.scalar_type(), "qn_qp_box_rows_ineq", [&] {
+        const scalar_t* xp0 = x0.data_ptr<scalar_t>();
+        const scalar_t* Ep = E.data_ptr<scalar_t>();
+        const scalar_t* ep = e.data_ptr<scalar_t>();
+        const scalar_t* Gp = G.data_ptr<scalar_t>();
+        const scalar_t* hp = h.data_ptr<scalar_t>();
+        scalar_t* xp = x.data_ptr<scalar_t>();
+        bool* cp = conv.data_ptr<bool>();
+        at::parallel_for(0, R, 1, [&](int64_t b, int64_t en) {
+            for (int64_t q = b; q < en; ++q)
+                cp[q] = ipm_one<scalar_t>(p, k, m, xp0 + q * p, Ep + q * k * p, ep + q * k, Gp + q * m * p, hp + q * m,
+                                          max_iter, scalar_t(tol), scalar_t(fraction), xp + q * p);
+        });
+    });
+    return {x, conv};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -566,5 +735,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
           py::arg("rounds"), py::arg("rad") = py::none());
     m.def("qn_active_set", &qn_active_set, "binding set and reduced gradient per request (kkt.active_set)");
     m.def("qn_project_pairs", &qn_project_pairs, "box-hyperplane projection per (request, joint) pair");
+    m.def("qn_qp_box_rows_ineq", &qn_qp_box_rows_ineq, "interior-point QP per pair (limit_repair.qp_box_rows_ineq)");
     m.def("qn_bfgs_update", &qn_bfgs_update, "Powell-damped BFGS update per request (quasi_newton._bfgs_update)");
 }
