@@ -48,6 +48,12 @@ Everything (step, line search, model, multipliers, convergence) is per request; 
 per-row or per-matrix products, so a request's iterates do not depend on the other requests in
 the batch (no batch-global quantities: the only batch-level decisions skip work whose result is exactly
 zero, such as the penalty while no limit is violated).
+
+On CPU without via-points the small per-request linear algebra (binding set, projected-Newton KKT step
+with its re-binding rounds and the radius cap, BFGS update, the box ∩ hyperplane trial projection, the
+limit repair's interior-point QP) runs in one C++ loop per request in a fixed order
+(:mod:`~torchmove.generation.optim._qn_ext`, built on first use; the PyTorch code is the reference and
+the fallback, and the two agree to rounding, not bitwise).
 """
 from __future__ import annotations
 
