@@ -170,63 +170,67 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             k -= 1
             break
         A = idx.numel()
-        ut = st.u_try[idx]
-        wa = pen.w[idx]
+        ut = st.u_try.index_select(0, idx)
+        wa = pen.w.index_select(0, idx)
         obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa, hand)
         with torch.no_grad():
             finite = torch.isfinite(total)
             req_steps[idx] += 1
             best.update(idx, ut, obj, viol)
             # --- line search decision
-            fa = st.f[idx]
-            fr_ = st.fresh[idx]
-            al = st.alpha[idx]
-            dp = st.dphi[idx]
+            fa = st.f.index_select(0, idx)
+            fr_ = st.fresh.index_select(0, idx)
+            al = st.alpha.index_select(0, idx)
+            dp = st.dphi.index_select(0, idx)
             accept = fr_ | (finite & (total <= fa + ARMIJO * dp))
             # --- BFGS update on accepted (non-fresh-start) steps
-            s = ut.reshape(A, n) - st.u[idx].reshape(A, n)
-            Hk = _bfgs_update(st.H[idx], s, gobj - st.go[idx], accept & ~fr_,
-                              accept & ~fr_ & (st.n_acc[idx] == 0) & ~st.modelled[idx], eye)
+            # (index_select / index_copy_ on the running rows: the same values as t[idx], less overhead)
+            u_cur, go_cur = st.u.index_select(0, idx), st.go.index_select(0, idx)
+            n_acc, modelled = st.n_acc.index_select(0, idx), st.modelled.index_select(0, idx)
+            s = ut.reshape(A, n) - u_cur.reshape(A, n)
+            Hk = _bfgs_update(st.H.index_select(0, idx), s, gobj - go_cur, accept & ~fr_,
+                              accept & ~fr_ & (n_acc == 0) & ~modelled, eye)
             # --- accept
             dec = fa - total
-            u_new = torch.where(accept[:, None, None], ut, st.u[idx])
+            u_new = torch.where(accept[:, None, None], ut, u_cur)
             f_new = torch.where(accept, total, fa)
-            fo_new = torch.where(accept, obj, st.fo[idx])
-            g_new = torch.where(accept[:, None], gt, st.g[idx])
-            go_new = torch.where(accept[:, None], gobj, st.go[idx])
+            fo_new = torch.where(accept, obj, st.fo.index_select(0, idx))
+            g_new = torch.where(accept[:, None], gt, st.g.index_select(0, idx))
+            go_new = torch.where(accept[:, None], gobj, go_cur)
             # --- inner convergence
             smax = s.abs().amax(-1)
-            slow_a = st.slow[idx]
+            slow_a = st.slow.index_select(0, idx)
             slow_a = torch.where(accept & ~fr_, torch.where(dec <= ftol * (1 + total.abs()), slow_a + 1,
                                                             torch.zeros_like(slow_a)), slow_a)
-            st.slow[idx] = slow_a
+            st.slow.index_copy_(0, idx, slow_a)
             # window test: over every WINDOW evaluations the objective must decrease by WINDOW_FACTOR tol
-            mark = (req_steps[idx] % WINDOW) == 0
+            mark = (req_steps.index_select(0, idx) % WINDOW) == 0
             fcur = torch.where(accept, total, fa)
-            stalled = mark & (st.f_mark[idx] - fcur <= WINDOW_FACTOR * float(tol) * (1 + fcur.abs())) & ~fr_
-            st.f_mark[idx] = torch.where(mark, fcur, st.f_mark[idx])
+            f_mark = st.f_mark.index_select(0, idx)
+            stalled = mark & (f_mark - fcur <= WINDOW_FACTOR * float(tol) * (1 + fcur.abs())) & ~fr_
+            st.f_mark.index_copy_(0, idx, torch.where(mark, fcur, f_mark))
             small_step = accept & ~fr_ & ((smax <= XTOL) | (slow_a >= SLOW_STEPS))
             # the line search cannot decrease the objective any further (rounding floor) or gives up
             ls_fail = ~accept & ((al <= ALPHA_MIN) | (dp.abs() <= FLOOR * (1 + fa.abs())))
             # --- active set at the (new) current point
-            eps = st.pg_last[idx].clamp(min=ACTIVE_EPS, max=ACTIVE_EPS_MAX)
+            eps = st.pg_last.index_select(0, idx).clamp(min=ACTIVE_EPS, max=ACTIVE_EPS_MAX)
             act = active_set(problem, u_new, g_new.reshape(A, J, p), idx, eps)
             Pg = act.pg.reshape(A, n)
-            st.pg_last[idx] = Pg.abs().amax(-1)
+            st.pg_last.index_copy_(0, idx, Pg.abs().amax(-1))
             gsmall = Pg.abs().amax(-1) <= GTOL * (1 + f_new.abs())
             # --- initial matrix on a fresh start of a request that has no curvature yet
-            init = accept & fr_ & (st.n_acc[idx] == 0)
+            init = accept & fr_ & (n_acc == 0)
             gm = Pg.abs().amax(-1)
             c0 = torch.where(gm > 0, gm / lr, torch.ones_like(gm))
             Hk = torch.where(init[:, None, None], eye * c0[:, None, None], Hk)
             if curvature is not None and k == 1:   # every request starts (fresh) at the first evaluation
                 Hc = curvature(u_new, idx)
                 Hk = torch.where((init & torch.isfinite(Hc).all(-1).all(-1))[:, None, None], Hc, Hk)
-                st.modelled[idx] = st.modelled[idx] | init
-            viol_cur = torch.where(accept, viol, st.viol[idx])        # violation at the current point
-            st.viol[idx] = viol_cur
+                st.modelled.index_copy_(0, idx, modelled | init)
+            viol_cur = torch.where(accept, viol, st.viol.index_select(0, idx))   # violation at the current point
+            st.viol.index_copy_(0, idx, viol_cur)
             # --- KKT step with the penalty's exact Hessian on the rows that have a penalty term
-            hr = ((viol_cur > 0) | pen.nu_any[idx]).nonzero().flatten()
+            hr = ((viol_cur > 0) | pen.nu_any.index_select(0, idx)).nonzero().flatten()
             Ht = Hk
             if hr.numel() > 0:
                 gcon_h = problem.constraint(problem.q(u_new[hr], idx[hr]), idx[hr])
@@ -237,23 +241,25 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 Ht = Ht + hand.evaluate(u_new, idx, wa, hessian=True)[3]
             # --- step radius: shrinks to the length of a step accepted after backtracking, grows after a
             # full step that the radius had cut (no repeated long rejected trials in a bad model)
-            rad = st.radius[idx]
-            was_cut = st.d[idx].abs().amax(-1) >= rad * (1 - 1e-9)
+            rad = st.radius.index_select(0, idx)
+            d_cur = st.d.index_select(0, idx)
+            was_cut = d_cur.abs().amax(-1) >= rad * (1 - 1e-9)
             moved = accept & ~fr_
             rad = torch.where(moved & (al < 1), smax.clamp(min=RADIUS_MIN).minimum(rad), rad)
             rad = torch.where(moved & (al >= 1) & was_cut, (rad * RADIUS_GROWTH).clamp(max=RADIUS_MAX), rad)
-            st.radius[idx] = rad
+            st.radius.index_copy_(0, idx, rad)
             dn = newton_step(problem, u_new, g_new, Ht, act, idx, rad=rad)   # capped to the radius
             # --- state of each request: inner converged -> AL update or finish
             inner = (accept & (small_step | gsmall)) | ls_fail | stalled
-            since = st.since_al[idx] + 1
+            since = st.since_al.index_select(0, idx) + 1
             # within the feasibility tolerance and the last multiplier update no longer reduced the
             # violation (by AL_STALL): more updates only grow the penalty, the request is done
-            stalled_al = (viol_cur <= feas_tol) & (viol_cur > AL_STALL * pen.last_viol[idx])
+            last_viol = pen.last_viol.index_select(0, idx)
+            stalled_al = (viol_cur <= feas_tol) & (viol_cur > AL_STALL * last_viol)
             infeas = (viol_cur > target) & ~stalled_al
             # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
             al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
-            st.since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)
+            st.since_al.index_copy_(0, idx, torch.where(al_upd, torch.zeros_like(since), since))
             # the rows that update their multipliers (rare: a request's inner convergence while infeasible);
             # one synchronisation for both places below, worth it: the step of those rows is recomputed
             ai = al_upd.nonzero().flatten()
@@ -266,13 +272,13 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 pen.nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
                 if hand is not None:
                     hand.update_multipliers(u_new[ai], idx[ai], wa[ai])
-            w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * pen.last_viol[idx]))
-            pen.last_viol[idx] = torch.where(al_upd, viol_cur, pen.last_viol[idx])
+            w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * last_viol))
+            pen.last_viol.index_copy_(0, idx, torch.where(al_upd, viol_cur, last_viol))
             finish = inner & ~al_upd
-            converged[idx] = finish & ~infeas
+            converged.index_copy_(0, idx, finish & ~infeas)
             # --- next trial: the new step after an accepted one, a backtracked one after a rejection
             al_next = torch.where(accept, torch.ones_like(al), _backtrack(al, total, fa, dp, finite))
-            d_next = torch.where(accept[:, None], dn, st.d[idx])
+            d_next = torch.where(accept[:, None], dn, d_cur)
             base = u_new
             d_next, trial, dphi_next = _project_and_fall_back(problem, base, g_new, d_next, al_next, rad, idx,
                                                               accept)
@@ -315,28 +321,28 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             # a trial that does not move (direction ~ 0 after projection) ends the inner iteration
             nomove = ~al_upd & ((trial - base).abs().amax((-2, -1)) == 0)
             finish = finish | (nomove & ~infeas)
-            converged[idx] = converged[idx] | (nomove & ~infeas)
+            converged.index_copy_(0, idx, converged.index_select(0, idx) | (nomove & ~infeas))
             # --- write back
-            st.u[idx] = u_new
-            st.f[idx] = f_new
-            st.fo[idx] = fo_new
-            st.g[idx] = g_new
-            st.go[idx] = go_new
-            st.H[idx] = Hk
-            st.d[idx] = d_next
-            st.alpha[idx] = al_next
-            st.dphi[idx] = dphi_next
-            st.fresh[idx] = torch.zeros_like(al_upd)
-            st.n_acc[idx] = st.n_acc[idx] + (accept & ~fr_).long()
-            pen.w[idx] = w_new
-            st.u_try[idx] = trial
-            st.cur_obj[idx] = fo_new
+            st.u.index_copy_(0, idx, u_new)
+            st.f.index_copy_(0, idx, f_new)
+            st.fo.index_copy_(0, idx, fo_new)
+            st.g.index_copy_(0, idx, g_new)
+            st.go.index_copy_(0, idx, go_new)
+            st.H.index_copy_(0, idx, Hk)
+            st.d.index_copy_(0, idx, d_next)
+            st.alpha.index_copy_(0, idx, al_next)
+            st.dphi.index_copy_(0, idx, dphi_next)
+            st.fresh.index_copy_(0, idx, torch.zeros_like(al_upd))
+            st.n_acc.index_copy_(0, idx, n_acc + (accept & ~fr_).long())
+            pen.w.index_copy_(0, idx, w_new)
+            st.u_try.index_copy_(0, idx, trial)
+            st.cur_obj.index_copy_(0, idx, fo_new)
             gave_up = inner & infeas & (wa >= PENALTY_MAX)
-            done[idx] = finish | gave_up | (nomove & infeas & (wa >= PENALTY_MAX))
+            done.index_copy_(0, idx, finish | gave_up | (nomove & infeas & (wa >= PENALTY_MAX)))
             history.append(history_fn(st.cur_obj) if history_fn is not None else st.cur_obj.mean())
             if bar is not None:
                 bar.update(1)
-            idx = idx[~done[idx]]
+            idx = idx[~done.index_select(0, idx)]
     if bar is not None:
         bar.close()
     if repair and hand is None:
