@@ -6,6 +6,11 @@ The baseline's ``torchmove`` package is copied to a temporary folder as ``torchm
 rewritten) so both run in one process. Usage (1 thread)::
 
     OMP_NUM_THREADS=1 PYTHONPATH=$PWD python benchmarks/qn_same_process.py --baseline /work/main --reps 4
+
+Caveat (measured 2026-12-22): with the C++ trajectory passes of the HMM extension (evalc), the copied
+baseline's *evaluation* runs slower than the same code imported normally (same code on both sides: whole
+generate 1.83 vs 1.07 s, time outside _evaluate 0.60 vs 0.52 s), so compare only the time outside
+``_evaluate`` here (about +-15 % noise), and whole-generate times in separate processes.
 """
 import argparse, os, re, shutil, tempfile
 import sys, time, warnings, collections, importlib, torch
