@@ -48,6 +48,12 @@ Everything (step, line search, model, multipliers, convergence) is per request; 
 per-row or per-matrix products, so a request's iterates do not depend on the other requests in
 the batch (no batch-global quantities: the only batch-level decisions skip work whose result is exactly
 zero, such as the penalty while no limit is violated).
+
+On CPU without via-points the small per-request linear algebra (binding set, projected-Newton KKT step
+with its re-binding rounds and the radius cap, BFGS update, the box ∩ hyperplane trial projection, the
+limit repair's interior-point QP) runs in one C++ loop per request in a fixed order
+(:mod:`~torchmove.generation.optim._qn_ext`, built on first use; the PyTorch code is the reference and
+the fallback, and the two agree to rounding, not bitwise).
 """
 from __future__ import annotations
 
@@ -58,9 +64,10 @@ import torch
 
 from ..problem import feasibility_tol
 from .best import BestIterate, OptimiseOutput
-from .kkt import active_set, newton_step
+from .kkt import _ext_module, active_set, newton_step
 from .penalty import PENALTY_MAX, LimitPenalty
 from ..limit_repair import repair_limits
+from ..projection import project_box_hyperplane_slab
 
 __all__ = ["optimise_qn", "DEFAULT_STEPS", "FIRST_STEP"]
 
@@ -163,63 +170,67 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             k -= 1
             break
         A = idx.numel()
-        ut = st.u_try[idx]
-        wa = pen.w[idx]
+        ut = st.u_try.index_select(0, idx)
+        wa = pen.w.index_select(0, idx)
         obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa, hand)
         with torch.no_grad():
             finite = torch.isfinite(total)
             req_steps[idx] += 1
             best.update(idx, ut, obj, viol)
             # --- line search decision
-            fa = st.f[idx]
-            fr_ = st.fresh[idx]
-            al = st.alpha[idx]
-            dp = st.dphi[idx]
+            fa = st.f.index_select(0, idx)
+            fr_ = st.fresh.index_select(0, idx)
+            al = st.alpha.index_select(0, idx)
+            dp = st.dphi.index_select(0, idx)
             accept = fr_ | (finite & (total <= fa + ARMIJO * dp))
             # --- BFGS update on accepted (non-fresh-start) steps
-            s = ut.reshape(A, n) - st.u[idx].reshape(A, n)
-            Hk = _bfgs_update(st.H[idx], s, gobj - st.go[idx], accept & ~fr_,
-                              accept & ~fr_ & (st.n_acc[idx] == 0) & ~st.modelled[idx], eye)
+            # (index_select / index_copy_ on the running rows: the same values as t[idx], less overhead)
+            u_cur, go_cur = st.u.index_select(0, idx), st.go.index_select(0, idx)
+            n_acc, modelled = st.n_acc.index_select(0, idx), st.modelled.index_select(0, idx)
+            s = ut.reshape(A, n) - u_cur.reshape(A, n)
+            Hk = _bfgs_update(st.H.index_select(0, idx), s, gobj - go_cur, accept & ~fr_,
+                              accept & ~fr_ & (n_acc == 0) & ~modelled, eye)
             # --- accept
             dec = fa - total
-            u_new = torch.where(accept[:, None, None], ut, st.u[idx])
+            u_new = torch.where(accept[:, None, None], ut, u_cur)
             f_new = torch.where(accept, total, fa)
-            fo_new = torch.where(accept, obj, st.fo[idx])
-            g_new = torch.where(accept[:, None], gt, st.g[idx])
-            go_new = torch.where(accept[:, None], gobj, st.go[idx])
+            fo_new = torch.where(accept, obj, st.fo.index_select(0, idx))
+            g_new = torch.where(accept[:, None], gt, st.g.index_select(0, idx))
+            go_new = torch.where(accept[:, None], gobj, go_cur)
             # --- inner convergence
             smax = s.abs().amax(-1)
-            slow_a = st.slow[idx]
+            slow_a = st.slow.index_select(0, idx)
             slow_a = torch.where(accept & ~fr_, torch.where(dec <= ftol * (1 + total.abs()), slow_a + 1,
                                                             torch.zeros_like(slow_a)), slow_a)
-            st.slow[idx] = slow_a
+            st.slow.index_copy_(0, idx, slow_a)
             # window test: over every WINDOW evaluations the objective must decrease by WINDOW_FACTOR tol
-            mark = (req_steps[idx] % WINDOW) == 0
+            mark = (req_steps.index_select(0, idx) % WINDOW) == 0
             fcur = torch.where(accept, total, fa)
-            stalled = mark & (st.f_mark[idx] - fcur <= WINDOW_FACTOR * float(tol) * (1 + fcur.abs())) & ~fr_
-            st.f_mark[idx] = torch.where(mark, fcur, st.f_mark[idx])
+            f_mark = st.f_mark.index_select(0, idx)
+            stalled = mark & (f_mark - fcur <= WINDOW_FACTOR * float(tol) * (1 + fcur.abs())) & ~fr_
+            st.f_mark.index_copy_(0, idx, torch.where(mark, fcur, f_mark))
             small_step = accept & ~fr_ & ((smax <= XTOL) | (slow_a >= SLOW_STEPS))
             # the line search cannot decrease the objective any further (rounding floor) or gives up
             ls_fail = ~accept & ((al <= ALPHA_MIN) | (dp.abs() <= FLOOR * (1 + fa.abs())))
             # --- active set at the (new) current point
-            eps = st.pg_last[idx].clamp(min=ACTIVE_EPS, max=ACTIVE_EPS_MAX)
+            eps = st.pg_last.index_select(0, idx).clamp(min=ACTIVE_EPS, max=ACTIVE_EPS_MAX)
             act = active_set(problem, u_new, g_new.reshape(A, J, p), idx, eps)
             Pg = act.pg.reshape(A, n)
-            st.pg_last[idx] = Pg.abs().amax(-1)
+            st.pg_last.index_copy_(0, idx, Pg.abs().amax(-1))
             gsmall = Pg.abs().amax(-1) <= GTOL * (1 + f_new.abs())
             # --- initial matrix on a fresh start of a request that has no curvature yet
-            init = accept & fr_ & (st.n_acc[idx] == 0)
+            init = accept & fr_ & (n_acc == 0)
             gm = Pg.abs().amax(-1)
             c0 = torch.where(gm > 0, gm / lr, torch.ones_like(gm))
             Hk = torch.where(init[:, None, None], eye * c0[:, None, None], Hk)
             if curvature is not None and k == 1:   # every request starts (fresh) at the first evaluation
                 Hc = curvature(u_new, idx)
                 Hk = torch.where((init & torch.isfinite(Hc).all(-1).all(-1))[:, None, None], Hc, Hk)
-                st.modelled[idx] = st.modelled[idx] | init
-            viol_cur = torch.where(accept, viol, st.viol[idx])        # violation at the current point
-            st.viol[idx] = viol_cur
+                st.modelled.index_copy_(0, idx, modelled | init)
+            viol_cur = torch.where(accept, viol, st.viol.index_select(0, idx))   # violation at the current point
+            st.viol.index_copy_(0, idx, viol_cur)
             # --- KKT step with the penalty's exact Hessian on the rows that have a penalty term
-            hr = ((viol_cur > 0) | pen.nu_any[idx]).nonzero().flatten()
+            hr = ((viol_cur > 0) | pen.nu_any.index_select(0, idx)).nonzero().flatten()
             Ht = Hk
             if hr.numel() > 0:
                 gcon_h = problem.constraint(problem.q(u_new[hr], idx[hr]), idx[hr])
@@ -228,26 +239,27 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 Ht[hr] = Hk[hr] + pen.hessian(gcon_h, wa[hr], nu_h)
             if hand is not None:   # its Gauss-Newton Hessian at the current point
                 Ht = Ht + hand.evaluate(u_new, idx, wa, hessian=True)[3]
-            dn = newton_step(problem, u_new, g_new, Ht, act, idx)
             # --- step radius: shrinks to the length of a step accepted after backtracking, grows after a
             # full step that the radius had cut (no repeated long rejected trials in a bad model)
-            rad = st.radius[idx]
-            was_cut = st.d[idx].abs().amax(-1) >= rad * (1 - 1e-9)
+            rad = st.radius.index_select(0, idx)
+            d_cur = st.d.index_select(0, idx)
+            was_cut = d_cur.abs().amax(-1) >= rad * (1 - 1e-9)
             moved = accept & ~fr_
             rad = torch.where(moved & (al < 1), smax.clamp(min=RADIUS_MIN).minimum(rad), rad)
             rad = torch.where(moved & (al >= 1) & was_cut, (rad * RADIUS_GROWTH).clamp(max=RADIUS_MAX), rad)
-            st.radius[idx] = rad
-            dn = _cap(dn, rad)
+            st.radius.index_copy_(0, idx, rad)
+            dn = newton_step(problem, u_new, g_new, Ht, act, idx, rad=rad)   # capped to the radius
             # --- state of each request: inner converged -> AL update or finish
             inner = (accept & (small_step | gsmall)) | ls_fail | stalled
-            since = st.since_al[idx] + 1
+            since = st.since_al.index_select(0, idx) + 1
             # within the feasibility tolerance and the last multiplier update no longer reduced the
             # violation (by AL_STALL): more updates only grow the penalty, the request is done
-            stalled_al = (viol_cur <= feas_tol) & (viol_cur > AL_STALL * pen.last_viol[idx])
+            last_viol = pen.last_viol.index_select(0, idx)
+            stalled_al = (viol_cur <= feas_tol) & (viol_cur > AL_STALL * last_viol)
             infeas = (viol_cur > target) & ~stalled_al
             # multiplier update at inner convergence, or after INNER_MAX evaluations while infeasible
             al_upd = (inner | (since >= INNER_MAX)) & infeas & (wa < PENALTY_MAX)
-            st.since_al[idx] = torch.where(al_upd, torch.zeros_like(since), since)
+            st.since_al.index_copy_(0, idx, torch.where(al_upd, torch.zeros_like(since), since))
             # the rows that update their multipliers (rare: a request's inner convergence while infeasible);
             # one synchronisation for both places below, worth it: the step of those rows is recomputed
             ai = al_upd.nonzero().flatten()
@@ -260,13 +272,13 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 pen.nu_any[ri] = (nu_r > 0).flatten(1).any(-1)
                 if hand is not None:
                     hand.update_multipliers(u_new[ai], idx[ai], wa[ai])
-            w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * pen.last_viol[idx]))
-            pen.last_viol[idx] = torch.where(al_upd, viol_cur, pen.last_viol[idx])
+            w_new = pen.grown(wa, al_upd & (viol_cur > 0.25 * last_viol))
+            pen.last_viol.index_copy_(0, idx, torch.where(al_upd, viol_cur, last_viol))
             finish = inner & ~al_upd
-            converged[idx] = finish & ~infeas
+            converged.index_copy_(0, idx, finish & ~infeas)
             # --- next trial: the new step after an accepted one, a backtracked one after a rejection
             al_next = torch.where(accept, torch.ones_like(al), _backtrack(al, total, fa, dp, finite))
-            d_next = torch.where(accept[:, None], dn, st.d[idx])
+            d_next = torch.where(accept[:, None], dn, d_cur)
             base = u_new
             d_next, trial, dphi_next = _project_and_fall_back(problem, base, g_new, d_next, al_next, rad, idx,
                                                               accept)
@@ -292,7 +304,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
                 ga = g_new[ai]
                 act_a = active_set(problem, ua_, ga.reshape(-1, J, p), ri, eps[ai])
                 ra = rad[ai]
-                dn_a = _cap(newton_step(problem, ua_, ga, Ht_a, act_a, ri), ra)
+                dn_a = newton_step(problem, ua_, ga, Ht_a, act_a, ri, rad=ra)
                 one = torch.ones_like(ra)
                 dn_a, tr_a, dp_a = _project_and_fall_back(problem, ua_, ga, dn_a, one, ra, ri,
                                                           torch.ones_like(ra, dtype=torch.bool))
@@ -309,28 +321,28 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
             # a trial that does not move (direction ~ 0 after projection) ends the inner iteration
             nomove = ~al_upd & ((trial - base).abs().amax((-2, -1)) == 0)
             finish = finish | (nomove & ~infeas)
-            converged[idx] = converged[idx] | (nomove & ~infeas)
+            converged.index_copy_(0, idx, converged.index_select(0, idx) | (nomove & ~infeas))
             # --- write back
-            st.u[idx] = u_new
-            st.f[idx] = f_new
-            st.fo[idx] = fo_new
-            st.g[idx] = g_new
-            st.go[idx] = go_new
-            st.H[idx] = Hk
-            st.d[idx] = d_next
-            st.alpha[idx] = al_next
-            st.dphi[idx] = dphi_next
-            st.fresh[idx] = torch.zeros_like(al_upd)
-            st.n_acc[idx] = st.n_acc[idx] + (accept & ~fr_).long()
-            pen.w[idx] = w_new
-            st.u_try[idx] = trial
-            st.cur_obj[idx] = fo_new
+            st.u.index_copy_(0, idx, u_new)
+            st.f.index_copy_(0, idx, f_new)
+            st.fo.index_copy_(0, idx, fo_new)
+            st.g.index_copy_(0, idx, g_new)
+            st.go.index_copy_(0, idx, go_new)
+            st.H.index_copy_(0, idx, Hk)
+            st.d.index_copy_(0, idx, d_next)
+            st.alpha.index_copy_(0, idx, al_next)
+            st.dphi.index_copy_(0, idx, dphi_next)
+            st.fresh.index_copy_(0, idx, torch.zeros_like(al_upd))
+            st.n_acc.index_copy_(0, idx, n_acc + (accept & ~fr_).long())
+            pen.w.index_copy_(0, idx, w_new)
+            st.u_try.index_copy_(0, idx, trial)
+            st.cur_obj.index_copy_(0, idx, fo_new)
             gave_up = inner & infeas & (wa >= PENALTY_MAX)
-            done[idx] = finish | gave_up | (nomove & infeas & (wa >= PENALTY_MAX))
+            done.index_copy_(0, idx, finish | gave_up | (nomove & infeas & (wa >= PENALTY_MAX)))
             history.append(history_fn(st.cur_obj) if history_fn is not None else st.cur_obj.mean())
             if bar is not None:
                 bar.update(1)
-            idx = idx[~done[idx]]
+            idx = idx[~done.index_select(0, idx)]
     if bar is not None:
         bar.close()
     if repair and hand is None:
@@ -419,10 +431,14 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
     return obj, gobj, total, gt, viol
 
 
-def _bfgs_update(Hk, s, y, upd0, rescale, eye):
+def _bfgs_update(Hk, s, y, upd0, rescale, eye, ext=None):
     """Powell-damped BFGS update of the models Hk (A, n, n) with steps s and gradient changes y (A, n) on
     the rows ``upd0``; on ``rescale`` rows (the first step without a curvature model) the initial matrix
-    is first re-scaled to yᵀy / sᵀy (Nocedal & Wright 6.20)."""
+    is first re-scaled to yᵀy / sᵀy (Nocedal & Wright 6.20). On CPU one call of the C++ kernel when it is
+    available (per request, fixed order); ``ext=False`` forces the PyTorch code below (the reference)."""
+    mod = _ext_module(ext, Hk, s, y, name="_bfgs_update")
+    if mod is not None:
+        return mod.qn_bfgs_update(Hk, s, y, upd0, rescale)
     sy = _dot(s, y)
     yy = _dot(y, y)
     ss = _dot(s, s)
@@ -453,13 +469,6 @@ def _backtrack(al, total, fa, dp, finite):
     return al * a_q.clamp(0.1, 0.5)
 
 
-def _cap(d, rad):
-    """Steps d (A, n) shortened to the per-request radius rad (A,) in the max norm."""
-    dmax = d.abs().amax(-1)
-    return d * torch.where(dmax > rad, rad / torch.where(dmax > rad, dmax, torch.ones_like(dmax)),
-                           torch.ones_like(dmax))[:, None]
-
-
 def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
     """Trial points ``Proj(base + al d)`` (A, J, p) and their predicted change ``gᵀ(trial − base)`` (A,);
     on the ``check`` rows where the projected step is not a descent direction, :func:`_fallback_step`
@@ -481,9 +490,10 @@ def _project_and_fall_back(problem, base, g, d, al, rad, idx, check):
 
 
 def _project_trial(problem, y, idx):
-    """:meth:`Problem.project` of trial points y (A, J, p), computed only for the rows that leave the box or
-    a slab or drift off an equality row by more than rounding (the others are feasible as they are:
-    steps keep the hyperplanes to rounding)."""
+    """:meth:`Problem.project` of trial points y (A, J, p), computed only where a point leaves the box or
+    a slab or drifts off an equality row by more than rounding (the others are feasible as they are:
+    steps keep the hyperplanes to rounding): without via-points per (request, joint), each joint's
+    projection being its own problem; with them per request."""
     lo, hi = problem.box(idx)
     a, gs = problem.a_u, problem.g_u
     tol = 8 * torch.finfo(y.dtype).eps
@@ -496,11 +506,28 @@ def _project_trial(problem, y, idx):
         E, e = problem.via_E[idx], problem.via_e[idx]
         Ey = E * y[..., None, :]
         ok = ok & ((Ey.sum(-1) - e).abs() <= tol * (Ey.abs().sum(-1) + e.abs() + 1.0)).all(-1)
-    rows = (~ok.all(-1)).nonzero().flatten()
     out = y
-    if rows.numel() > 0:
-        out = y.clone()
-        out[rows] = problem.project(y[rows], idx[rows]).x
+    if problem.n_via == 0:   # per (request, joint): only the joints that need it (each is its own problem)
+        ra, ja = (~ok).nonzero().unbind(-1)
+        if ra.numel() > 0:
+            out = y.clone()
+            s_lo, s_hi = problem.s_lo[idx], problem.s_hi[idx]
+            lo_p, hi_p = (lo[ja], hi[ja]) if lo.dim() == 2 else (lo[ra, ja], hi[ra, ja])
+            args = (y[ra, ja], a[ja], r[ra, ja], gs[ja], s_lo[ra, ja], s_hi[ra, ja], lo_p, hi_p)
+            mod = _ext_module(None, y)
+            if mod is None:
+                out[ra, ja] = project_box_hyperplane_slab(*args).x
+            else:   # the kernel; the pairs whose slab binds (or whose set is empty) by projection.py
+                x, need = mod.qn_project_pairs(*args)
+                nr = need.nonzero().flatten()
+                if nr.numel() > 0:
+                    x[nr] = project_box_hyperplane_slab(*(t[nr] for t in args)).x
+                out[ra, ja] = x
+    else:
+        rows = (~ok.all(-1)).nonzero().flatten()
+        if rows.numel() > 0:
+            out = y.clone()
+            out[rows] = problem.project(y[rows], idx[rows]).x
     if getattr(problem, "exact_limits", False):   # the continued optimisation after a limit repair
         out = repair_limits(problem, out, idx)[0]
     return out
