@@ -208,7 +208,7 @@ def test_trial_projection_kernel_matches_projection_py(dtype, monkeypatch):
     from torchmove.generation.optim import quasi_newton as qn
     prob, u, g, H, idx, eps = _case(4, A=60, dtype=dtype, widen=True)
     A, J, p = u.shape
-    slab = dtype == F64   # (float32 with this random slab: projection.py's two-row solve meets a singular system)
+    slab = True   # (float32 met a singular two-row system in projection.py before its ridge followed the dtype)
     gen = torch.Generator().manual_seed(7)                        # an offset slab that binds (the stand-in's is 0)
     prob.g_u = torch.randn(J, p, generator=gen, dtype=F64).to(dtype) * slab
     c = (prob.g_u * u).sum(-1)

@@ -264,8 +264,10 @@ def test_q_T_and_grad_u_T_match_python(dtype):
     assert qT.dtype == gu.dtype == dtype and qT.shape == qT_py.shape and gu.shape == gu_py.shape
     assert float((qT - qT_py).abs().max()) <= tol * 10
     assert float((gu - gu_py).abs().max()) <= tol * float(gu_py.abs().max()) * 10
-    # and both are Problem.q / grad_u
-    torch.testing.assert_close(qT.permute(2, 1, 0), prob.q(u, idx), atol=tol * 10, rtol=0)
+    # and both are Problem.q / grad_u; q_T bit for bit (no FMA contraction in the kernel's q_T), so the limits
+    # the optimiser checks on the C++ trajectories are those of Problem.q (penalty, outputs)
+    assert torch.equal(qT.permute(2, 1, 0), prob.q(u, idx))
+    assert torch.equal(qT, qT_py)
 
 
 # ------------------------------------------------------------------------------- batch independence
@@ -371,10 +373,45 @@ def test_available_rules():
         assert traj.available(y) == built
 
 
+@needs_ext
+def test_kept_blocks_reused_and_released():
+    """Outputs of >= 1 MiB come from kept blocks: a second evaluation of the same size reuses them with the
+    same results, and torchmove.hmm.fused.release_cache() frees them (then nothing is left to free)."""
+    from torchmove.hmm.fused import release_cache
+    robot = tm.robots.load("humanoid2")
+    M, A, h = 40, 1500, 2.0                                  # x: 40 x 6 x 1500 float64 = 2.9 MB
+    qT = trajectories(robot, A, M, seed=3)
+    gx = torch.randn(M, 6, A, generator=torch.Generator().manual_seed(4), dtype=F64)
+    release_cache()
+    x1, s1 = traj.features(robot.kernel, qT, robot.reach, h)
+    d1 = traj.features_backward(robot.kernel, gx, s1, robot.dof, h, -0.5)
+    ref = (x1.clone(), d1.clone())
+    del x1, s1, d1
+    x2, s2 = traj.features(robot.kernel, qT, robot.reach, h)     # from the blocks just given back
+    d2 = traj.features_backward(robot.kernel, gx, s2, robot.dof, h, -0.5)
+    assert torch.equal(x2, ref[0]) and torch.equal(d2, ref[1])
+    del x2, s2, d2
+    freed = release_cache()
+    assert freed >= 3 * M * 6 * A * 8                        # at least x, the kept sines/cosines and dL/dqT
+    assert release_cache() == 0
+
+
+@needs_ext
+def test_backward_refuses_saved_state_of_another_batch():
+    robot = tm.robots.load("humanoid2")
+    M, h = 5, 2.0
+    _, saved = traj.features(robot.kernel, trajectories(robot, 13, M, seed=1), robot.reach, h)
+    gx = torch.zeros(M, 6, 15, dtype=F64)                    # 15 requests: the same number of 4-lane vectors
+    with pytest.raises(ValueError, match="expected 13"):
+        traj.features_backward(robot.kernel, gx, saved, robot.dof, h, 1.0)
+
+
 def test_fallback_without_the_extension():
     """TORCHMOVE_NO_EXT=1: nothing is built, the Python path runs and gives the same objective."""
     code = (
-        "import torch, torchmove as tm\n"
+        "import torch, torchmove as tm, torchmove.generation.objective\n"
+        "from test_traj_kernel import _fallback_primitive\n"
+        "PRIM = _fallback_primitive()\n"
         "from torchmove.kinematics import traj\n"
         "from torchmove.hmm import _ext\n"
         "from test_traj_kernel import trajectories, python_features\n"
@@ -384,7 +421,8 @@ def test_fallback_without_the_extension():
         "from torchmove.generation.problem import build_problem\n"
         "from test_traj_kernel import _problem\n"
         "prob, u = _problem()\n"
-        "torch.save({'qT': prob.q_T(u, torch.arange(u.shape[0])), 'x': python_features(r, qT, 2.0)}, 'OUT')\n")
+        "f, g = torchmove.generation.objective.fused_objective(PRIM, r).value_and_grad(qT)\n"
+        "torch.save({'qT': prob.q_T(u, torch.arange(u.shape[0])), 'f': f, 'g': g}, 'OUT')\n")
     out = REPO / "tests" / ".traj_fallback.pt"
     env = dict(os.environ, TORCHMOVE_NO_EXT="1", PYTHONPATH=f"{REPO}{os.pathsep}{REPO / 'tests'}",
                OMP_NUM_THREADS="1")
@@ -399,6 +437,20 @@ def test_fallback_without_the_extension():
     prob, u = _problem()
     with traj.python_only():
         assert torch.equal(got["qT"], prob.q_T(u, torch.arange(u.shape[0])))
+    # the objective of the fallback (no extension at all) is this process's (the C++ passes where built)
+    r = tm.robots.load('humanoid2')
+    f, g = fused_objective(_fallback_primitive(), r).value_and_grad(trajectories(r, 5, 6, seed=1))
+    assert got["f"].shape == f.shape and got["g"].shape == g.shape
+    assert float((got["f"] - f).abs().max()) <= 1e-12 * max(1.0, float(f.abs().max()))
+    assert float((got["g"] - g).abs().max()) <= 1e-11 * max(1.0, float(g.abs().max()))
+
+
+def _fallback_primitive():
+    """A small hand-raise primitive at M = 6 (the fallback test's trajectories), the same in any process."""
+    demos = tm.data.synthetic("hand_raise", n=8, M=6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=2, n_components=2, M=6)
 
 
 @needs_ext

@@ -402,7 +402,9 @@ def _project_box_rows(y, E, e, lo, hi, max_iter):
     nrm = (E * E).sum(-1).amax(-1).clamp(min=torch.finfo(dtype).tiny)   # (R,) scale of the dual Hessian
     unused = torch.diag_embed((~used).to(dtype))
     EEt = E @ E.transpose(1, 2)
-    ridge = torch.diag_embed(torch.full_like(e, 1e-13)) * nrm[:, None, None]
+    # a relative ridge that is above the dtype's rounding (1e-13 is ~450 eps in float64 but below float32's
+    # eps, where two rows made parallel by the free set left a singular system)
+    ridge = torch.diag_embed(torch.full_like(e, max(1e-13, 100.0 * torch.finfo(dtype).eps))) * nrm[:, None, None]
     # start: the multipliers of the projection onto the equalities alone (box left out)
     lam = torch.linalg.solve(EEt + ridge + unused, ((E * y[:, None, :]).sum(-1) - e)[..., None])[..., 0]
     empty = torch.zeros(R, dtype=torch.bool, device=y.device)

@@ -15,7 +15,8 @@
 //
 // The kinematics is evaluated in float64 for both storage types (float32 inputs are widened on load, the outputs
 // rounded on store); the sums of q_T and grad_u_T run in the storage type, as the Python path's.
-// sin / cos: Cody-Waite reduction by pi/2 and the fdlibm kernels (within about 1 ulp); lanes with
+// sin / cos: Cody-Waite reduction by pi/2 and the fdlibm kernels (within ~1 ulp except near the zeros of
+// large arguments, where the error is ~1e-25 absolute); lanes with
 // |x| > 2^19 or not finite use std::sin / std::cos.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -35,8 +36,9 @@ namespace tmtraj {
 // The outputs (qT, x, the kept cosines and sines, dL/dqT: 3-6 MB each at A = 1,000) are allocated and freed
 // once per objective evaluation. glibc returns such blocks to the OS when several are freed together and the
 // next call faults the pages in again (measured on the 2-core machine: q_T 2.8 ms instead of 0.6). The
-// blocks of at least 1 MiB freed last (up to 8) are therefore kept and reused by a request of a size within a
-// factor 2; traj_release_cache() frees them.
+// blocks of at least 1 MiB freed last (up to 8, at most 256 MiB together: larger batches pay the faults, which
+// are small against their compute) are therefore kept and reused by a request of a size within a factor 2;
+// traj_release_cache() (torchmove.hmm.fused.release_cache()) frees them.
 struct Blocks {
     std::mutex mu;
     std::vector<std::pair<void*, size_t>> free;   // oldest first
@@ -47,6 +49,7 @@ Blocks& blocks() {
 }
 constexpr size_t BLOCK_MIN = size_t(1) << 20;
 constexpr size_t BLOCK_KEEP = 8;
+constexpr size_t BLOCK_KEEP_BYTES = size_t(256) << 20;
 
 void* block_take(size_t bytes, size_t* got) {
     Blocks& b = blocks();
@@ -76,10 +79,17 @@ void block_give(void* p, size_t n) {
     {
         Blocks& b = blocks();
         std::lock_guard<std::mutex> lk(b.mu);
-        b.free.emplace_back(p, n);
-        if (b.free.size() > BLOCK_KEEP) {
-            drop = b.free.front().first;
-            b.free.erase(b.free.begin());
+        if (n > BLOCK_KEEP_BYTES) {
+            drop = p;
+        } else {
+            b.free.emplace_back(p, n);
+            size_t total = 0;
+            for (auto& e : b.free) total += e.second;
+            while (b.free.size() > BLOCK_KEEP || total > BLOCK_KEEP_BYTES) {   // drop the oldest
+                total -= b.free.front().second;
+                std::free(b.free.front().first);
+                b.free.erase(b.free.begin());
+            }
         }
     }
     std::free(drop);
@@ -445,7 +455,16 @@ at::Tensor backward_t(const at::Tensor& gx_, const at::Tensor& saved_, const std
 }
 
 // ------------------------------------------------------------------------------------- q_T and grad_u_T
-// u (A, J, p), D (J, M, p), base (J, M), qs (A, J) -> qT (J, M, A)
+// u (A, J, p), D (J, M, p), base (J, M), qs (A, J) -> qT (J, M, A). Compiled without FMA contraction: the
+// products and sums are then rounded as Problem.q's separate torch multiplies and adds round them, so the
+// trajectories the limits are checked on here are bit for bit those the penalty and the outputs use.
+#if defined(__clang__)
+#define TM_NO_CONTRACT _Pragma("clang fp contract(off)")
+#else
+#define TM_NO_CONTRACT
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+#endif
 template <typename S>
 at::Tensor q_t(const at::Tensor& u_, const at::Tensor& D_, const at::Tensor& base_, const at::Tensor& qs_) {
     typedef typename VS<S>::V V;
@@ -468,6 +487,7 @@ at::Tensor q_t(const at::Tensor& u_, const at::Tensor& D_, const at::Tensor& bas
     const S* bp = base.data_ptr<S>();
     S* op = out.data_ptr<S>();
     at::parallel_for(0, J * M, 8, [&](int64_t r0, int64_t r1) {
+        TM_NO_CONTRACT
         for (int64_t r = r0; r < r1; ++r) {
             const int64_t j = r / M, m = r % M;
             const S* d = Dp + (j * M + m) * p;
@@ -491,6 +511,9 @@ at::Tensor q_t(const at::Tensor& u_, const at::Tensor& D_, const at::Tensor& bas
     });
     return out;
 }
+#if !defined(__clang__)
+#pragma GCC pop_options
+#endif
 
 // g (J, M, A), D (J, M, p) -> (A, J, p): sum over the M instants in order, per request
 template <typename S>

@@ -113,7 +113,10 @@ def log_prob_fused(x: torch.Tensor, lengths: torch.Tensor, means, U, const, star
 
 
 def release_cache() -> int:
-    """Free the memory the kernel keeps from the last freed gradient of a large batch (one block, reused
-    by the next gradient of about the same size); returns its size in bytes (0 if none or no kernel)."""
+    """Free the memory the compiled kernels keep for reuse: the HMM kernel's last freed gradient of a large
+    batch (one block) and the trajectory passes' kept output blocks (at most 8 blocks, 256 MiB; see
+    ``torchmove.kinematics.traj``). Returns the bytes freed (0 if none or no kernel)."""
     ext = _ext._STATE["module"]                 # never builds the kernel just to free nothing
-    return int(ext.release_cache()) if ext is not None else 0
+    if ext is None:
+        return 0
+    return int(ext.release_cache()) + int(ext.traj_release_cache())

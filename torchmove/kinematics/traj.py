@@ -76,12 +76,15 @@ def features(kernel, qT: torch.Tensor, reach: float, h: float, save: bool = True
     them from qT (bitwise the same; measured no faster at A = 1,000, M = 100, but less memory; saved is then qT
     itself, which must not change before the backward)."""
     x, saved = _module().traj_features(qT, stage_table(kernel), 1.0 / float(reach), float(h), save=bool(save))
-    return x, saved
+    return x, (saved, int(qT.shape[-1]))
 
 
 def features_backward(kernel, gx: torch.Tensor, saved, J: int, h: float, scale: float):
     """dL/dqT (J, M, A) from dL/dx (M, 6, A): the transposed velocity stencil added to the position rows,
     times ``scale`` (the objective's -1 / (reach M)), through the kernel's analytic backward."""
+    saved, A = saved
+    if gx.shape[-1] != A:   # the kept cosines and sines are padded to whole vectors: a size check there is not enough
+        raise ValueError(f"gx has {gx.shape[-1]} requests; expected {A}, as in the features pass it differentiates")
     return _module().traj_backward(gx, saved, stage_table(kernel), int(J), float(h), float(scale))
 
 

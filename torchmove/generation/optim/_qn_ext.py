@@ -2,7 +2,7 @@
 
 Same rules as the HMM kernel's loader (:mod:`torchmove.hmm._ext`, whose flags and opt-out it shares):
 compiled with ``torch.utils.cpp_extension.load`` on first use (never at import), once per process under
-a lock, cached by torch under a name that includes a hash of the source and the flags. With
+a lock, cached by torch under a name that includes a hash of the source, the flags and its path. With
 ``TORCHMOVE_NO_EXT=1``, or when it cannot be built, :func:`get` returns None and the callers use the
 PyTorch code (:mod:`~torchmove.generation.optim.kkt`, :func:`~torchmove.generation.optim.quasi_newton._bfgs_update`),
 which it computes per request in a fixed loop order (a request gets the same bits alone as in any batch;
@@ -36,7 +36,8 @@ def _build():
     with open(_SRC, "rb") as f:
         src = f.read()
     flags = _hmm_ext._flags()
-    tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()).hexdigest()[:12]
+    tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()
+                       + _SRC.encode()).hexdigest()[:12]   # the folder too: one build per install (see hmm/_ext.py)
     name = f"torchmove_qn_{tag}"
     if not _hmm_ext._cached(cpp_extension, name):
         print("torchmove: compiling the quasi-Newton C++ kernel (once per machine and torch version, about a "
