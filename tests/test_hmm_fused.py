@@ -323,3 +323,40 @@ def test_tile_packing_equals_the_strided_path(dtype, D, T):
     tol = 1e-12 if dtype == torch.float64 else 2e-4
     assert _rel(a.detach(), b.detach()) <= tol
     assert float((ga - gb).abs().max()) <= tol * max(float(gb.abs().max()), 1.0)
+
+
+@needs_ext
+def test_float32_sequences_flagged_by_the_kernel_are_retried_in_float64():
+    """A float32 sequence whose scaled recursion leaves float32's range (but not float64's) is evaluated by
+    the kernel again in float64, values and gradients, instead of by the eager path (whose per-step loop
+    made a float32 generation objective 4x slower than float64); the eager path sees none of them."""
+    from torchmove.hmm.emissions import precision_cholesky
+    m = _frozen(random_model(5, 3, "left-right", "full", seed=3, dtype=torch.float32))
+    x, _ = m.sample(8, 30, generator=torch.Generator().manual_seed(1))
+    x = x.float()
+    for i, off in enumerate([0, 2, 4, 6, 8, 12, 20, 1000]):
+        x[i] += off
+    L = torch.full((8,), 30)
+    U, c = precision_cholesky(m.covars.detach(), "full")
+    lp, lA = m.log_params()
+    params = (m.means.detach(), U, c, lp.exp(), lA.exp())
+    f32_flags = _ext.get().hmm_forward(x, L, *params, fused._exp_floor(torch.float32),
+                                       fused._underflow_threshold(torch.float32))[1]
+    assert int(f32_flags.sum()) >= 2                       # the case is not vacuous
+    seen = []
+
+    def eager(idx, xs=None):
+        seen.append(idx.tolist())
+        raise AssertionError("the eager path was not expected")
+    xa = x.clone().requires_grad_(True)
+    ll = fused.log_prob_fused(xa, L, *params, eager)
+    (g,) = torch.autograd.grad(ll.sum(), xa)
+    assert not seen
+    # the reference: the float64 eager path of the same model
+    m64 = _frozen(random_model(5, 3, "left-right", "full", seed=3, dtype=torch.float32)).to(torch.float64)
+    xb = x.to(torch.float64).requires_grad_(True)
+    ref = _eager(m64, xb, L)
+    (gref,) = torch.autograd.grad(ref.sum(), xb)
+    assert ll.dtype == torch.float32 and g.dtype == torch.float32
+    assert _rel(ll.double(), ref.detach()) <= 1e-5
+    assert float((g.double() - gref).abs().max()) <= 1e-5 * max(float(gref.abs().max()), 1.0)

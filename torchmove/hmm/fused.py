@@ -6,7 +6,8 @@ precision Cholesky factors U (K, D, D), log-normalising constants (K,), start an
 probabilities; its backward gives the gradient w.r.t. x only (the parameters are treated as constants).
 
 Sequences the kernel flags (a scale below the underflow threshold, non-finite inputs, non-finite
-posteriors) are recomputed by ``eager(idx)``, the eager PyTorch path on that subset (with its exact
+posteriors) are, in float32, first evaluated again by the kernel in float64 (the range float32 lacks);
+what is still flagged is recomputed by ``eager(idx)``, the eager PyTorch path on that subset (with its exact
 log-space redo), values and gradients both, so the result is the eager one wherever the kernel
 cannot vouch for its own.
 
@@ -75,6 +76,8 @@ class _FusedLogProb(torch.autograd.Function):
             (ln, flag), gx = ext.hmm_forward(x, lengths, means, U, const, pi, A, *consts), None
         bad = flag.bool()
         idx = bad.nonzero().squeeze(-1) if bool(bad.any()) else None
+        if idx is not None and dt == torch.float32:
+            idx = _retry_in_float64(ext, x, lengths, params, idx, ln, gx)
         if idx is not None:
             with torch.no_grad():
                 ln[idx] = eager(idx).to(dt)
@@ -101,6 +104,31 @@ class _FusedLogProb(torch.autograd.Function):
             gx = gx.clone() if gx is gx0 else gx
             gx[idx] = gs.to(gx.dtype)
         return gx, None, None, None
+
+
+def _retry_in_float64(ext, x, lengths, params, idx, ln, gx):
+    """The float32 sequences the kernel flagged (its scaled recursion left float32's range: sequences far
+    from every state) evaluated again by the kernel in float64, which has the range; their values (and
+    gradients) are written into ``ln`` (and ``gx``), rounded to float32. Returns the indices that the float64
+    pass flags too (for the eager path), or None. Without this step each such sequence sent its whole batch's
+    evaluation through the eager path's per-step Python loop (a float32 generation objective ran 4x slower
+    than float64)."""
+    f64 = torch.float64
+    p64 = tuple(t.to(f64) for t in params)
+    xs = x[idx].to(f64)
+    li = lengths[idx]
+    consts = (_exp_floor(f64), _underflow_threshold(f64))
+    if gx is not None:
+        l2, f2, g2 = ext.hmm_forward_grad(xs, li, *p64, *consts)
+    else:
+        (l2, f2), g2 = ext.hmm_forward(xs, li, *p64, *consts), None
+    ok = ~f2.bool()
+    done = idx[ok]
+    ln[done] = l2[ok].to(ln.dtype)
+    if gx is not None:
+        gx[done] = g2[ok].to(gx.dtype)
+    rest = idx[~ok]
+    return rest if rest.numel() > 0 else None
 
 
 def log_prob_fused(x: torch.Tensor, lengths: torch.Tensor, means, U, const, startprob, transmat,
