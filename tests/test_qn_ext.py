@@ -271,3 +271,55 @@ def test_repair_qp_kernel_matches_pytorch(seed):
     xf32, cf32 = qp_box_rows_ineq(*(t.float() for t in args), tol=1e-5, ext=True)
     assert xf32.dtype == torch.float32
     torch.testing.assert_close(xf32[c1 & cf32].double(), x1[c1 & cf32], rtol=1e-2, atol=1e-2)
+
+
+def _binding_slab_case(seed=0):
+    """_case with a random offset-slab normal g_u (the stand-in primitive's is 0, so the kernel's slab code
+    would not run) and each request's slabs at one of their bounds; with 3 joints of 4 weights, some joints
+    keep a single free weight, where the slab normal lies in the span of the hyperplane's."""
+    prob, u, g, H, idx, eps = _case(seed)
+    A, J, p = u.shape
+    gen = torch.Generator().manual_seed(7 + seed)
+    prob.g_u = torch.randn(J, p, generator=gen, dtype=F64)
+    su = (prob.g_u * u).sum(-1)
+    odd = (torch.arange(A)[:, None] % 2).to(F64)
+    prob.s_lo = su - torch.rand(A, J, generator=gen, dtype=F64) * odd
+    prob.s_hi = su + torch.rand(A, J, generator=gen, dtype=F64) * (1.0 - odd)
+    return prob, u, g, H, idx, eps
+
+
+@needs_ext
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_binding_slab_steps_match_and_descend(seed):
+    """With binding slabs (incl. a slab normal dependent on the hyperplane's on the free weights, which leaves
+    only rounding noise after Gram-Schmidt and is no constraint): the kernel's active set and Newton step
+    are the PyTorch code's, and every step is a descent step of the model (d = 0 is always allowed)."""
+    prob, u, g, H, idx, eps = _binding_slab_case(seed)
+    A, J, p = u.shape
+    a1 = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps, ext=False)
+    a2 = kkt.active_set(prob, u, g.reshape(A, J, p), idx, eps, ext=True)
+    assert torch.equal(a1.free, a2.free) and torch.equal(a1.bind_s, a2.bind_s)
+    assert bool(a1.bind_s.any())                              # not vacuous: slabs bind
+    d1 = kkt.newton_step(prob, u, g, H, a1, idx, ext=False)
+    d2 = kkt.newton_step(prob, u, g, H, a1, idx, ext=True)
+    torch.testing.assert_close(d2, d1, rtol=1e-9, atol=1e-9)
+    for d in (d1, d2):
+        model = (g * d).sum(-1) + 0.5 * (d[:, None, :] @ H @ d[:, :, None])[:, 0, 0]
+        assert float(model.max()) <= 1e-12
+        assert float((prob.g_u * d.reshape(A, J, p)).sum(-1)[a1.bind_s].abs().max()) <= 1e-9
+
+
+@needs_ext
+def test_more_joints_than_the_kernel_covers_take_the_pytorch_code():
+    """The C++ step keeps per-joint flags in fixed arrays (KERNEL_MAX_JOINTS): a larger arm is generated
+    by the PyTorch code instead of failing, with the same result as with the kernel switched off."""
+    J = kkt.KERNEL_MAX_JOINTS + 1
+    prim, robot = FakePrimitive(J=J, p=2, M=20), FakeRobot(J=J)
+    qs = torch.zeros(2, J, dtype=F64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r1 = generate(prim, robot, qs, qs + 0.2, steps=5)
+        assert r1.q.shape == (2, 20, J)
+    prob = build_problem(prim.basis, qs, qs + 0.2, torch.full((2, J), -3.0, dtype=F64),
+                         torch.full((2, J), 3.0, dtype=F64), 0.3)
+    assert not kkt._kernel_applies(prob)

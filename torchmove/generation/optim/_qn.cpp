@@ -99,15 +99,20 @@ void kkt_one(const Shape<T>& sh, const T* H, const T* g, const bool* fr, const b
         }
         const T vinv = vv > tiny ? T(1) / vv : T(0);
         for (int64_t i = 0; i < p; ++i) xv += (fj[i] ? gj[i] : T(0)) * vj[i];
-        T wv = 0;
-        for (int64_t i = 0; i < p; ++i) wv += (fj[i] ? sj[i] : T(0)) * vj[i];
+        T wv = 0, w0 = 0;
+        for (int64_t i = 0; i < p; ++i) {
+            const T si = fj[i] ? sj[i] : T(0);
+            wv += si * vj[i];
+            w0 += si * si;
+        }
         T ww = 0;
         for (int64_t i = 0; i < p; ++i) {
             pj[i] = (fj[i] ? gj[i] : T(0)) - xv * vinv * vj[i];
             wj[i] = (fj[i] ? sj[i] : T(0)) - wv * vinv * vj[i];
             ww += wj[i] * wj[i];
         }
-        const T winv = (ww > tiny && bs[j]) ? T(1) / ww : T(0);
+        // a slab normal in the span of the hyperplane's (on the free weights) leaves rounding noise: no constraint
+        const T winv = (ww > tiny && ww > T(1e-20) * w0 && bs[j]) ? T(1) / ww : T(0);
         T xw = 0;
         for (int64_t i = 0; i < p; ++i) xw += pj[i] * wj[i];
         for (int64_t i = 0; i < p; ++i) pj[i] -= xw * winv * wj[i];
@@ -396,18 +401,19 @@ void active_rows(int64_t J, int64_t p, const T* u, const T* g, const T* lo, cons
                 xv += (fj[i] ? gj[i] : T(0)) * v[i];
                 wv += (fj[i] ? sj[i] : T(0)) * v[i];
             }
-            T ds = 0, ww = 0;
+            T ds = 0, ww = 0, w0 = 0;
             for (int64_t i = 0; i < p; ++i) {
                 x1[i] = (fj[i] ? gj[i] : T(0)) - xv * vinv * v[i];
                 w[i] = (fj[i] ? sj[i] : T(0)) - wv * vinv * v[i];
                 ds -= sj[i] * x1[i];
                 ww += w[i] * w[i];
+                w0 += (fj[i] ? sj[i] * sj[i] : T(0));
             }
             const bool b = ((s >= s_hi[q] - tol) && ds > 0) || ((s <= s_lo[q] + tol) && ds < 0);
             bs[q] = b;
             T* pj = pg + o;
             if (b) {
-                const T winv = ww > tiny ? T(1) / ww : T(0);
+                const T winv = (ww > tiny && ww > T(1e-20) * w0) ? T(1) / ww : T(0);
                 T xw = 0;
                 for (int64_t i = 0; i < p; ++i) xw += x1[i] * w[i];
                 for (int64_t i = 0; i < p; ++i) pj[i] = x1[i] - xw * winv * w[i];
@@ -471,7 +477,9 @@ bool box_hyperplane(int64_t p, const T* y, const T* a, T r, const T* lo, const T
         bps[i] = nz ? (y[i] - hi[i]) / a[i] : T(0);
         bps[p + i] = nz ? (y[i] - lo[i]) / a[i] : T(0);
     }
-    std::sort(bps, bps + K);
+    // NaN breakpoints (NaN input: the caller sends that pair to projection.py) sort last: std::sort needs a
+    // strict weak order, and < alone is none with NaN (undefined behaviour)
+    std::sort(bps, bps + K, [](T u, T v) { return u < v || (u == u && v != v); });
     T smin = 0, smax = 0, scale = 0;
     for (int64_t i = 0; i < p; ++i) {
         const T u = a[i] * lo[i], v = a[i] * hi[i];

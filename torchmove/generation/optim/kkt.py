@@ -38,7 +38,7 @@ def active_set(problem, u, g, idx, eps, ext=None):
     the box; an offset slab at its bound binds when the reduced descent direction leaves it. Without
     via-points, on CPU, one call of the C++ kernel when it is available (``ext`` as in :func:`newton_step`)."""
     lo, hi = problem.box(idx)
-    mod = _ext_module(ext, u, g, name="active_set") if problem.n_via == 0 else None
+    mod = _ext_module(ext, u, g, name="active_set") if _kernel_applies(problem) else None
     if mod is not None:
         return ActiveSet(*mod.qn_active_set(u, g, lo, hi, problem.a_u, problem.g_u, problem.s_lo[idx],
                                             problem.s_hi[idx], eps))
@@ -131,7 +131,7 @@ def newton_step(problem, u, g, H, act, idx, ext=None, rad=None):
     (:mod:`~torchmove.generation.optim._qn_ext`; per request in a fixed order, so row-independent) when it
     is available; ``ext=False`` forces the PyTorch code below (the reference), ``ext=True`` requires the
     kernel. ``rad`` (A,): the step is then shortened to that max-norm radius (:func:`cap`)."""
-    mod = _ext_module(ext, H, g, name="newton_step") if problem.n_via == 0 else None
+    mod = _ext_module(ext, H, g, name="newton_step") if _kernel_applies(problem) else None
     if mod is not None:
         return mod.qn_newton_step(H, g, act.free, act.bind_s, act.at_lo, act.at_hi, act.su, act.s_lo,
                                   act.s_hi, act.sc, problem.a_u, problem.g_u, 2, rad)
@@ -159,6 +159,14 @@ def cap(d, rad):
     dmax = d.abs().amax(-1)
     return d * torch.where(dmax > rad, rad / torch.where(dmax > rad, dmax, torch.ones_like(dmax)),
                            torch.ones_like(dmax))[:, None]
+
+
+KERNEL_MAX_JOINTS = 64   # the C++ step's per-joint flags are fixed arrays; larger arms take the PyTorch code
+
+
+def _kernel_applies(problem) -> bool:
+    """Whether the C++ step covers the problem: no joint-space via rows, at most KERNEL_MAX_JOINTS joints."""
+    return problem.n_via == 0 and int(problem.D.shape[1]) <= KERNEL_MAX_JOINTS
 
 
 def _ext_module(ext, *tensors, name="this step"):
@@ -190,9 +198,13 @@ def reduce(x, fr, a, gs, bind_s):
     xf = x * frd
     x1 = xf - (xf * v).sum(-1, keepdim=True) * vinv * v
     w = gs * frd
+    w0 = (w * w).sum(-1, keepdim=True)
     w = w - (w * v).sum(-1, keepdim=True) * vinv * v
     ww = (w * w).sum(-1, keepdim=True)
-    winv = torch.where((ww > tiny) & bind_s[..., None], 1.0 / torch.where(ww > tiny, ww, torch.ones_like(ww)),
+    # a slab normal that lies in the span of the hyperplane's on the free weights leaves rounding noise after
+    # Gram-Schmidt (ww ~ 1e-32 against w0 ~ 1): that is no constraint, as in _reduce_rows' relative test
+    dep = (ww > tiny) & (ww > 1e-20 * w0)
+    winv = torch.where(dep & bind_s[..., None], 1.0 / torch.where(dep, ww, torch.ones_like(ww)),
                        torch.zeros_like(ww))
     return x1 - (x1 * w).sum(-1, keepdim=True) * winv * w, v, w * (winv > 0).to(x.dtype)
 
