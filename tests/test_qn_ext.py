@@ -271,6 +271,11 @@ def test_repair_qp_kernel_matches_pytorch(seed):
     xf32, cf32 = qp_box_rows_ineq(*(t.float() for t in args), tol=1e-5, ext=True)
     assert xf32.dtype == torch.float32
     torch.testing.assert_close(xf32[c1 & cf32].double(), x1[c1 & cf32], rtol=1e-2, atol=1e-2)
+    # the default tolerance follows the dtype: float32 problems converge (1e-12 was never met in float32)
+    for ext in (True, False):
+        xd, cd = qp_box_rows_ineq(*(t.float() for t in args), ext=ext)
+        assert float(cd[:-2].double().mean()) > 0.8 and not bool(cd[-2:].any())
+        torch.testing.assert_close(xd[c1 & cd].double(), x1[c1 & cd], rtol=1e-2, atol=1e-2)
 
 
 def _binding_slab_case(seed=0):

@@ -86,13 +86,17 @@ def repair_limits(problem, u: torch.Tensor, idx: torch.Tensor, margin: float = 0
 
 
 def qp_box_rows_ineq(x0: torch.Tensor, E: torch.Tensor, e: torch.Tensor, G: torch.Tensor, h: torch.Tensor,
-                     max_iter: int = MAX_ITER, tol: float = TOL, ext=None):
+                     max_iter: int = MAX_ITER, tol: float | None = None, ext=None):
     """``min ½‖x − x0‖²  s.t.  E x = e,  G x <= h`` for R independent problems: x0 (R, p), E (R, k, p) (an
     all-zero row with e = 0 is unused), e (R, k), G (R, m, p), h (R, m). Primal-dual interior point with
     Mehrotra's predictor-corrector, infeasible start at x0. Returns (x (R, p), converged (R,) bool).
     On CPU one call of the quasi-Newton C++ kernel (the same iteration per problem, each to its own
-    convergence) when it is available; ``ext=False`` forces the PyTorch code below (the reference)."""
+    convergence) when it is available; ``ext=False`` forces the PyTorch code below (the reference).
+    ``tol``: the convergence test's relative tolerance, by default ``TOL`` or 64 ulps of the dtype if that is
+    larger (float32 never reaches 1e-12: every problem ran to the iteration cap)."""
     from .optim.kkt import _ext_module
+    if tol is None:
+        tol = max(TOL, 64.0 * torch.finfo(x0.dtype).eps)
     mod = _ext_module(ext, x0, E, e, G, h, name="qp_box_rows_ineq")
     if mod is not None:
         x, conv = mod.qn_qp_box_rows_ineq(x0, E, e, G, h, int(max_iter), float(tol), float(FRACTION))
