@@ -150,3 +150,60 @@ def test_non_finite_curvature_falls_back_to_the_orthonormal_basis():
     C = torch.full((n, n), float("nan"), dtype=F64)
     T = adam.whitening(prob, lambda u_, idx: C.expand(u_.shape[0], n, n).clone(), u)
     assert torch.equal(T, adam.whitening(prob, None, u))
+
+
+@pytest.fixture(scope="module")
+def hand_raise_f32():
+    import copy
+    import math
+    import warnings
+
+    import torchmove as tm
+    from test_generation import hand_raise_requests
+    demos = tm.data.synthetic("hand_raise")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        prim = tm.MovementPrimitive.learn(demos, tm.robots.load("human_arm"), n_states=5, n_components=4)
+    robot = tm.robots.load("humanoid2")
+    lim = robot.joint_limits.clone()
+    lim[3, 1] = 2 * math.pi / 3
+    qs, qg = hand_raise_requests(demos.to_tensor(), lim, 8, seed=3)
+    f32 = torch.float32
+    return copy.deepcopy(prim).to(f32), robot.to(dtype=f32), qs.to(f32), qg.to(f32), lim.to(f32)
+
+
+def test_fused_float32_evaluation_is_row_independent_bit_for_bit(hand_raise_f32):
+    """The fused path's gradient in u, float32: the same bits for a request alone and in any batch (the sum
+    over the M instants of torch's (A, J, p, M) product was not: a float32 request's gradient moved by an ulp
+    with its batch, and Adam's normalised steps grew that to 6e-2 rad by the end)."""
+    from torchmove.generation.objective import fused_objective
+    prim, robot, qs, qg, lim = hand_raise_f32
+    fused = fused_objective(prim, robot)
+    assert fused is not None
+    B = qs.shape[0]
+    prob = build_problem(prim.basis, qs, qg, lim[:, 0].expand(B, -1), lim[:, 1].expand(B, -1), 0.3)
+    pen = LimitPenalty(prob, B)
+    g = torch.Generator().manual_seed(0)
+    u = prob.project((torch.rand(B, 4, prob.D.shape[-1], generator=g, dtype=F64) * 2 - 1).to(torch.float32)).x
+    w = torch.full((B,), 1e3, dtype=torch.float32)
+    nu = torch.zeros(B, prim.M, 4, 2, dtype=torch.float32)
+    D_jpm = prob.D.permute(1, 2, 0).contiguous()
+    idx = torch.arange(B)
+    full = adam._evaluate(prob, None, fused, pen, D_jpm, u, idx, w, nu)
+    for sub in (torch.tensor([4]), torch.tensor([0, 7]), torch.tensor([1, 2, 3, 5, 6])):
+        part = adam._evaluate(prob, None, fused, pen, D_jpm, u[sub], sub, w[sub], nu[sub])
+        for a, b in zip(full, part):
+            assert torch.equal(a[sub], b)
+
+
+def test_adam_float32_alone_and_in_a_batch_agree(hand_raise_f32):
+    import warnings
+
+    from torchmove.generation import generate
+    prim, robot, qs, qg, lim = hand_raise_f32
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        big = generate(prim, robot, qs, qg, joint_limits=lim, method="adam")
+        for i in (2, 4, 7):
+            one = generate(prim, robot, qs[i:i + 1], qg[i:i + 1], joint_limits=lim, method="adam")
+            assert float((one.q[0] - big.q[i]).abs().max()) <= 1e-5

@@ -329,8 +329,12 @@ def _evaluate(problem, objective, fused, pen, D_jpm, u, idx, w, nu):
     with torch.no_grad():
         obj = obj.detach()
         pv, pg = pen.value_and_grad(q, idx, w, nu)
-        gq = torch.nan_to_num(gq + pg.transpose(1, 2), nan=0.0, posinf=0.0, neginf=0.0).contiguous()
-        grad_u = (gq[:, :, None, :] * D_jpm).sum(-1)                     # (A, J, p): sum over the M instants
+        if fused is not None:   # in the fused layout (J, M, A): Problem.grad_u_T (the C++ pass where built)
+            gT = torch.nan_to_num(gT + pg.permute(2, 1, 0), nan=0.0, posinf=0.0, neginf=0.0)
+            grad_u = problem.grad_u_T(gT.contiguous())
+        else:
+            gq = torch.nan_to_num(gq + pg.transpose(1, 2), nan=0.0, posinf=0.0, neginf=0.0).contiguous()
+            grad_u = (gq[:, :, None, :] * D_jpm).sum(-1)                 # (A, J, p): sum over the M instants
         gcon = problem.constraint(q, idx)
         viol = gcon.clamp(min=0).amax((-3, -2, -1))
     return obj, obj + pv, grad_u, gcon, viol
