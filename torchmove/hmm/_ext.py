@@ -28,8 +28,6 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 _SRC = os.path.join(_HERE, "_fused.cpp")
 _CORE = os.path.join(_HERE, "_fused_core.h")
 _TRAJ = os.path.join(_HERE, "_traj.cpp")      # the generation objective's trajectory passes (kinematics.traj)
-_LOCK = threading.Lock()
-_STATE = {"tried": False, "module": None, "why": None}
 
 
 def _flags():
@@ -48,26 +46,74 @@ def _disabled() -> bool:
     return os.environ.get("TORCHMOVE_NO_EXT", "") not in ("", "0")
 
 
-def _build():
+def compile_sources(prefix: str, sources, hashed, what: str):
+    """Compile (or load torch's cached build of) an extension named ``prefix_<hash>`` from ``sources`` with
+    this module's flags. The hash covers the files ``hashed``, the flags, the torch version and the source
+    folder: two installs of the same source (two checkouts, two virtual environments) each keep their own
+    build instead of rebuilding over each other's ninja files. Raises RuntimeError when disabled by
+    ``TORCHMOVE_NO_EXT`` or when ninja / the compiler fails."""
     if _disabled():
         raise RuntimeError("disabled by TORCHMOVE_NO_EXT")
     import torch
     from torch.utils import cpp_extension
     cpp_extension.verify_ninja_availability()          # raises RuntimeError naming ninja
     src = b""
-    for p in (_SRC, _CORE, _TRAJ):
-        with open(p, "rb") as f:
+    for path in hashed:
+        with open(path, "rb") as f:
             src += f.read()
     flags = _flags()
-    # the source folder is in the name too: two installs of the same source (two checkouts, two virtual
-    # environments) each keep their own build instead of rebuilding over each other's ninja files
+    folder = os.path.dirname(os.path.abspath(sources[0]))
     tag = hashlib.sha1(src + " ".join(flags).encode() + torch.__version__.encode()
-                       + _HERE.encode()).hexdigest()[:12]
-    name = f"torchmove_hmm_{tag}"
+                       + folder.encode()).hexdigest()[:12]
+    name = f"{prefix}_{tag}"
     if not _cached(cpp_extension, name):
-        print("torchmove: compiling the fused C++ HMM kernel (once per machine and torch version, about a "
-              "minute; TORCHMOVE_NO_EXT=1 skips it)", file=sys.stderr, flush=True)
-    return cpp_extension.load(name=name, sources=[_SRC, _TRAJ], extra_cflags=flags, verbose=False)
+        print(f"torchmove: compiling {what} (once per machine and torch version, about a minute; "
+              f"TORCHMOVE_NO_EXT=1 skips it)", file=sys.stderr, flush=True)
+    return cpp_extension.load(name=name, sources=list(sources), extra_cflags=flags, verbose=False)
+
+
+def _build():
+    return compile_sources("torchmove_hmm", [_SRC, _TRAJ], [_SRC, _CORE, _TRAJ], "the fused C++ HMM kernel")
+
+
+class LazyExtension:
+    """An extension built on first :meth:`get` (once per process, under a lock); a failed build is
+    remembered, reported once by a TorchmoveWarning (not for the ``TORCHMOVE_NO_EXT`` opt-out) and then
+    answered with None, so that callers use their PyTorch code."""
+
+    def __init__(self, what: str, fallback: str):
+        self.what, self.fallback = what, fallback
+        self.lock = threading.Lock()
+        self.state = {"tried": False, "module": None, "why": None}
+
+    def get(self, build):
+        st = self.state
+        if st["tried"]:
+            return st["module"]
+        with self.lock:
+            if not st["tried"]:
+                try:
+                    st["module"] = build()
+                except Exception as e:      # noqa: BLE001 - any build failure means: use the PyTorch code
+                    why = str(e).strip().splitlines()
+                    st["why"] = why[-1] if why else type(e).__name__
+                    if not _disabled():     # asked for by the user: nothing to warn about
+                        warnings.warn(f"torchmove: {self.what} is not available ({st['why']}); using "
+                                      f"{self.fallback}; TORCHMOVE_NO_EXT=1 silences this)", TorchmoveWarning,
+                                      stacklevel=4)
+                st["tried"] = True
+        return st["module"]
+
+    def status(self) -> str:
+        """'loaded', 'not tried' or the reason it is unavailable."""
+        if not self.state["tried"]:
+            return "not tried"
+        return "loaded" if self.state["module"] is not None else self.state["why"]
+
+    def reset(self):
+        """Forget the outcome so that the next :meth:`get` tries again (tests)."""
+        with self.lock:
+            self.state.update(tried=False, module=None, why=None)
 
 
 def _cached(cpp_extension, name: str) -> bool:
@@ -79,33 +125,20 @@ def _cached(cpp_extension, name: str) -> bool:
         return False
 
 
+_LAZY = LazyExtension("the fused C++ HMM kernel", "the eager PyTorch path (same results, slower")
+_STATE = _LAZY.state
+
+
 def get():
     """The compiled extension module, or None (eager path) with a one-time warning naming why."""
-    if _STATE["tried"]:
-        return _STATE["module"]
-    with _LOCK:
-        if not _STATE["tried"]:
-            try:
-                _STATE["module"] = _build()
-            except Exception as e:          # noqa: BLE001 - any build failure means: use eager
-                why = str(e).strip().splitlines()
-                _STATE["why"] = why[-1] if why else type(e).__name__
-                if not _disabled():         # asked for by the user: nothing to warn about
-                        warnings.warn(f"torchmove: the fused C++ HMM kernel is not available "
-                                  f"({_STATE['why']}); using the eager PyTorch path (same results, "
-                                  f"slower; TORCHMOVE_NO_EXT=1 silences this)", TorchmoveWarning, stacklevel=3)
-            _STATE["tried"] = True
-    return _STATE["module"]
+    return _LAZY.get(lambda: _build())      # looked up at call time (tests replace _build)
 
 
 def status() -> str:
     """'loaded', 'not tried' or the reason it is unavailable."""
-    if not _STATE["tried"]:
-        return "not tried"
-    return "loaded" if _STATE["module"] is not None else _STATE["why"]
+    return _LAZY.status()
 
 
 def reset():
     """Forget the outcome so that the next :func:`get` tries again (tests)."""
-    with _LOCK:
-        _STATE.update(tried=False, module=None, why=None)
+    _LAZY.reset()
