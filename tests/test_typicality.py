@@ -1,5 +1,6 @@
 """Conformal typicality: p-values and thresholds against reference scores, and MovementPrimitive.typicality."""
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchmove as tm
-from torchmove.errors import NonFiniteError, ParameterError, ShapeError
+from torchmove.errors import NonFiniteError, ParameterError, ShapeError, TorchmoveWarning
 from torchmove.typicality import conformal_p_value, typical_threshold
 
 
@@ -24,7 +25,8 @@ def test_threshold_by_hand():
     ref = torch.arange(9, dtype=torch.float64)        # N = 9: alpha 0.1 -> the smallest score
     assert typical_threshold(ref, 0.1) == 0.0
     assert typical_threshold(ref, 0.2) == 1.0
-    assert typical_threshold(ref, 0.05) == -math.inf   # 1 / (N + 1) = 0.1 > 0.05: nothing can be rejected
+    with pytest.warns(TorchmoveWarning, match="no finite threshold .* 0.05.*>= 19 reference takes"):
+        assert typical_threshold(ref, 0.05) == -math.inf   # 1 / (N + 1) = 0.1 > 0.05: nothing can be rejected
 
 
 @settings(max_examples=200, deadline=None)
@@ -33,7 +35,9 @@ def test_threshold_by_hand():
 def test_threshold_is_the_p_value_decision(ref, score, alpha):
     ref = torch.tensor(ref, dtype=torch.float64)
     p = float(conformal_p_value(torch.tensor(score, dtype=torch.float64), ref))
-    thr = typical_threshold(ref, alpha)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TorchmoveWarning)    # alpha below 1 / (N + 1): -inf, said by a warning
+        thr = typical_threshold(ref, alpha)
     assert (score < thr) == (p <= alpha)
     assert 1.0 / (len(ref) + 1) - 1e-15 <= p <= 1.0
 

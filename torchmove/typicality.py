@@ -12,8 +12,8 @@ new take and the N training takes are exchangeable, e.g. recorded the same way f
 - :func:`conformal_p_value`: ``p = (1 + #{reference <= score}) / (N + 1)``. For a typical take,
   ``P(p <= alpha) <= alpha`` for every ``alpha``: a small p says "atypical" with that error rate.
 - :func:`typical_threshold`: the log-likelihood below which a take is atypical at level ``alpha``:
-  the ``floor(alpha (N + 1))``-th smallest reference score (``-inf`` when ``alpha < 1 / (N + 1)``: with N
-  scores no finite threshold has a smaller error rate).
+  the ``floor(alpha (N + 1))``-th smallest reference score (``-inf``, with a warning, when
+  ``alpha < 1 / (N + 1)``: with N scores no finite threshold has a smaller error rate).
 
 Why not "above the 5 % quantile of the training scores": with N = 9 the empirical 5 % quantile (linear
 interpolation) lies between the two smallest scores, about the population's 14 % quantile, so a take
@@ -25,11 +25,12 @@ average; :func:`conformal_p_value` at ``alpha = 0.1`` is the calibrated form of 
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import torch
 
-from .errors import ParameterError, ShapeError, require_finite
+from .errors import ParameterError, ShapeError, TorchmoveWarning, require_finite
 
 __all__ = ["conformal_p_value", "typical_threshold"]
 
@@ -64,8 +65,8 @@ def conformal_p_value(score: Any, reference: Any) -> torch.Tensor:
 
 def typical_threshold(reference: Any, alpha: float = 0.1) -> float:
     """The score below which a take is atypical at level ``alpha``: a typical take falls below it with
-    probability <= alpha. The ``floor(alpha (N + 1))``-th smallest reference score, or ``-inf`` where
-    ``alpha < 1 / (N + 1)`` (too few reference takes to reject anything at that level).
+    probability <= alpha. The ``floor(alpha (N + 1))``-th smallest reference score, or ``-inf`` with a
+    TorchmoveWarning where ``alpha < 1 / (N + 1)`` (too few reference takes to reject anything at that level).
 
     ``score < typical_threshold(ref, alpha)`` is the same decision as ``conformal_p_value(score, ref) <= alpha``.
     """
@@ -74,5 +75,9 @@ def typical_threshold(reference: Any, alpha: float = 0.1) -> float:
     ref = _reference(reference)
     k = math.floor(float(alpha) * (ref.numel() + 1) + 1e-12)
     if k < 1:
+        warnings.warn(f"typical_threshold: with {ref.numel()} reference scores no finite threshold has an error "
+                      f"rate <= alpha = {float(alpha):g} (the smallest p-value is 1 / {ref.numel() + 1}); returning "
+                      f"-inf, which flags nothing. Use alpha >= {1.0 / (ref.numel() + 1):.3g} or >= "
+                      f"{math.ceil(1.0 / float(alpha)) - 1} reference takes", TorchmoveWarning, stacklevel=2)
         return float("-inf")
     return float(torch.sort(ref).values[k - 1])
