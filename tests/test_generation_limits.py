@@ -69,6 +69,47 @@ def test_least_violation_is_attained_and_no_point_of_the_set_does_better(seed, w
     assert bool((_joint_violation(prob, u_in)[margin <= 0] <= 1e-7).all())
 
 
+@pytest.mark.parametrize("t_min", [0.0, -math.inf])
+@pytest.mark.parametrize("unreachable", [False, True])
+def test_block_lp_of_all_pairs_equals_one_lp_per_pair(monkeypatch, t_min, unreachable):
+    """The pairs' programmes solved as one block-diagonal LP give each pair's own optimum (value and
+    minimiser); where one pair's set is empty (a goal the strict box cannot reach) the block LP has none and
+    every pair is solved on its own, that pair with t = inf."""
+    import torchmove.generation.feasible as fz
+    prim, qs, qg, lim, prob = _fake_problem(11, B=5, width=0.3)
+    if unreachable:   # joint 1 of every request: a goal 2 rad away, which the box cannot reach
+        prob = build_problem(prim.basis, qs, qg + torch.tensor([0.0, 2.0, 0.0], dtype=F64), lim[..., 0],
+                             lim[..., 1] + 3.0, 0.3)
+    pairs = [(b, j) for b in range(5) for j in range(3)]
+    alone = [_joint_lp(prob, b, j, t_min) for b, j in pairs]
+    calls = []
+    solve = fz._solve_lp
+    monkeypatch.setattr(fz, "_solve_lp", lambda *a: calls.append(a[1].shape[0]) or solve(*a))
+    batched = fz._joint_lps(prob, pairs, t_min)
+    assert len(calls) == (1 + len(pairs) if unreachable else 1)
+    assert calls[0] == sum(_ for _ in [fz._joint_lp_parts(prob, b, j, t_min)[1].shape[0] for b, j in pairs])
+    for (b_, j_), (t1, u1), (t2, u2) in zip(pairs, alone, batched):
+        if math.isfinite(t1):
+            assert t2 == pytest.approx(t1, abs=1e-9)
+            # the minimiser need not be unique: the block LP's attains the pair's value
+            uj = torch.as_tensor(u2, dtype=F64)
+            qj = prob.q_start[b_, j_] + prob.base[:, j_] + prob.D[:, j_] @ uj
+            margin = float(torch.maximum(qj - prob.high[b_, j_], prob.low[b_, j_] - qj).max())
+            assert max(margin, t_min) == pytest.approx(t2, abs=1e-7)
+            lo_b, hi_b = prob.box(torch.tensor([b_]))
+            lo_b, hi_b = (lo_b[0, j_], hi_b[0, j_]) if lo_b.dim() == 3 else (lo_b[j_], hi_b[j_])
+            assert bool((uj >= lo_b - 1e-9).all()) and bool((uj <= hi_b + 1e-9).all())
+        else:
+            assert t2 == t1
+    if unreachable:
+        assert all(math.isinf(t) for (b, j), (t, _) in zip(pairs, batched) if j == 1)
+    # least_violation and the block LP agree
+    lv = least_violation(prob)
+    want = torch.tensor([t for t, _ in (alone if t_min == 0 else [_joint_lp(prob, b, j, 0.0) for b, j in pairs])],
+                        dtype=F64).reshape(5, 3)
+    torch.testing.assert_close(lv, want, atol=1e-9, rtol=0)
+
+
 def test_reachable_range_brackets_every_point_of_the_set():
     prim, _, _, _, prob = _fake_problem(3)
     t = 0.37

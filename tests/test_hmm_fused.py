@@ -360,3 +360,38 @@ def test_float32_sequences_flagged_by_the_kernel_are_retried_in_float64():
     assert ll.dtype == torch.float32 and g.dtype == torch.float32
     assert _rel(ll.double(), ref.detach()) <= 1e-5
     assert float((g.double() - gref).abs().max()) <= 1e-5 * max(float(gref.abs().max()), 1.0)
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("far", [False, True])
+def test_value_and_grad_without_autograd_equals_log_prob_and_its_backward(dtype, far):
+    """``GaussianHMM.value_and_grad_time_major`` (what the generation objective calls: one kernel pass, the
+    model prepared once, no autograd graph) returns log_prob_time_major's values and its backward's gradient
+    bitwise, also for the sequences the kernel flags (far from every state: float64 retry, eager path)."""
+    m = _frozen(random_model(5, 6, "left-right", "full", seed=7, dtype=dtype))
+    x, L = _batch(m, 9, 25, seed=3, far=far)
+    if far:
+        x[5] += 1e4 if dtype == torch.float32 else 1e6    # flagged in float64 too: the eager path
+    xt = x.permute(1, 2, 0).contiguous()                 # (T, D, N) internal layout
+    L = L.contiguous()
+    params = m.kernel_params(dtype)
+    if far:   # not vacuous: the kernel flags sequences, in float64 too (those take the eager path)
+        p64 = tuple(t.double() for t in params)
+        flags = _ext.get().hmm_forward(x.double(), L, *p64, fused._exp_floor(torch.float64),
+                                       fused._underflow_threshold(torch.float64))[1]
+        assert int(flags.sum()) >= 2
+    ll, g = m.value_and_grad_time_major(xt, L, params)
+    xa = xt.clone().requires_grad_(True)
+    ref = m.log_prob_time_major(xa, L)
+    (gref,) = torch.autograd.grad(ref.sum(), xa)
+    assert g.shape == xt.shape and ll.dtype == dtype
+    assert torch.equal(ll, ref.detach())
+    T = xt.shape[0]
+    valid = (torch.arange(T)[:, None] < L[None, :])[:, None, :].expand_as(g)   # written only up to each length
+    assert torch.equal(g[valid], gref[valid])
+    # the same with the model prepared inside, and None where the kernel does not serve the model
+    ll2, g2 = m.value_and_grad_time_major(xt, L)
+    assert torch.equal(ll2, ll) and torch.equal(g2[valid], g[valid])
+    with fused.eager_only():
+        assert m.value_and_grad_time_major(xt, L, params) is None

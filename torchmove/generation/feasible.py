@@ -14,9 +14,10 @@ violation (0: some movement meets the joint's limits); with ``t_min = −inf`` t
 farthest inside the limits (the most negative t; used as a limit-feasible starting point). The request's
 least violation is the maximum over its joints (they are independent).
 
-These programmes are solved one (request, joint) at a time in a Python loop: they are only run for the
-requests that end with their limits violated (to tell "no movement in the box meets them" from a miss of
-the optimiser) and by the tests / benchmarks as an oracle.
+The programmes of all the (request, joint) pairs asked for are solved as one block-diagonal programme
+(one HiGHS call; each pair on its own where that one has no optimum). They are only run for the requests
+that end with their limits violated (to tell "no movement in the box meets them" from a miss of the
+optimiser) and by the tests / benchmarks as an oracle.
 """
 from __future__ import annotations
 
@@ -28,11 +29,10 @@ import torch
 __all__ = ["least_violation", "interior_point", "reachable_range", "explain_limits"]
 
 
-def _joint_lp(problem, b: int, j: int, t_min: float):
-    """(t, u_j (p,) or None) of the LP of the module doc for request b and joint j (t = inf: the box ∩ rows ∩
-    slab is empty)."""
+def _joint_lp_parts(problem, b: int, j: int, t_min: float):
+    """The LP of the module doc for request b and joint j as (c, A_ub, b_ub, A_eq, b_eq, bounds) numpy
+    arrays (A_ub / A_eq with p + 1 columns, possibly no rows; bounds a list of p + 1 (low, high) pairs)."""
     import numpy as np
-    from scipy.optimize import linprog
 
     f64 = lambda x: x.detach().to(torch.float64).cpu().numpy()  # noqa: E731
     D = f64(problem.D[:, j])                                             # (M, p)
@@ -42,7 +42,7 @@ def _joint_lp(problem, b: int, j: int, t_min: float):
     lo_b = f64(lo_b[0, j] if lo_b.dim() == 3 else lo_b[j])
     hi_b = f64(hi_b[0, j] if hi_b.dim() == 3 else hi_b[j])
     low, high = float(problem.low[b, j]), float(problem.high[b, j])
-    rows, rhs = [], []
+    rows, rhs = [np.zeros((0, p + 1))], [np.zeros(0)]
     if math.isfinite(high):
         rows.append(np.hstack([D, -np.ones((M, 1))]))
         rhs.append(high - shift)
@@ -60,22 +60,61 @@ def _joint_lp(problem, b: int, j: int, t_min: float):
     E, e = problem.rows(torch.tensor([b], device=problem.D.device))
     E, e = f64(E[0, j]), f64(e[0, j])
     keep = np.abs(E).sum(-1) > 0
-    A_eq = np.hstack([E[keep], np.zeros((int(keep.sum()), 1))]) if keep.any() else None
-    b_eq = e[keep] if keep.any() else None
+    A_eq = np.hstack([E[keep], np.zeros((int(keep.sum()), 1))])
+    b_eq = e[keep]
     c = np.zeros(p + 1)
     c[-1] = 1.0
     # a joint without finite limits: t has no rows, so bound it (its value is then t_min or 0)
     t_lo = None if not math.isfinite(t_min) else float(t_min)
-    if not rows:
+    if len(rows) == 1:   # only the empty (0, p + 1) block
         t_lo = 0.0 if t_lo is None else t_lo
     bounds = [(float(lo_b[i]), float(hi_b[i])) for i in range(p)] + [(t_lo, None)]
-    res = linprog(c, A_ub=np.vstack(rows) if rows else None, b_ub=np.concatenate(rhs) if rows else None,
-                  A_eq=A_eq, b_eq=b_eq, bounds=bounds, method="highs")
+    return c, np.vstack(rows), np.concatenate(rhs), A_eq, b_eq, bounds
+
+
+def _solve_lp(c, A_ub, b_ub, A_eq, b_eq, bounds):
+    from scipy.optimize import linprog
+
+    return linprog(c, A_ub=A_ub if A_ub.shape[0] else None, b_ub=b_ub if A_ub.shape[0] else None,
+                   A_eq=A_eq if A_eq.shape[0] else None, b_eq=b_eq if A_eq.shape[0] else None, bounds=bounds,
+                   method="highs")
+
+
+def _lp_result(res, p: int):
     if res.status == 3:   # unbounded below (t_min = -inf and a joint without finite limits on one side)
         return -math.inf, None
     if res.status != 0:
         return math.inf, None
     return float(res.x[-1]), res.x[:p]
+
+
+def _joint_lp(problem, b: int, j: int, t_min: float):
+    """(t, u_j (p,) or None) of the LP of the module doc for request b and joint j (t = inf: the box ∩ rows ∩
+    slab is empty)."""
+    return _lp_result(_solve_lp(*_joint_lp_parts(problem, b, j, t_min)), problem.D.shape[-1])
+
+
+def _joint_lps(problem, pairs: list, t_min: float) -> list:
+    """:func:`_joint_lp` for every (b, j) of ``pairs``, as ONE linear programme: the pairs share no variable,
+    so the block-diagonal programme with the sum of their t as its objective has each pair's own minimiser
+    (one HiGHS call instead of one per pair: ~3 ms of scipy overhead each). Where that programme has no
+    optimum (some pair's set is empty, or t is unbounded below) every pair is solved on its own."""
+    if len(pairs) <= 1:
+        return [_joint_lp(problem, b, j, t_min) for b, j in pairs]
+    import numpy as np
+    from scipy import sparse
+
+    p = problem.D.shape[-1]
+    parts = [_joint_lp_parts(problem, b, j, t_min) for b, j in pairs]
+    c = np.concatenate([pt[0] for pt in parts])
+    A_ub = sparse.block_diag([sparse.csr_matrix(pt[1]) for pt in parts], format="csr")
+    A_eq = sparse.block_diag([sparse.csr_matrix(pt[3]) for pt in parts], format="csr")
+    res = _solve_lp(c, A_ub, np.concatenate([pt[2] for pt in parts]), A_eq,
+                    np.concatenate([pt[4] for pt in parts]), [bd for pt in parts for bd in pt[5]])
+    if res.status != 0:
+        return [_lp_result(_solve_lp(*pt), p) for pt in parts]
+    x = res.x.reshape(len(pairs), p + 1)
+    return [(float(xi[-1]), xi[:p]) for xi in x]
 
 
 def least_violation(problem, rows: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -86,9 +125,9 @@ def least_violation(problem, rows: Optional[torch.Tensor] = None) -> torch.Tenso
     B, J = problem.r.shape
     rows = torch.arange(B, device=problem.r.device) if rows is None else rows
     out = torch.zeros(rows.numel(), J, dtype=problem.r.dtype, device=problem.r.device)
-    for i, b in enumerate(rows.tolist()):
-        for j in range(J):
-            out[i, j] = _joint_lp(problem, b, j, 0.0)[0]
+    pairs = [(b, j) for b in rows.tolist() for j in range(J)]
+    for k, (t, _) in enumerate(_joint_lps(problem, pairs, 0.0)):
+        out[k // J, k % J] = t
     return out
 
 
@@ -103,9 +142,10 @@ def explain_limits(problem, joint_names, q: torch.Tensor, status: list, reason: 
     if not bad:
         return out
     over = torch.maximum(q - problem.high[:, None], problem.low[:, None] - q).amax(1)      # (B, J)
+    pairs = [(b, j) for b in bad for j in (over[b] > tol).nonzero().flatten().tolist()]
+    least = dict(zip(pairs, (t for t, _ in _joint_lps(problem, pairs, 0.0))))
     for b in bad:
-        joints = (over[b] > tol).nonzero().flatten().tolist()
-        lv = {j: _joint_lp(problem, b, j, 0.0)[0] for j in joints}
+        lv = {j: v for (b_, j), v in least.items() if b_ == b}
         if not lv:
             continue
         j, v = max(lv.items(), key=lambda kv: kv[1])
@@ -129,12 +169,11 @@ def interior_point(problem, rows: torch.Tensor) -> tuple:
     dtype, device = problem.r.dtype, problem.r.device
     u = torch.zeros(rows.numel(), J, p, dtype=dtype, device=device)
     t = torch.zeros(rows.numel(), J, dtype=dtype, device=device)
-    for i, b in enumerate(rows.tolist()):
-        for j in range(J):
-            tj, uj = _joint_lp(problem, b, j, -math.inf)
-            t[i, j] = tj
-            if uj is not None:
-                u[i, j] = torch.as_tensor(uj, dtype=dtype, device=device)
+    pairs = [(b, j) for b in rows.tolist() for j in range(J)]
+    for k, (tj, uj) in enumerate(_joint_lps(problem, pairs, -math.inf)):
+        t[k // J, k % J] = tj
+        if uj is not None:
+            u[k // J, k % J] = torch.as_tensor(uj, dtype=dtype, device=device)
     return u, t
 
 

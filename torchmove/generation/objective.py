@@ -11,7 +11,9 @@ Three forms, all reaching the HMM and the kinematics through their public entry 
   qT (J, M, A), what the kinematics kernel reads, the task features are written directly in the HMM's
   internal layout (M, 6, A), and the backward goes through the same kernels by hand (finite-difference
   stencil transposed, the kernel's analytic backward): no transposes, no autograd graph outside the
-  HMM's two functions. Values equal the generic path's to rounding (tests compare them). Where
+  HMM's two functions, and none at all where the HMM's fused kernel serves the model
+  (``GaussianHMM.value_and_grad_time_major``: value and gradient in one kernel call, the model prepared
+  once per objective; ~0.35 ms less per call, which counts in the optimiser's tail of small batches). Values equal the generic path's to rounding (tests compare them). Where
   :mod:`torchmove.kinematics.traj` applies (a :class:`~torchmove.kinematics.kernel.PositionKernel`, CPU,
   float32/float64, the C++ extension built), the features and their backward are one C++ pass each
   (``torchmove/hmm/_traj.cpp``); elsewhere the same steps run as PyTorch operations.
@@ -73,6 +75,7 @@ class FusedObjective:
         self.M = int(M)
         self.h = 0.5 * (M - 1) / float(duration)      # 1 / (2 dt)
         self._stages = isinstance(kernel, PositionKernel)    # the stages the C++ passes evaluate
+        self._params = None   # the HMM prepared for its kernel once per objective (the model is fixed during generation)
 
     def value_and_grad(self, qT: torch.Tensor):
         J, M, A = qT.shape
@@ -93,6 +96,16 @@ class FusedObjective:
             fd_velocity_into(xt[:, :3], h, xt[:, 3:])
         hmm = self.hmm
         lengths = torch.full((A,), M, dtype=torch.long, device=qT.device)
+        vg = None
+        if hasattr(hmm, "value_and_grad_time_major") and fast:   # the kernel's value and gradient, no autograd
+            if self._params is None or self._params[0].dtype != qT.dtype:
+                self._params = hmm.kernel_params(qT.dtype)
+            if self._params is not None:
+                vg = hmm.value_and_grad_time_major(xt, lengths, self._params)
+        if vg is not None:
+            ll, gx = vg
+            with torch.no_grad():
+                return ll * (-1.0 / M), _traj.features_backward(self.kernel, gx, saved, J, h, -inv_r / M)
         with torch.enable_grad():
             x = xt.requires_grad_(True)
             if hasattr(hmm, "log_prob_time_major"):      # the fused HMM kernel where it applies

@@ -141,15 +141,20 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
     s_out = (q_start < low) | (q_start > high)
     g_out = (q_goal < low) | (q_goal > high)
     btol = boundary_tol(dtype)
-    via_bad = checks.get("via_error", torch.zeros(B, dtype=dtype)) > btol
+    via_bad = checks.get("via_error", torch.zeros(B, dtype=dtype, device=q.device)) > btol
     goal_bad = checks["boundary_error"] > btol
     lim_bad = checks["limit_violation"] > feasibility_tol(dtype)
     widened = box_scale > 1
     hand_bad = (torch.zeros(B, dtype=torch.bool, device=q.device) if hand_t is None
                 else (hand_dist > hand_tol).any(-1))
-    vel_bad = checks.get("velocity_error", torch.zeros(B, dtype=dtype)) > btol
-    status, reason = [], []
+    vel_bad = checks.get("velocity_error", torch.zeros(B, dtype=dtype, device=q.device)) > btol
+    # the tests as Python lists, once (indexing B tensors per request cost ~20 ms at B = 1,000)
+    ok_ = (finite & ~s_out.any(-1) & ~g_out.any(-1) & ~via_bad & ~hand_bad & ~vel_bad & ~goal_bad & ~lim_bad
+           & ~widened).tolist()
+    status, reason = ["ok"] * B, [""] * B
     for b in range(B):
+        if ok_[b]:
+            continue
         if not bool(finite[b]):
             st, why = "not_finite", "the movement or its log-likelihood is not finite"
         elif bool(s_out[b].any()) or bool(g_out[b].any()):
@@ -202,8 +207,8 @@ def explain(joint_names, q, q_start, q_goal, low, high, checks: dict, box_scale:
             why = (f"the weight box was widened {float(box_scale[b]):.4g}x to meet the boundary values"
                    f"{' and via-points' if via_t is not None else ''}"
                    f"{' and end velocities' if velocities is not None else ''} exactly")
-        else:
+        else:   # not reached: ok_ covers it
             st, why = "ok", ""
-        status.append(st)
-        reason.append(why)
+        status[b] = st
+        reason[b] = why
     return status, reason

@@ -30,7 +30,7 @@ import torch
 from . import _ext
 from .inference import _exp_floor, _underflow_threshold
 
-__all__ = ["available", "log_prob_fused", "eager_only", "release_cache"]
+__all__ = ["available", "log_prob_fused", "value_and_grad_fused", "kernel_params", "eager_only", "release_cache"]
 
 _MAX_KD = 32
 _FORCE_EAGER = threading.local()
@@ -136,8 +136,39 @@ def log_prob_fused(x: torch.Tensor, lengths: torch.Tensor, means, U, const, star
     """log P (N,) of x (N, T, D) (padding past ``lengths`` (N,) long is ignored), differentiable
     w.r.t. x. ``eager(idx, xs=None)`` returns the eager log P (len(idx),) of the sequences ``idx``
     (of ``xs`` (len(idx), T, D) when given, differentiably). All parameters in x's dtype, detached."""
-    params = tuple(p.detach().to(x.dtype).contiguous() for p in (means, U, const, startprob, transmat))
+    params = kernel_params(means, U, const, startprob, transmat, x.dtype)
     return _FusedLogProb.apply(x, lengths.contiguous(), params, eager)
+
+
+def kernel_params(means, U, const, startprob, transmat, dtype: torch.dtype) -> tuple:
+    """The model as the kernel reads it: (means (K, D), U (K, D, D), const (K,), startprob (K,), transmat
+    (K, K)) detached, contiguous, in ``dtype`` (what :func:`log_prob_fused` prepares on every call; a caller
+    evaluating one fixed model many times prepares it once)."""
+    return tuple(p.detach().to(dtype).contiguous() for p in (means, U, const, startprob, transmat))
+
+
+def value_and_grad_fused(x: torch.Tensor, lengths: torch.Tensor, params: tuple, eager: Callable):
+    """(log P (N,), d log P_n / d x_n (N, T, D), x's strides) of x (N, T, D) by the kernel in one pass,
+    without autograd: the values and gradients of :func:`log_prob_fused` and its backward with upstream
+    gradient 1, including the flagged sequences (float32: the float64 kernel first; then ``eager(idx, xs)``
+    differentiated by autograd on that subset). ``params``: :func:`kernel_params` in x's dtype; ``lengths``
+    (N,) long, contiguous. The gradient past a sequence's length is not written."""
+    ext = _ext.get()
+    dt = x.dtype
+    ln, flag, gx = ext.hmm_forward_grad(x, lengths, *params, _exp_floor(dt), _underflow_threshold(dt))
+    bad = flag.bool()
+    if bool(bad.any()):
+        idx = bad.nonzero().squeeze(-1)
+        if dt == torch.float32:
+            idx = _retry_in_float64(ext, x, lengths, params, idx, ln, gx)
+        if idx is not None:
+            with torch.enable_grad():
+                xs = x[idx].detach().requires_grad_(True)
+                ll = eager(idx, xs)
+                (gs,) = torch.autograd.grad(ll.sum(), xs)
+            ln[idx] = ll.detach().to(dt)
+            gx[idx] = gs.to(dt)
+    return ln, gx
 
 
 def release_cache() -> int:

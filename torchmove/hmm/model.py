@@ -537,6 +537,45 @@ class GaussianHMM(nn.Module):
             return inf.forward_time_major(lp, lA, logB, li)
         return _fused.log_prob_fused(xf, lengths, means, U, const, lp.exp(), lA.exp(), eager)
 
+    def kernel_params(self, dtype: Optional[torch.dtype] = None):
+        """The model prepared for the fused kernel (:func:`torchmove.hmm.fused.kernel_params`, in ``dtype``,
+        default the model's), or None where the kernel does not serve this model (mixtures). The parameters'
+        current values: prepare again after they change."""
+        if self._M != 1:
+            return None
+        D = self._D
+        with torch.no_grad():
+            covars = self.covars.reshape(-1, D, D) if self.covariance_type == "full" \
+                else self.covars.reshape(-1, D)
+            U, const = precision_cholesky(covars, self.covariance_type)
+            lp, lA = (t.detach() for t in self.log_params())
+            return _fused.kernel_params(self.means.detach().reshape(-1, D), U, const, lp.exp(), lA.exp(),
+                                        dtype or self.dtype)
+
+    def value_and_grad_time_major(self, xt: torch.Tensor, lengths: torch.Tensor, params=None):
+        """(log P (N,), d log P / d xt (T, D, N)) of observations xt (T, D, N) (the internal layout, as
+        :meth:`log_prob_time_major`, no input checks; lengths (N,) long) in one pass of the fused kernel and
+        no autograd graph, the parameters held constant; ``params``: :meth:`kernel_params` in xt's dtype
+        (prepared here when None). None where the kernel does not apply (then use
+        :meth:`log_prob_time_major` and autograd). Values and gradients are :meth:`log_prob_time_major`'s
+        and its backward's, bitwise (the same kernel call)."""
+        if self._M != 1 or not _fused.available(xt, self._K, self._D) or xt.shape[-1] == 0:
+            return None
+        params = self.kernel_params(xt.dtype) if params is None else params
+        xf = xt.permute(2, 0, 1)
+        T = xf.shape[1]
+        means, U, const = params[0], params[1], params[2]
+
+        def eager(idx, xs):   # the flagged sequences (rare), as _log_prob_kernel's eager path
+            lp, lA = (t.detach().to(xs.dtype) for t in self.log_params())
+            xi = inf.transpose_to_internal(xs)
+            li = lengths[idx]
+            if bool((li < T).any()):
+                xi = xi.masked_fill(~inf.valid_mask(li, T).unsqueeze(1), 0.0)
+            return inf.forward_time_major(lp, lA, gaussian_log_density(xi, means, U, const), li)
+        ln, gx = _fused.value_and_grad_fused(xf, lengths.contiguous(), params, eager)
+        return ln, gx.permute(1, 2, 0)
+
     def log_prob_time_major(self, xt: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         """log P (N,) of observations already in the internal layout xt (T, D, N) with lengths (N,)
         long (no input checks; what the generation objective uses). Differentiable w.r.t. xt and the
