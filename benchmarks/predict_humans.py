@@ -20,7 +20,12 @@ Methods:
   is never used). The prior's weight term is evaluated on the generated trajectory's own weights
   (``torchmove.prior.trajectory_weights``). ``--box loo``: ours' weight box from
   ``torchmove.prior.prediction_box_margin`` instead of generate's delta = 0.3 (measured worse:
-  docs/predict_humans_box.md). (0, 0, 0) is the paper's objective;
+  docs/predict_humans_box.md). ``--hmm-floor cv``: ours' HMM covariance floor chosen per fold by cross-validated
+  log-likelihood of the training takes (``torchmove.prior.select_hmm_min_covar``; a number: that floor; the
+  paper column keeps 0.05); ``--retime demos|promp``: also the columns "ours rt" / "paper rt", the same
+  movements re-timed to the training takes' average pace or the ProMP mean's
+  (``torchmove.prior.retime_to_demonstrations``; measured on letter S: docs/predict_humans_S.md). (0, 0, 0) is
+  the paper's objective;
   large velocity / acceleration / weight reproduce MAV / MAA / the ProMP mean;
 * paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
 * eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
@@ -50,8 +55,9 @@ import torchmove as tm
 from torchmove import baselines
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
 from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
-                             leave_one_out_hmms, leave_one_out_primitives, prediction_box_margin,
-                             select_trajectory_prior, trajectory_prior)
+                             HMM_MIN_COVAR_CANDIDATES, leave_one_out_hmms, leave_one_out_primitives,
+                             prediction_box_margin, retime_to_demonstrations, select_hmm_min_covar, select_trajectory_prior,
+                             trajectory_prior)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(os.environ["TORCHMOVE_DATA"]) if os.environ.get("TORCHMOVE_DATA") else REPO.parent / "shared" / "data"
@@ -62,6 +68,9 @@ FOLD_START = 0   # --fold-start: skip the folds before this one (a run split ove
 CANDIDATES = TRAJECTORY_PRIOR_CANDIDATES   # ours' (weight, velocity, acceleration) options (chosen per fold)
 COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case-studies docs/case_studies.md"
 NESTED = False   # --nested: ours' selection fully nested (basis and HMM relearned per inner fold)
+HMM_FLOOR = "0.05"   # --hmm-floor: ours' HMM min_covar, "cv" (torchmove.prior.select_hmm_min_covar) or a number
+HMM_FLOORS = HMM_MIN_COVAR_CANDIDATES   # the floors --hmm-floor cv compares
+RETIME = None   # --retime: also the columns "ours rt" / "paper rt" (re-timed to the training takes' pace)
 BOX = "0.3"   # --box: ours' weight box, "loo" (torchmove.prior.prediction_box_margin) or a fixed delta ("0.3")
 
 
@@ -151,25 +160,44 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     lim_train = torch.stack([torch.minimum(robot.joint_limits[:, 0], tq.min(0).values - 1e-3),
                              torch.maximum(robot.joint_limits[:, 1], tq.max(0).values + 1e-3)], -1)
     prior = prim.weight_prior()
+    # ours' HMM: the benchmark's (min_covar 0.05), a fixed other floor (--hmm-floor 0.01), or the floor chosen by
+    # cross-validated log-likelihood of the training takes (--hmm-floor cv, torchmove.prior.select_hmm_min_covar)
+    hmms, floor_scores = None, None
+    if HMM_FLOOR == "cv":
+        mine, floor_scores, hmms = select_hmm_min_covar(prim, robot, HMM_FLOORS)
+    elif float(HMM_FLOOR) != HMM_KW["min_covar"]:
+        mine = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4,
+                                          hmm_kwargs={**HMM_KW, "min_covar": float(HMM_FLOOR)})
+    else:
+        mine = prim
+    floor = float(mine.hmm.min_covar)
     # ours: the trajectory prior chosen by leave-one-out inside the training set (HMM refitted per inner fold;
     # --nested: basis and HMM relearned per inner fold, the inner prediction made by tm.generate as the outer one)
-    subs = leave_one_out_primitives(prim, robot) if NESTED else None
-    hmms = [s.hmm for s in subs] if NESTED else leave_one_out_hmms(prim, robot)
+    subs = leave_one_out_primitives(mine, robot) if NESTED else None
+    if NESTED:
+        hmms = [s.hmm for s in subs]
+    elif hmms is None:
+        hmms = leave_one_out_hmms(mine, robot)
     # ours' weight box: by default the margin that holds the training takes left out of the basis fit
-    delta = prediction_box_margin(prim) if BOX == "loo" else float(BOX)
-    sel, scores = select_trajectory_prior(prim, robot, CANDIDATES, joint_limits=lim_train, nested=NESTED,
+    delta = prediction_box_margin(mine) if BOX == "loo" else float(BOX)
+    sel, scores = select_trajectory_prior(mine, robot, CANDIDATES, joint_limits=lim_train, nested=NESTED,
                                           primitives=subs if NESTED else None, hmms=None if NESTED else hmms,
                                           delta=delta)
     preds = {}
     if any(sel):
-        tp = trajectory_prior(prim.basis, prim.demonstrations, *sel, duration=prim.duration)
-        preds["ours"] = tm.generate(prim, robot, qs, qg, joint_limits=lim, prior=tp, prior_weight=1.0, delta=delta).q[0]
+        tp = trajectory_prior(mine.basis, mine.demonstrations, *sel, duration=mine.duration)
+        preds["ours"] = tm.generate(mine, robot, qs, qg, joint_limits=lim, prior=tp, prior_weight=1.0, delta=delta).q[0]
     else:
         preds["ours"] = None
     preds["paper"] = tm.generate(prim, robot, qs, qg, joint_limits=lim).q[0]
     if preds["ours"] is None:   # the paper's objective was selected
-        preds["ours"] = preds["paper"] if delta == 0.3 else tm.generate(prim, robot, qs, qg, joint_limits=lim,
-                                                                         delta=delta).q[0]
+        preds["ours"] = preds["paper"] if (delta == 0.3 and mine is prim) else \
+            tm.generate(mine, robot, qs, qg, joint_limits=lim, delta=delta).q[0]
+    if RETIME:   # the same paths at the training takes' average pace (torchmove.prior.retime_to_demonstrations)
+        ref = train.to_tensor() if RETIME == "demos" else \
+            prim.basis.trajectory(conditioned_weights(prim.basis, prior, qs, qg)).detach()   # "promp": its pace
+        for k in ("ours", "paper"):
+            preds[f"{k} rt"] = retime_to_demonstrations(robot, preds[k].detach()[None], ref)[0]
     preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
     for name, fn in baselines.CRITERIA.items():
         preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
@@ -179,9 +207,10 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     with torch.no_grad():
         held = float(prim.log_likelihood(qt[None], robot)[0])
         train_ll = prim.training_log_likelihood.numpy()
-        cv_ll = cross_validated_log_likelihood(prim, robot, hmms).numpy()
+        cv_ll = cross_validated_log_likelihood(prim, robot, hmms if mine is prim else None).numpy()
+    extra = {"hmm_floor": floor, "floor_scores": None if floor_scores is None else [[c, v] for c, v in floor_scores.items()]}
     return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel), \
-        [[list(c), v] for c, v in scores.items()], delta
+        [[list(c), v] for c, v in scores.items()], delta, extra
 
 
 def one_fold(args) -> dict:
@@ -195,15 +224,17 @@ def one_fold(args) -> dict:
     train, test = demos[keep], demos[[i]]   # as Demonstrations.leave_one_out
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        e, held, tr, sel, scores, delta = fold(train, test, robot, n_states, map_weights)
+        e, held, tr, sel, scores, delta, extra = fold(train, test, robot, n_states, map_weights)
     rec = {"set": name, "fold": i, "errors": e, "held_ok": bool(held >= np.quantile(tr[0], 0.05)),
            "held_cv": bool(held >= np.quantile(tr[1], 0.05)), "held_ll": held, "train_ll": tr[0].tolist(),
-           "cv_ll": tr[1].tolist(), "prior_weight": sel, "inner_scores": scores, "box_delta": delta, "seconds": time.perf_counter() - t0}
+           "cv_ll": tr[1].tolist(), "prior_weight": sel, "inner_scores": scores, "box_delta": delta, **extra, "seconds": time.perf_counter() - t0}
     if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
         with open(FOLD_LOG, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
-    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, delta {delta:.2f}, hand ours {e['ours']['hand']:.4f} "
-          f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours'):.4f}", file=sys.stderr, flush=True)
+    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, floor {extra['hmm_floor']:g}, delta {delta:.2f}, hand ours {e['ours']['hand']:.4f} "
+          + (f"(re-timed {e['ours rt']['hand']:.4f}) " if "ours rt" in e else "")
+          + f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours' and not k.endswith(' rt')):.4f}",
+          file=sys.stderr, flush=True)
     return rec
 
 
@@ -215,6 +246,7 @@ def summarise(name: str, folds: list, n_demos: int) -> dict:
     return {"n": len(folds), "median": res, "held_out_above_q05": float(np.mean([f["held_ok"] for f in folds])),
             "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
             "prior_weights": [f["prior_weight"] for f in folds], "box_deltas": [f.get("box_delta") for f in folds],
+            "hmm_floors": [f.get("hmm_floor", HMM_KW["min_covar"]) for f in folds],
             "seconds": float(sum(f["seconds"] for f in folds)),
             "partial": len(folds) < n_demos}
 
@@ -324,7 +356,7 @@ def summary(results: dict) -> str:
               "|---|---|---|---|---|---|---|---|---|"]
     for n, r in results.items():
         med = r["median"]
-        others = [m for m in med if m not in ("ours", "paper") and not m.startswith("MAP(")]
+        others = [m for m in med if m not in ("ours", "paper") and not m.startswith("MAP(") and not m.endswith(" rt")]
         bo = min(others, key=lambda m: med[m]["hand"])
         ba = min(others, key=lambda m: med[m]["hand_aligned"])
         chosen: dict = {}
@@ -396,6 +428,14 @@ def main(argv=None) -> None:
                     "torchmove.prior.TRAJECTORY_PRIOR_CANDIDATES)")
     ap.add_argument("--box", default="0.3", help="ours' weight-box margin: 'loo' (torchmove.prior."
                     "prediction_box_margin) or a fixed delta (default 0.3, generate's default)")
+    ap.add_argument("--hmm-floor", default="0.05", help="ours' HMM covariance floor min_covar: 'cv' (chosen per fold "
+                    "by cross-validated log-likelihood of the training takes, torchmove.prior.select_hmm_min_covar) or "
+                    "a number (default 0.05, the benchmark's HMM, as the paper column)")
+    ap.add_argument("--hmm-floors", default=None, help="the floors --hmm-floor cv compares, comma-separated (default "
+                    "torchmove.prior.HMM_MIN_COVAR_CANDIDATES)")
+    ap.add_argument("--retime", default=None, choices=("demos", "promp"), help="also 'ours rt' and 'paper rt': the same "
+                    "movements re-timed (torchmove.prior.retime_to_demonstrations) to the training takes' average pace "
+                    "('demos') or to the ProMP conditioned mean's ('promp')")
     ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
@@ -404,8 +444,8 @@ def main(argv=None) -> None:
     elif a.from_fold_log:
         res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
-        global MAX_FOLDS, NESTED, CANDIDATES, COMMAND, BOX, FOLD_START
-        if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.out != str(REPO / "docs" / "predict_humans.md")):
+        global MAX_FOLDS, NESTED, CANDIDATES, COMMAND, BOX, FOLD_START, HMM_FLOOR, HMM_FLOORS, RETIME
+        if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.hmm_floor != "0.05" or a.hmm_floors or a.retime or a.out != str(REPO / "docs" / "predict_humans.md")):
             COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans " + " ".join(
                 f"'{x}'" if ";" in x or " " in x else x for x in sys.argv[1:])
         MAX_FOLDS = a.folds
@@ -418,6 +458,19 @@ def main(argv=None) -> None:
             except ValueError:
                 ap.error(f"--box {a.box!r}: expected 'loo' or a number >= 0")
         BOX = a.box
+        if a.hmm_floor != "cv":
+            try:
+                if not float(a.hmm_floor) > 0:
+                    raise ValueError
+            except ValueError:
+                ap.error(f"--hmm-floor {a.hmm_floor!r}: expected 'cv' or a number > 0")
+        HMM_FLOOR = a.hmm_floor
+        RETIME = a.retime
+        if a.hmm_floors:
+            try:
+                HMM_FLOORS = tuple(float(x) for x in a.hmm_floors.split(",") if x.strip())
+            except ValueError:
+                ap.error(f"--hmm-floors {a.hmm_floors!r}: expected comma-separated numbers > 0")
         if a.candidates:
             CANDIDATES = tuple(tuple(float(x) for x in c.split(",")) for c in a.candidates.split(";") if c.strip())
         res = run(a.quick, [float(x) for x in a.map_weights.split(",") if x], a.jobs, a.sets)

@@ -46,7 +46,7 @@ __all__ = ["WeightPrior", "weight_prior", "conditioned_weights", "map_objective"
            "prior_hessian_u", "trajectory_weights", "with_prior", "with_prior_curvature", "check_prior", "select_prior_weight",
            "smoothness_quadratic", "trajectory_prior", "TRAJECTORY_PRIOR_CANDIDATES", "select_trajectory_prior",
            "leave_one_out_hmms", "leave_one_out_primitives", "cross_validated_log_likelihood",
-           "prediction_box_margin"]
+           "prediction_box_margin", "HMM_MIN_COVAR_CANDIDATES", "select_hmm_min_covar", "retime_to_demonstrations"]
 
 
 @dataclass
@@ -782,3 +782,144 @@ def prediction_box_margin(primitive: Any, floor: float = 0.3) -> float:
         if bool(ok.any()):
             worst = max(worst, float((c[ok] / pm[ok]).max()))
     return max(float(floor), worst - 1.0)
+
+
+#: the HMM covariance floors (``min_covar``, an absolute floor on every state covariance's eigenvalues, in the
+#: task features' units: hand position / reach and its velocity in 1/s) that :func:`select_hmm_min_covar`
+#: compares. The benchmark's fixed 0.05 (std 0.22 reach) is wider than the hand's spread across takes at a
+#: given instant on every set we have (position std 0.01-0.03 reach), so with it most states' position
+#: covariances sit at the floor and the HMM says little about where the hand is.
+HMM_MIN_COVAR_CANDIDATES = (0.002, 0.005, 0.01, 0.02, 0.05)
+
+
+def select_hmm_min_covar(primitive: Any, robot: Any = None, candidates=HMM_MIN_COVAR_CANDIDATES) -> tuple:
+    """Choose the HMM's covariance floor by cross-validated log-likelihood of the training demonstrations.
+
+    For every candidate ``min_covar`` the primitive is relearned from its stored demonstrations with its own
+    ``learn`` settings and that floor (the PCA basis does not depend on it; the HMM is refitted), and each
+    demonstration is scored by the HMM fitted without it (:func:`cross_validated_log_likelihood`). The
+    candidate with the highest mean score wins (ties: the larger floor). A principled model selection
+    (held-out likelihood of the training takes only, no prediction error, nothing of a test take).
+
+    Returns ``(primitive, scores, hmms)``: the relearned primitive with the chosen floor, ``{min_covar: mean
+    cross-validated log-likelihood}``, and that primitive's leave-one-out HMMs (:func:`leave_one_out_hmms`,
+    reusable by :func:`select_trajectory_prior` and :func:`cross_validated_log_likelihood`).
+
+    Cost: ``len(candidates)`` learns and ``len(candidates) x N`` HMM fits on N - 1 demonstrations.
+    """
+    from .data import Demonstrations
+    from .primitive import MovementPrimitive
+
+    robot = primitive.demonstrator if robot is None else robot
+    q = getattr(primitive, "demonstrations", None)
+    if q is None or q.shape[0] < 3:
+        raise ParameterError("select_hmm_min_covar needs a primitive that stores >= 3 training demonstrations")
+    try:
+        cands = [float(c) for c in candidates]
+    except (TypeError, ValueError):
+        raise ParameterError(f"candidates = {candidates!r}; expected a non-empty sequence of finite numbers > 0") from None
+    if not cands or any(not (math.isfinite(c) and c > 0) for c in cands):
+        raise ParameterError(f"candidates = {candidates!r}; expected a non-empty sequence of finite numbers > 0")
+    kw = _learn_settings(primitive)
+    names = list(primitive.joint_names)
+    dur = float(getattr(primitive, "duration", 1.0))
+    demos = Demonstrations(q.to(torch.float64), names, duration=dur)
+    scores, best = {}, None
+    for c in sorted(set(cands), reverse=True):   # larger floors first: ties keep the larger
+        k = dict(kw)
+        k["hmm_kwargs"] = {**kw["hmm_kwargs"], "min_covar": c}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            prim = MovementPrimitive.learn(demos, robot, **k)
+        hmms = leave_one_out_hmms(prim, robot)
+        score = float(cross_validated_log_likelihood(prim, robot, hmms).mean())
+        if not math.isfinite(score):
+            raise ParameterError(f"min_covar = {c}: the cross-validated log-likelihood is {score}; expected finite "
+                                 f"scores (a demonstration the other ones give zero probability)")
+        scores[c] = score
+        if best is None or score > best[0]:
+            best = (score, prim, hmms)
+    return best[1], scores, best[2]
+
+
+# ------------------------------------------------------------------ timing: the demonstrations' average pace
+def _dtw_index_map(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """For paths a (R, T, D) and b (R, U, D): the dynamic-time-warping alignment of each pair (monotone,
+    continuous, end to end; the path of least summed point distance) as the mean index of b matched to each
+    index of a, (R, T). Batched over R: the cost is filled one anti-diagonal at a time and the path traced
+    back in at most T + U - 1 steps, both vectorised over the pairs."""
+    R, T, _ = a.shape
+    U = b.shape[1]
+    d = torch.cdist(a, b)                                                 # (R, T, U)
+    inf = torch.tensor(float("inf"), dtype=d.dtype, device=d.device)
+    cost = torch.full((R, T + 1, U + 1), float("inf"), dtype=d.dtype, device=d.device)
+    cost[:, 0, 0] = 0.0
+    for s in range(2, T + U + 1):   # anti-diagonal i + j = s (1-based cells)
+        i = torch.arange(max(1, s - U), min(T, s - 1) + 1, device=d.device)
+        j = s - i
+        best = torch.minimum(torch.minimum(cost[:, i - 1, j - 1], cost[:, i - 1, j]), cost[:, i, j - 1])
+        cost[:, i, j] = d[:, i - 1, j - 1] + best
+    rows = torch.arange(R, device=d.device)
+    i = torch.full((R,), T, dtype=torch.long, device=d.device)
+    j = torch.full((R,), U, dtype=torch.long, device=d.device)
+    total = torch.zeros(R, T, dtype=d.dtype, device=d.device)
+    count = torch.zeros(R, T, dtype=d.dtype, device=d.device)
+    for _ in range(T + U - 1):
+        live = (i >= 1) & (j >= 1)
+        if not bool(live.any()):
+            break
+        ii, jj = i.clamp_min(1), j.clamp_min(1)
+        total[rows, ii - 1] += torch.where(live, (jj - 1).to(d.dtype), torch.zeros((), dtype=d.dtype, device=d.device))
+        count[rows, ii - 1] += live.to(d.dtype)
+        diag = cost[rows, ii - 1, jj - 1]
+        up = cost[rows, ii - 1, jj]
+        left = cost[rows, ii, jj - 1]
+        start = (ii == 1) & (jj == 1)
+        step_diag = (diag <= up) & (diag <= left)
+        step_up = ~step_diag & (up <= left)
+        ni = torch.where(step_diag | step_up, ii - 1, ii)
+        nj = torch.where(step_diag | ~step_up, jj - 1, jj)
+        i = torch.where(live & ~start, ni, torch.zeros_like(i))
+        j = torch.where(live & ~start, nj, torch.zeros_like(j))
+    del inf
+    return total / count.clamp_min(1)
+
+
+def retime_to_demonstrations(robot: Any, q: torch.Tensor, demonstrations: Any) -> torch.Tensor:
+    """Trajectories q (B, M, J) re-timed to the demonstrations' average pace, keeping their path.
+
+    Each movement's hand path (``robot.fk / reach``) is aligned by dynamic time warping to every training
+    demonstration's; demonstration n's alignment maps its instant t to the instant s_n(t) of the movement
+    where the movement is at the demonstrator's place. ``s(t) = mean_n s_n(t)`` (made monotone, s(0) = 0 and
+    s(M - 1) = M - 1) is the movement's progress at a typical demonstrator's pace, and the result is
+    ``q(s(t))`` by linear interpolation between the M instants: the same path (boundary values kept exactly,
+    per-joint limits kept since every instant is a convex mix of two of q's), traversed with the
+    demonstrations' average timing instead of the optimiser's. Uses only the training demonstrations.
+    Batched over requests and demonstrations (one alignment of all B x N pairs)."""
+    if not isinstance(q, torch.Tensor) or not q.is_floating_point() or q.dim() != 3:
+        raise ShapeError(f"q has {'shape ' + str(tuple(q.shape)) if isinstance(q, torch.Tensor) else type(q).__name__}; "
+                         f"expected a floating-point tensor (B, M, J) of joint trajectories")
+    if hasattr(demonstrations, "to_tensor") and not isinstance(demonstrations, torch.Tensor):
+        demonstrations = demonstrations.to_tensor()
+    demos = torch.as_tensor(demonstrations).to(dtype=q.dtype, device=q.device)
+    if demos.dim() != 3 or demos.shape[0] < 1 or tuple(demos.shape[1:]) != tuple(q.shape[1:]):
+        raise ShapeError(f"demonstrations have shape {tuple(demos.shape)}; expected (N >= 1, {q.shape[1]}, {q.shape[2]}) "
+                         f"(the movements' M instants and joints)")
+    require_finite(q, "q")
+    require_finite(demos, "demonstrations")
+    B, M, J = q.shape
+    N = demos.shape[0]
+    with torch.no_grad():
+        hq = robot.fk(q.detach()) / robot.reach                            # (B, M, 3)
+        hd = robot.fk(demos) / robot.reach                                 # (N, M, 3)
+        a = hd[None].expand(B, N, M, hd.shape[-1]).reshape(B * N, M, -1)
+        b = hq[:, None].expand(B, N, M, hq.shape[-1]).reshape(B * N, M, -1)
+        s = _dtw_index_map(a, b).reshape(B, N, M).mean(1)                   # (B, M) instants of q
+        s = torch.cummax(s, dim=-1).values.clamp(0, M - 1)
+        s[:, 0], s[:, -1] = 0.0, float(M - 1)
+    lo = s.floor().long().clamp(0, M - 2)
+    frac = (s - lo.to(s.dtype))[..., None]
+    idx = lo[..., None].expand(B, M, J)
+    q0 = torch.gather(q, 1, idx)
+    q1 = torch.gather(q, 1, idx + 1)
+    return q0 + frac * (q1 - q0)
