@@ -331,6 +331,10 @@ def markdown(results: dict) -> str:
                   "margin that holds every training take left out of the basis fit, at least 0.3):", ""]
         lines += [f"- {n}: " + " ".join("-" if d is None else f"{d:.2f}" for d in results[n].get("box_deltas", []))
                   for n in names]
+    if any(abs(float(f) - HMM_KW["min_covar"]) > 1e-15 for n in names for f in results[n].get("hmm_floors", [])):
+        lines += ["", "HMM covariance floor (min_covar) of ours per fold (the paper column keeps "
+                  f"{HMM_KW['min_covar']:g}; `--hmm-floor cv`: chosen by torchmove.prior.select_hmm_min_covar):", ""]
+        lines += [f"- {n}: " + " ".join(f"{float(f):g}" for f in results[n].get("hmm_floors", [])) for n in names]
     lines += ["", f"CPU time per set (s, 1 thread, sum over the folds): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
 
