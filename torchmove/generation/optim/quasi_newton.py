@@ -64,7 +64,7 @@ import torch
 
 from ..problem import feasibility_tol
 from .best import BestIterate, OptimiseOutput
-from .kkt import _ext_module, active_set, newton_step
+from .kkt import KERNEL_MAX_JOINTS, _ext_module, _kernel_applies, active_set, newton_step
 from .penalty import PENALTY_MAX, LimitPenalty
 from ..limit_repair import repair_limits
 from ..projection import project_box_hyperplane_slab
@@ -126,7 +126,7 @@ class _State:
 def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], u0: torch.Tensor,
                 steps: int = DEFAULT_STEPS, lr: float = FIRST_STEP, tol: float = 1e-6,
                 feas_tol: Optional[float] = None, progress: bool = False, history_fn=None, curvature=None,
-                fused=None, hand=None, repair: bool = True) -> OptimiseOutput:
+                fused=None, hand=None, repair: bool = True, loop_ext: Optional[bool] = None) -> OptimiseOutput:
     """Projected BFGS with the augmented-Lagrangian joint-limit term, per request (see the module doc).
 
     Same arguments and result as :func:`torchmove.generation.optim.adam.optimise`; ``steps`` caps the
@@ -142,6 +142,8 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     ``repair``: a request whose best iterate still violates the joint limits by more than the feasibility
     tolerance is moved, joint by joint, to the nearest point that meets them together with the box, rows
     and slab (:func:`~torchmove.generation.limit_repair.repair_limits`; not with task-space via-points).
+    ``loop_ext``: the per-iteration bookkeeping in C++ (:func:`_kernel_iteration`) where it applies (None:
+    when ``USE_KERNEL_LOOP`` and the kernel is built; False: the PyTorch loop, the reference; True: required).
     """
     B, J, p = u0.shape
     n = J * p
@@ -164,6 +166,9 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=steps, desc="generate", unit="eval")
+    kmod = _loop_module(loop_ext, problem, hand, st.u)
+    if kmod is not None:
+        kst = _KernelState(st, pen, best, converged, done, req_steps)
     k = 0
     for k in range(1, steps + 1):
         if idx.numel() == 0:
@@ -173,6 +178,14 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
         ut = st.u_try.index_select(0, idx)
         wa = pen.w.index_select(0, idx)
         obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa, hand)
+        if kmod is not None:
+            with torch.no_grad():
+                idx = _kernel_iteration(kmod, kst, problem, pen, curvature, k, idx, ut, obj, gobj, total, gt, viol,
+                                        lr, tol, ftol, feas_tol, target)
+            history.append(history_fn(st.cur_obj) if history_fn is not None else st.cur_obj.mean())
+            if bar is not None:
+                bar.update(1)
+            continue
         with torch.no_grad():
             finite = torch.isfinite(total)
             req_steps[idx] += 1
@@ -351,6 +364,106 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
     hist = [float(h) for h in torch.stack(history).tolist()] if history else []
     return OptimiseOutput(u=best.u, objective=best.objective, violation=best.violation, empty=empty,
                           converged=converged, steps=k, request_steps=req_steps, history=hist)
+
+
+USE_KERNEL_LOOP = True   # the C++ per-iteration bookkeeping where it applies (False: the PyTorch loop everywhere)
+
+# the flags / values / state order of _qn.cpp's qn_loop_a / qn_loop_b (enum Flag, Val, St there)
+(F_ACCEPT, F_FRESH, F_FINITE, F_INNER, F_HR, F_INIT, F_INFEAS, F_FINISH, F_GAVEUP, F_ALUPD, F_PY) = range(11)
+N_FLAGS = 11
+(V_AL, V_TOTAL, V_FA, V_DP, V_VIOL, V_EPS, V_WA) = range(7)
+N_VALS = 7
+
+
+def _loop_module(loop_ext, problem, hand, u):
+    """The C++ module for :func:`_kernel_iteration` if the loop is to use it: CPU float32/64, no via-points,
+    at most ``KERNEL_MAX_JOINTS`` joints, no task-space via-point term, not the continued optimisation
+    after a limit repair (its trials are projected onto the joint limits too). ``loop_ext`` as in
+    :func:`optimise_qn`."""
+    if loop_ext is False or (loop_ext is None and not USE_KERNEL_LOOP):
+        return None
+    applies = hand is None and not getattr(problem, "exact_limits", False) and _kernel_applies(problem)
+    if not applies:
+        if loop_ext:
+            raise RuntimeError("optimise_qn(loop_ext=True): the C++ loop covers CPU problems without via-points "
+                               f"or a hand term, with at most {KERNEL_MAX_JOINTS} joints")
+        return None
+    return _ext_module(loop_ext, u, name="optimise_qn")
+
+
+class _KernelState:
+    """The full-B state tensors in the order of _qn.cpp's ``St`` (shared with :class:`_State` and the
+    others: the kernel writes them in place), and the kernel's per-request scratch."""
+
+    def __init__(self, st, pen, best, converged, done, req_steps):
+        B, J, p = st.u.shape
+        n = J * p
+        dt, dev = st.u.dtype, st.u.device
+        self.flags = torch.zeros(B, N_FLAGS, dtype=torch.bool, device=dev)
+        self.vals = torch.zeros(B, N_VALS, dtype=dt, device=dev)
+        self.free = torch.zeros(B, J, p, dtype=torch.bool, device=dev)
+        self.at_lo = torch.zeros(B, J, p, dtype=torch.bool, device=dev)
+        self.at_hi = torch.zeros(B, J, p, dtype=torch.bool, device=dev)
+        self.bind_s = torch.zeros(B, J, dtype=torch.bool, device=dev)
+        self.su = torch.zeros(B, J, dtype=dt, device=dev)
+        self.sc = torch.zeros(B, J, dtype=dt, device=dev)
+        self.n_updates = 0    # multiplier updates in the kernel, trials left to Python (tests, profiling)
+        self.n_python = 0
+        self.st, self.pen, self.best = st, pen, best
+        self.converged, self.done, self.req_steps = converged, done, req_steps
+        self.list = [st.u, st.f, st.fo, st.g, st.go, st.H, st.d, st.alpha, st.radius, st.pg_last, st.dphi, st.fresh,
+                     st.n_acc, st.slow, st.since_al, st.viol, st.f_mark, st.modelled, st.cur_obj, st.u_try, req_steps,
+                     converged, done, best.u, best.objective, best.violation, best.feasible, pen.w, pen.last_viol,
+                     pen.nu_any, self.flags, self.vals, self.free, self.at_lo, self.at_hi, self.bind_s, self.su,
+                     self.sc]
+
+
+def _kernel_iteration(mod, ks, problem, pen, curvature, k, idx, ut, obj, gobj, total, gt, viol, lr, tol, ftol,
+                      feas_tol, target):
+    """One iteration of :func:`optimise_qn` after the evaluation (the same steps as the PyTorch loop body,
+    in the same order), per request in C++ in place on the full-B state (two calls; the penalty's exact
+    Hessian and the multiplier updates included). What stays in Python are the rare branches, each behind
+    a test of a number the kernel returns (no work when it is 0): the curvature model at k == 1 and the
+    trials whose offset slab needs projection.py's slab solve. Returns the rows still running."""
+    st = ks.st
+    box_scale = problem.box_scale
+    mod.qn_loop_a(idx, ut, obj, gobj, total, gt, viol, ks.list, problem.lo_u, problem.hi_u, box_scale,
+                  problem.a_u, problem.g_u, problem.s_lo, problem.s_hi, float(lr), float(tol), float(ftol),
+                  float(feas_tol))
+    if curvature is not None and k == 1:   # every request starts (fresh) at the first evaluation
+        init = ks.flags[idx, F_INIT]
+        Hc = curvature(st.u[idx], idx)
+        ok = init & torch.isfinite(Hc).all(-1).all(-1)
+        st.H[idx[ok]] = Hc[ok]
+        st.modelled[idx] = st.modelled[idx] | init
+    keep, n_al, n_py = mod.qn_loop_b(idx, ks.list, pen.nu, problem.lo_u, problem.hi_u, box_scale, problem.a_u,
+                                     problem.g_u, problem.r, problem.s_lo, problem.s_hi, problem.D, problem.base,
+                                     problem.q_start, problem.low, problem.high, float(feas_tol), float(target))
+    ks.n_updates += n_al
+    if n_py == 0:
+        return keep
+    ks.n_python += n_py
+    _kernel_trials(ks, problem, idx[ks.flags[idx, F_PY]])
+    return idx[~ks.done[idx]]
+
+
+def _kernel_trials(ks, problem, ri):
+    """The rows ri of :func:`_kernel_iteration` whose trial needs the slab solve of projection.py: the trial,
+    the descent fallback and the no-move test by the PyTorch code (the kernel has set their next direction
+    and step)."""
+    st = ks.st
+    base = st.u[ri]
+    fl = ks.flags[ri]
+    upd = fl[:, F_ALUPD]
+    d, trial, dphi = _project_and_fall_back(problem, base, st.g[ri], st.d[ri], st.alpha[ri], st.radius[ri], ri,
+                                            fl[:, F_ACCEPT] | upd)
+    st.d[ri] = d
+    st.u_try[ri] = trial
+    st.dphi[ri] = dphi
+    infeas, finish, gave_up = fl[:, F_INFEAS], fl[:, F_FINISH], fl[:, F_GAVEUP]
+    nomove = ~upd & ((trial - base).abs().amax((-2, -1)) == 0)
+    ks.converged[ri] = ks.converged[ri] | (nomove & ~infeas)
+    ks.done[ri] = finish | (nomove & ~infeas) | gave_up | (nomove & infeas & (ks.vals[ri, V_WA] >= PENALTY_MAX))
 
 
 def _repair(problem, objective, fused, pen, best, empty, last, curvature=None, continue_steps=CONTINUE_STEPS):
