@@ -11,6 +11,9 @@
 //                    slab solve of projection.py
 //   qn_qp_box_rows_ineq: the interior-point QP of limit_repair.qp_box_rows_ineq, per problem
 //   qn_bfgs_update : the Powell-damped BFGS update of quasi_newton._bfgs_update (in place on a copy)
+//   qn_loop_a / qn_loop_b: the whole per-iteration bookkeeping of quasi_newton.optimise_qn between two
+//                    evaluations, in place on the full-B state (quasi_newton._kernel_iteration), built
+//                    from the routines above
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -57,6 +60,17 @@ void forward(const T* L, T* x, int64_t m) {
     }
 }
 
+// x <- L^-1 x where x is zero above row r0 (L lower, m x m row-major): the same bits as forward() (the
+// skipped terms are exact zeros)
+template <typename T>
+void forward_from(const T* L, T* x, int64_t m, int64_t r0) {
+    for (int64_t i = r0; i < m; ++i) {
+        T t = x[i];
+        for (int64_t k = r0; k < i; ++k) t -= L[i * m + k] * x[k];
+        x[i] = t / L[i * m + i];
+    }
+}
+
 // x <- L^-T x
 template <typename T>
 void backward(const T* L, T* x, int64_t m) {
@@ -70,8 +84,9 @@ void backward(const T* L, T* x, int64_t m) {
 template <typename T>
 struct Work {
     std::vector<T> pg, v, w, M, Y, S, b;
-    std::vector<int64_t> fi;
-    Work(int64_t n, int64_t J) : pg(n), v(n), w(n), M(n * n), Y((1 + 2 * J) * n), S(4 * J * J), b(2 * J), fi(n) {}
+    std::vector<int64_t> fi, c0;
+    Work(int64_t n, int64_t J)
+        : pg(n), v(n), w(n), M(n * n), Y((1 + 2 * J) * n), S(4 * J * J), b(2 * J), fi(n), c0(2 * J) {}
 };
 
 // kkt.kkt_step for one request: d (n) from H (n x n), g (n), free (n), bind_s (J).
@@ -137,17 +152,24 @@ void kkt_one(const Shape<T>& sh, const T* H, const T* g, const bool* fr, const b
             T* Y = wk.Y.data();
             for (int64_t r = 0; r < nf; ++r) Y[r] = g[fi[r]];
             forward(M, Y, nf);
+            // joint j's column is zero above its first free weight (r0): the solve and the products below
+            // start there (the skipped terms are exact zeros: the same bits)
             int64_t m = 0;
+            int64_t* c0 = wk.c0.data();
             for (int64_t s = 0; s < 2; ++s) {
                 for (int64_t j = 0; j < J; ++j) {
                     if (!(s == 0 ? vused[j] : wused[j])) continue;
                     const T* src = (s == 0 ? v : w);
                     T* col = Y + (1 + m) * nf;
+                    int64_t r0 = nf;
                     for (int64_t r = 0; r < nf; ++r) {
                         const int64_t i = fi[r];
-                        col[r] = (i / p == j) ? src[i] : T(0);
+                        const bool in = i / p == j;
+                        col[r] = in ? src[i] : T(0);
+                        if (in && r < r0) r0 = r;
                     }
-                    forward(M, col, nf);
+                    forward_from(M, col, nf, r0);
+                    c0[m] = r0;
                     ++m;
                 }
             }
@@ -160,11 +182,11 @@ void kkt_one(const Shape<T>& sh, const T* H, const T* g, const bool* fr, const b
                     for (int64_t c = 0; c <= r; ++c) {
                         const T* cc = Y + (1 + c) * nf;
                         T t = 0;
-                        for (int64_t k = 0; k < nf; ++k) t += cr[k] * cc[k];
+                        for (int64_t k = std::max(c0[r], c0[c]); k < nf; ++k) t += cr[k] * cc[k];
                         S[r * m + c] = t;
                     }
                     T t = 0;
-                    for (int64_t k = 0; k < nf; ++k) t += cr[k] * Y[k];
+                    for (int64_t k = c0[r]; k < nf; ++k) t += cr[k] * Y[k];
                     b[r] = t;
                 }
                 ok = cholesky(S, m);
@@ -174,7 +196,7 @@ void kkt_one(const Shape<T>& sh, const T* H, const T* g, const bool* fr, const b
                     for (int64_t r = 0; r < m; ++r) {
                         const T* cr = Y + (1 + r) * nf;
                         const T mu = -b[r];
-                        for (int64_t k = 0; k < nf; ++k) z[k] += cr[k] * mu;
+                        for (int64_t k = c0[r]; k < nf; ++k) z[k] += cr[k] * mu;
                     }
                 }
             }
@@ -315,9 +337,12 @@ void bfgs_one(T* Hr, const T* sr, const T* yr, bool upd0, bool rescale, int64_t 
         sr_ += sr[i] * rv[i];
     }
     if (!(sr_ > 0)) return;
-    for (int64_t i = 0; i < n; ++i)
-        for (int64_t k = 0; k < n; ++k)
-            Hr[i * n + k] = Hr[i * n + k] - Hs[i] * Hs[k] / sHs + rv[i] * rv[k] / sr_;
+    // (by the reciprocals: no division per element; agrees with the PyTorch reference to rounding)
+    const T ia = T(1) / sHs, ib = T(1) / sr_;
+    for (int64_t i = 0; i < n; ++i) {
+        const T ha = Hs[i] * ia, rb = rv[i] * ib;
+        for (int64_t k = 0; k < n; ++k) Hr[i * n + k] = Hr[i * n + k] - ha * Hs[k] + rb * rv[k];
+    }
 }
 
 template <typename T>
@@ -1098,6 +1123,17 @@ std::tuple<torch::Tensor, int64_t, int64_t> qn_loop_b(torch::Tensor idx, std::ve
                 // next trial: the new step after an accepted one, a backtracked one after a rejection
                 T al_next = T(1);
                 T* db = d + b * n;
+                const bool gave_up = inner && infeas && wa >= T(PENALTY_MAX);
+                if (finish || gave_up) {   // done whatever its next trial: none is computed (nothing reads it)
+                    alpha[b] = al_next;
+                    fresh[b] = false;
+                    nacc[b] += (accept && !fr) ? 1 : 0;
+                    curobj[b] = fo[b];
+                    fl_b[F_INFEAS] = infeas; fl_b[F_FINISH] = finish; fl_b[F_GAVEUP] = gave_up; fl_b[F_ALUPD] = false;
+                    fl_b[F_PY] = false;
+                    done[b] = true;
+                    continue;
+                }
                 if (!al_upd) {
                     if (accept) {   // the Newton step, with the penalty's exact Hessian where there is a penalty term
                         const T* Hb = H + b * n * n;
@@ -1161,7 +1197,6 @@ std::tuple<torch::Tensor, int64_t, int64_t> qn_loop_b(torch::Tensor idx, std::ve
                 fresh[b] = false;
                 nacc[b] += (accept && !fr) ? 1 : 0;
                 curobj[b] = fo[b];
-                const bool gave_up = inner && infeas && wa >= T(PENALTY_MAX);
                 fl_b[F_INFEAS] = infeas; fl_b[F_FINISH] = finish; fl_b[F_GAVEUP] = gave_up; fl_b[F_ALUPD] = al_upd;
                 fl_b[F_PY] = false;
                 done[b] = false;

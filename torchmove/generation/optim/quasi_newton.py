@@ -53,7 +53,12 @@ On CPU without via-points the small per-request linear algebra (binding set, pro
 with its re-binding rounds and the radius cap, BFGS update, the box ∩ hyperplane trial projection, the
 limit repair's interior-point QP) runs in one C++ loop per request in a fixed order
 (:mod:`~torchmove.generation.optim._qn_ext`, built on first use; the PyTorch code is the reference and
-the fallback, and the two agree to rounding, not bitwise).
+the fallback, and the two agree to rounding, not bitwise). There, without a task-space via-point term, the
+whole per-iteration bookkeeping between two evaluations (line-search decision, BFGS update, accept, the
+stopping tests, ε-active set, radius, the KKT step with the penalty's exact Hessian, the multiplier
+updates, the next trial with its projection and descent fallback, the best iterate) is two C++ calls per
+iteration working per request in place on the full-batch state (:func:`_kernel_iteration`); the PyTorch
+loop below is its reference (``loop_ext=False`` or ``USE_KERNEL_LOOP = False``) and the fallback.
 """
 from __future__ import annotations
 
