@@ -68,9 +68,14 @@ def test_hand_via_point_missed_by_the_optimum_is_met(setup):
     assert torch.isfinite(res.log_likelihood).all()
 
 
-def test_via_point_never_active_changes_nothing(setup):
+def test_via_point_never_active_changes_nothing(setup, monkeypatch):
     prim, robot, lim, qs, qg, free, _ = setup
     near = _hand_at(prim, robot, free.weights, T_VIA) + 0.1
+    # the same optimiser loop with and without the term: a hand term takes the PyTorch loop, which the C++
+    # loop (no hand term) agrees with to rounding, not bitwise
+    from torchmove.generation.optim import quasi_newton as qn
+    monkeypatch.setattr(qn, "USE_KERNEL_LOOP", False)
+    free = generate(prim, robot, qs, qg, joint_limits=lim)
     res = generate(prim, robot, qs, qg, joint_limits=lim, via_hand=[(T_VIA, near, 1.0)])
     assert res.feasible.all()
     assert torch.equal(res.q, free.q) and torch.equal(res.request_steps, free.request_steps)

@@ -32,7 +32,7 @@ from torchmove.generation.optim import quasi_newton as qn
 from torchmove.generation.problem import build_problem, feasibility_tol
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from test_generation import FakePrimitive, FakeRobot  # noqa: E402
+from test_generation import FakePrimitive, FakeRobot, hand_raise  # noqa: E402,F401
 from test_generation_batch import _batch  # noqa: E402
 
 F64 = torch.float64
@@ -216,3 +216,74 @@ def test_kernel_loop_rejects_a_malformed_state():
         mod.qn_loop_a(*args, bad, *tail)
     with pytest.raises(RuntimeError, match="38 state tensors expected"):
         mod.qn_loop_a(*args, ks.list[:-1], *tail)
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_eval_penalty_kernel_matches_pytorch(dtype):
+    """qn_eval_penalty (the violation and the penalty rows after the fused objective, layout (J, M, A)) gives
+    Problem.violation_T and LimitPenalty.value_and_grad + Problem.grad_u to rounding; rows without a
+    violated limit or a multiplier keep obj / gobj exactly; NaN trajectories give a NaN violation."""
+    from torchmove.generation.optim.penalty import LimitPenalty
+    prob, u0, _ = _problem(3, 30, dtype)
+    A, J, p = u0.shape
+    n = J * p
+    gen = torch.Generator().manual_seed(5)
+    u = prob.project(u0 + 0.8 * torch.randn(A, J, p, generator=gen, dtype=F64).to(dtype)).x
+    idx = torch.randperm(A, generator=gen)[:20]
+    ua = u[idx]
+    qT = prob.q_T(ua, idx).contiguous()
+    M = qT.shape[1]
+    gqT = torch.randn(J, M, 20, generator=gen, dtype=F64).to(dtype)
+    obj = torch.randn(20, generator=gen, dtype=F64).to(dtype)
+    gobj = torch.randn(20, n, generator=gen, dtype=F64).to(dtype)
+    pen = LimitPenalty(prob, A)
+    pen.w = (10.0 ** torch.randint(2, 6, (A,), generator=gen)).to(dtype)
+    mult = torch.rand(A, generator=gen) < 0.3
+    pen.nu[mult] = torch.rand(int(mult.sum()), M, J, 2, generator=gen, dtype=F64).to(dtype) * 0.1
+    pen.nu_any = (pen.nu > 0).flatten(1).any(-1)
+    wa = pen.w[idx]
+    qT[0, 3, 7] = math.nan                                          # a NaN trajectory: NaN violation, reported
+    total, gt, viol = _qn_ext.get().qn_eval_penalty(qT, gqT, obj, gobj, idx, wa, pen.nu, pen.nu_any, prob.low,
+                                                    prob.high, prob.D)
+    v_ref = prob.violation_T(qT, idx)
+    assert torch.equal(torch.isnan(viol), torch.isnan(v_ref)) and bool(torch.isnan(viol[7]))
+    ok = ~torch.isnan(v_ref)
+    assert torch.equal(viol[ok], v_ref[ok])                         # max / min only: exact
+    pr = ((v_ref > 0) | pen.nu_any[idx]) & ok
+    assert int(pr.sum()) >= 5 and int((~pr & ok).sum()) >= 3          # not vacuous: both kinds of rows
+    q = qT.permute(2, 1, 0)
+    pv, gpq = pen.value_and_grad(q[pr], idx[pr], wa[pr], pen.nu[idx[pr]])
+    t_ref = obj[pr] + pv
+    g_ref = prob.grad_u(gqT.permute(2, 1, 0)[pr] + gpq).reshape(-1, n)
+    tol = 1e-12 if dtype == F64 else 1e-4
+    torch.testing.assert_close(total[pr], t_ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(gt[pr], g_ref, rtol=tol, atol=tol)
+    keep = ~pr & ok
+    assert torch.equal(total[keep], obj[keep]) and torch.equal(gt[keep], gobj[keep])
+    assert total.dtype == gt.dtype == viol.dtype == dtype
+
+
+@needs_ext
+def test_generate_fused_kernel_loop_matches_pytorch_loop(hand_raise, monkeypatch, counting):
+    """The paper's objective on the hand-raising primitive (fused objective: the evaluation's penalty rows by
+    qn_eval_penalty, the curvature model, joint limits that bind): the same results to rounding."""
+    from test_generation import hand_raise_requests
+    prim, robot, lim, q = hand_raise
+    qs, qg = hand_raise_requests(q, lim, 40, seed=2)
+    lim = lim.clone()
+    lim[1, 1] = torch.maximum(qs[:, 1], qg[:, 1]).max() + 0.01      # an upper limit the movements run into
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for flag in (False, True):
+            monkeypatch.setattr(qn, "USE_KERNEL_LOOP", flag)
+            out[flag] = generate(prim, robot, qs, qg, joint_limits=lim)
+    assert counting and counting[0].n_updates > 0                  # the kernel loop ran; multipliers updated
+    a, b = out[False], out[True]
+    assert a.status == b.status and torch.equal(a.feasible, b.feasible)
+    both = a.feasible & b.feasible
+    assert int(both.sum()) >= 30
+    assert bool((a.request_steps == b.request_steps)[both].all())
+    torch.testing.assert_close(b.q[both], a.q[both], atol=1e-9, rtol=0)
+    torch.testing.assert_close(b.log_likelihood[both], a.log_likelihood[both], atol=1e-8, rtol=1e-10)

@@ -14,6 +14,7 @@
 //   qn_loop_a / qn_loop_b: the whole per-iteration bookkeeping of quasi_newton.optimise_qn between two
 //                    evaluations, in place on the full-B state (quasi_newton._kernel_iteration), built
 //                    from the routines above
+//   qn_eval_penalty: quasi_newton._evaluate's violation and penalty bookkeeping after the fused objective
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -1284,6 +1285,91 @@ std::tuple<torch::Tensor, int64_t, int64_t> qn_loop_b(torch::Tensor idx, std::ve
     }
     return std::make_tuple(keep, n_al, n_py);
 }
+// quasi_newton._evaluate's bookkeeping after the fused objective (layout (J, M, A)): the joint-limit
+// violation (A,) of each trajectory (Problem.violation_T), and on the rows with a violated limit or a
+// multiplier the penalised objective and its gradient (LimitPenalty.value_and_grad + Problem.grad_u of the
+// objective's and the penalty's gradients in q); the other rows keep obj and gobj (their penalty is exactly 0).
+std::vector<torch::Tensor> qn_eval_penalty(torch::Tensor qT, torch::Tensor gqT, torch::Tensor obj, torch::Tensor gobj,
+                                           torch::Tensor idx, torch::Tensor w, torch::Tensor nu, torch::Tensor nu_any,
+                                           torch::Tensor low, torch::Tensor high, torch::Tensor D) {
+    TORCH_CHECK(qT.device().is_cpu() && qT.dim() == 3, "qn_eval_penalty: CPU trajectories (J, M, A) expected");
+    const int64_t J = qT.size(0), M = qT.size(1), A = qT.size(2), p = D.size(2), n = J * p;
+    const int64_t B = nu_any.numel();
+    auto dt = qT.scalar_type();
+    auto cv = [&](torch::Tensor t, int64_t numel, const char* name) {
+        t = t.contiguous().to(dt);
+        TORCH_CHECK(t.numel() == numel, "qn_eval_penalty: ", name, " has ", t.numel(), " elements, expected ", numel);
+        return t;
+    };
+    qT = qT.contiguous(); gqT = cv(gqT, J * M * A, "gqT"); obj = cv(obj, A, "obj"); gobj = cv(gobj, A * n, "gobj");
+    w = cv(w, A, "w"); nu = cv(nu, B * M * J * 2, "nu"); low = cv(low, B * J, "low"); high = cv(high, B * J, "high");
+    D = cv(D, M * n, "D");
+    idx = idx.contiguous().to(torch::kLong);
+    nu_any = nu_any.contiguous().to(torch::kBool);
+    TORCH_CHECK(idx.numel() == A, "qn_eval_penalty: idx (A,) expected");
+    auto total = obj.clone();
+    auto gt = gobj.clone();
+    auto viol = torch::empty({A}, obj.options());
+    AT_DISPATCH_FLOATING_TYPES(dt, "qn_eval_penalty", [&] {
+        using T = scalar_t;
+        const T *q = qT.data_ptr<T>(), *gq = gqT.data_ptr<T>(), *op = obj.data_ptr<T>(), *wp = w.data_ptr<T>(),
+                *nup = nu.data_ptr<T>(), *lop = low.data_ptr<T>(), *hip = high.data_ptr<T>(), *Dp = D.data_ptr<T>();
+        const int64_t* ip = idx.data_ptr<int64_t>();
+        const bool* nap = nu_any.data_ptr<bool>();
+        T *tp = total.data_ptr<T>(), *gtp = gt.data_ptr<T>(), *vp = viol.data_ptr<T>();
+        // the violation: the extremes over time first, then the bounds (as violation_T; max is exact)
+        std::vector<T> mx(A), mn(A);
+        for (int64_t i = 0; i < A; ++i) vp[i] = T(0);
+        for (int64_t j = 0; j < J; ++j) {
+            const T* qj = q + j * M * A;
+            for (int64_t i = 0; i < A; ++i) { mx[i] = qj[i]; mn[i] = qj[i]; }
+            for (int64_t t = 1; t < M; ++t) {
+                const T* qt = qj + t * A;
+                for (int64_t i = 0; i < A; ++i) {
+                    // (NaN propagates as in torch's amax / amin)
+                    const T v = qt[i];
+                    mx[i] = (v > mx[i] || v != v) ? v : mx[i];
+                    mn[i] = (v < mn[i] || v != v) ? v : mn[i];
+                }
+            }
+            for (int64_t i = 0; i < A; ++i) {
+                const int64_t b = ip[i];
+                const T up = mx[i] - hip[b * J + j], dn = lop[b * J + j] - mn[i];
+                const T a = up != up ? up : std::max(up, T(0));
+                const T c = dn != dn ? dn : std::max(dn, T(0));
+                const T m = (a != a || c != c) ? std::numeric_limits<T>::quiet_NaN() : std::max(a, c);
+                vp[i] = (m != m || vp[i] != vp[i]) ? std::numeric_limits<T>::quiet_NaN() : std::max(vp[i], m);
+            }
+        }
+        std::vector<T> gs(M * J);
+        for (int64_t i = 0; i < A; ++i) {
+            const int64_t b = ip[i];
+            if (!(vp[i] > 0 || nap[b])) continue;
+            const T wb = wp[i];
+            const T* nub = nup + b * M * J * 2;
+            T val = 0;
+            for (int64_t t = 0; t < M; ++t)
+                for (int64_t j = 0; j < J; ++j) {
+                    const int64_t e = (t * J + j) * 2;
+                    const T qv = q[(j * M + t) * A + i];
+                    const T s0 = nub[e] / wb, s1 = nub[e + 1] / wb;
+                    const T up = std::max(s0 + qv - hip[b * J + j], T(0));
+                    const T dn = std::max(s1 + lop[b * J + j] - qv, T(0));
+                    val += wb / 2 * (up * up + dn * dn - (s0 * s0 + s1 * s1));
+                    gs[t * J + j] = gq[(j * M + t) * A + i] + wb * (up - dn) / T(M);
+                }
+            tp[i] = op[i] + val / T(M);
+            for (int64_t j = 0; j < J; ++j)
+                for (int64_t c = 0; c < p; ++c) {
+                    T s = 0;
+                    for (int64_t t = 0; t < M; ++t) s += gs[t * J + j] * Dp[(t * J + j) * p + c];
+                    gtp[i * n + j * p + c] = s;
+                }
+        }
+    });
+    return {total, gt, viol};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -1296,5 +1382,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("qn_qp_box_rows_ineq", &qn_qp_box_rows_ineq, "interior-point QP per pair (limit_repair.qp_box_rows_ineq)");
     m.def("qn_loop_a", &qn_loop_a, "optimise_qn's per-iteration bookkeeping before the Newton step, per request");
     m.def("qn_loop_b", &qn_loop_b, "optimise_qn's Newton step, next trial and state tests, per request");
+    m.def("qn_eval_penalty", &qn_eval_penalty, "violation and penalised objective / gradient after the fused objective");
     m.def("qn_bfgs_update", &qn_bfgs_update, "Powell-damped BFGS update per request (quasi_newton._bfgs_update)");
 }

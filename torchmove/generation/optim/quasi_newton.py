@@ -182,7 +182,7 @@ def optimise_qn(problem, objective: Callable[[torch.Tensor, torch.Tensor], torch
         A = idx.numel()
         ut = st.u_try.index_select(0, idx)
         wa = pen.w.index_select(0, idx)
-        obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa, hand)
+        obj, gobj, total, gt, viol = _evaluate(problem, objective, fused, pen, ut, idx, wa, hand, kmod)
         if kmod is not None:
             with torch.no_grad():
                 idx = _kernel_iteration(kmod, kst, problem, pen, curvature, k, idx, ut, obj, gobj, total, gt, viol,
@@ -502,12 +502,25 @@ def _repair(problem, objective, fused, pen, best, empty, last, curvature=None, c
     best.update(ri, out.u, out.objective, out.violation)
 
 
-def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None):
+def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None, kern=None):
     """Objective, penalised objective and their gradients (A, n) at the trial points ut (A, J, p), and
     the joint-limit violation (A,). The penalty is exactly 0 (value, gradient, Hessian) while no limit is
-    violated and ν = 0, so it is only computed on the other rows."""
+    violated and ν = 0, so it is only computed on the other rows. ``kern``: the C++ module of the kernel
+    loop; with the fused objective the violation and the penalty rows then take one call of it
+    (``qn_eval_penalty``, per request; the same values to rounding, no synchronisation)."""
     A, J, p = ut.shape
     n = J * p
+    if fused is not None and kern is not None:
+        with torch.no_grad():
+            qT = problem.q_T(ut, idx)
+            obj, gqT = fused.value_and_grad(qT)
+            gobj = problem.grad_u_T(gqT).reshape(A, n)
+            total, gt, viol = kern.qn_eval_penalty(qT, gqT, obj.detach(), gobj, idx, wa, pen.nu, pen.nu_any,
+                                                   problem.low, problem.high, problem.D)
+        if hand is not None:
+            hv, hg, hviol = hand.evaluate(ut, idx, wa)
+            total, gt, viol = total + hv, gt + hg, torch.maximum(viol, hviol)
+        return obj.detach(), gobj, total, gt, viol
     if fused is not None:   # the fused batch-last objective (layout (J, M, A), no autograd graph)
         with torch.no_grad():
             qT = problem.q_T(ut, idx)
