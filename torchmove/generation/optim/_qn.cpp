@@ -1318,29 +1318,30 @@ std::vector<torch::Tensor> qn_eval_penalty(torch::Tensor qT, torch::Tensor gqT, 
         const bool* nap = nu_any.data_ptr<bool>();
         T *tp = total.data_ptr<T>(), *gtp = gt.data_ptr<T>(), *vp = viol.data_ptr<T>();
         // the violation: the extremes over time first, then the bounds (as violation_T; max is exact)
-        std::vector<T> mx(A), mn(A);
+        // (branch-free over the requests, so that it vectorises; a NaN anywhere in a trajectory makes its
+        // violation NaN, as torch's amax / amin propagate it)
+        std::vector<T> mx(A), mn(A), nn(A, T(0));
         for (int64_t i = 0; i < A; ++i) vp[i] = T(0);
         for (int64_t j = 0; j < J; ++j) {
             const T* qj = q + j * M * A;
             for (int64_t i = 0; i < A; ++i) { mx[i] = qj[i]; mn[i] = qj[i]; }
-            for (int64_t t = 1; t < M; ++t) {
+            for (int64_t t = 0; t < M; ++t) {
                 const T* qt = qj + t * A;
                 for (int64_t i = 0; i < A; ++i) {
-                    // (NaN propagates as in torch's amax / amin)
                     const T v = qt[i];
-                    mx[i] = (v > mx[i] || v != v) ? v : mx[i];
-                    mn[i] = (v < mn[i] || v != v) ? v : mn[i];
+                    mx[i] = v > mx[i] ? v : mx[i];
+                    mn[i] = v < mn[i] ? v : mn[i];
+                    nn[i] = v != v ? T(1) : nn[i];
                 }
             }
             for (int64_t i = 0; i < A; ++i) {
                 const int64_t b = ip[i];
-                const T up = mx[i] - hip[b * J + j], dn = lop[b * J + j] - mn[i];
-                const T a = up != up ? up : std::max(up, T(0));
-                const T c = dn != dn ? dn : std::max(dn, T(0));
-                const T m = (a != a || c != c) ? std::numeric_limits<T>::quiet_NaN() : std::max(a, c);
-                vp[i] = (m != m || vp[i] != vp[i]) ? std::numeric_limits<T>::quiet_NaN() : std::max(vp[i], m);
+                const T up = std::max(mx[i] - hip[b * J + j], T(0)), dn = std::max(lop[b * J + j] - mn[i], T(0));
+                vp[i] = std::max(vp[i], std::max(up, dn));
             }
         }
+        for (int64_t i = 0; i < A; ++i)
+            if (nn[i] != T(0)) vp[i] = std::numeric_limits<T>::quiet_NaN();
         std::vector<T> gs(M * J);
         for (int64_t i = 0; i < A; ++i) {
             const int64_t b = ip[i];
