@@ -287,3 +287,31 @@ def test_generate_fused_kernel_loop_matches_pytorch_loop(hand_raise, monkeypatch
     assert bool((a.request_steps == b.request_steps)[both].all())
     torch.testing.assert_close(b.q[both], a.q[both], atol=1e-9, rtol=0)
     torch.testing.assert_close(b.log_likelihood[both], a.log_likelihood[both], atol=1e-8, rtol=1e-10)
+
+
+@needs_ext
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_kernel_loop_request_alone_equals_in_batch(hand_raise, dtype, counting):
+    """With the fused objective and the kernel loop (incl. qn_eval_penalty and a binding limit), a request
+    gets the same bits alone as in its batch."""
+    import copy
+    from test_generation import hand_raise_requests
+    prim, robot, lim, q = hand_raise
+    if dtype != F64:
+        prim, robot = copy.deepcopy(prim).to(dtype), copy.deepcopy(robot).to(dtype=dtype)
+    qs, qg = hand_raise_requests(q, lim, 12, seed=5)
+    lim = lim.clone()
+    lim[1, 1] = torch.maximum(qs[:, 1], qg[:, 1]).max() + 0.01
+    qs, qg, lim = qs.to(dtype), qg.to(dtype), lim.to(dtype)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        big = generate(prim, robot, qs, qg, joint_limits=lim)
+        assert counting and counting[0].n_updates > 0
+        for b in (0, 5, 11):
+            one = generate(prim, robot, qs[b:b + 1], qg[b:b + 1], joint_limits=lim)
+            # (the weights bit for bit, as tests/test_generation_batch.py; q = basis.trajectory(weights) is a
+            # batched product after the optimiser, which rounds by the batch size)
+            assert torch.equal(one.weights[0], big.weights[b])
+            assert int(one.request_steps[0]) == int(big.request_steps[b])
+            torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10 if dtype == F64 else 1e-5, rtol=0)
+            assert one.status[0] == big.status[b]
