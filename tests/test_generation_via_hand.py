@@ -71,6 +71,11 @@ def test_hand_via_point_missed_by_the_optimum_is_met(setup):
 def test_via_point_never_active_changes_nothing(setup, monkeypatch):
     prim, robot, lim, qs, qg, free, _ = setup
     near = _hand_at(prim, robot, free.weights, T_VIA) + 0.1
+    # with the default loops (C++ without the term, PyTorch with it): the same result to rounding
+    res = generate(prim, robot, qs, qg, joint_limits=lim, via_hand=[(T_VIA, near, 1.0)])
+    assert res.feasible.all()
+    torch.testing.assert_close(res.q, free.q, atol=1e-9, rtol=0)
+    torch.testing.assert_close(res.log_likelihood, free.log_likelihood, atol=1e-8, rtol=1e-10)
     # the same optimiser loop with and without the term: a hand term takes the PyTorch loop, which the C++
     # loop (no hand term) agrees with to rounding, not bitwise
     from torchmove.generation.optim import quasi_newton as qn

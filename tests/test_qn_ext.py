@@ -328,3 +328,23 @@ def test_more_joints_than_the_kernel_covers_take_the_pytorch_code():
     prob = build_problem(prim.basis, qs, qs + 0.2, torch.full((2, J), -3.0, dtype=F64),
                          torch.full((2, J), 3.0, dtype=F64), 0.3)
     assert not kkt._kernel_applies(prob)
+
+
+def test_bfgs_update_keeps_the_matrix_exactly_symmetric():
+    """The kernel's BFGS update (by reciprocals) keeps H symmetric bit for bit over many updates: the Cholesky
+    reads its lower triangle and H s its rows, which must be the same matrix."""
+    from torchmove.generation.optim import _qn_ext
+    mod = _qn_ext.get()
+    if mod is None:
+        pytest.skip("quasi-Newton kernel unavailable")
+    g = torch.Generator().manual_seed(5)
+    A, n = 64, 16
+    X = torch.randn(A, n, n, generator=g, dtype=torch.float64)
+    H = X @ X.transpose(1, 2) + n * torch.eye(n, dtype=torch.float64)
+    upd = torch.ones(A, dtype=torch.bool)
+    for k in range(30):
+        s = torch.randn(A, n, generator=g, dtype=torch.float64)
+        y = (H @ s[..., None])[..., 0] * 0.7 + 0.3 * torch.randn(A, n, generator=g, dtype=torch.float64)
+        H = mod.qn_bfgs_update(H, s, y, upd, torch.zeros(A, dtype=torch.bool) if k else upd)
+        assert torch.equal(H, H.transpose(1, 2)), k
+    assert bool(torch.isfinite(H).all())

@@ -100,9 +100,14 @@ def _compare(r_ref, r_ker, dtype):
     o1, o2 = r_ref.objective.double(), r_ker.objective.double()
     if dtype == F64:
         assert float(same.double().mean()) >= 0.9, (r_ref.request_steps, r_ker.request_steps)
-        assert bool(same[both].all())
+        # feasible requests: the same steps on nearly all; where a stopping test sits at the rounding floor one
+        # loop may take a step more (measured: 1 of 20 on one case, u 7e-8 apart on a minimum flat to 2e-15 in
+        # the objective), so the objective is compared on all of them, the weights where the steps are equal
+        assert float(same[both].double().mean()) >= 0.9, (r_ref.request_steps[both], r_ker.request_steps[both])
+        assert int((r_ref.request_steps[both] - r_ker.request_steps[both]).abs().max()) <= 2
         assert float((r_ref.converged == r_ker.converged).double().mean()) >= 0.9
-        torch.testing.assert_close(r_ker.u[both], r_ref.u[both], atol=1e-9, rtol=0)
+        torch.testing.assert_close(r_ker.u[both & same], r_ref.u[both & same], atol=1e-9, rtol=0)
+        torch.testing.assert_close(r_ker.u[both], r_ref.u[both], atol=1e-6, rtol=0)
         torch.testing.assert_close(o2[both], o1[both], rtol=1e-10, atol=1e-10)
         # infeasible ones (limits no movement meets): the least violation, to rounding (which iterate of equal
         # violation is kept is decided by the last bits, so u is not compared)
@@ -216,6 +221,14 @@ def test_kernel_loop_rejects_a_malformed_state():
         mod.qn_loop_a(*args, bad, *tail)
     with pytest.raises(RuntimeError, match="38 state tensors expected"):
         mod.qn_loop_a(*args, ks.list[:-1], *tail)
+    # the running rows: each inside the batch and none twice (a repeated row would be written twice, by two
+    # threads at once)
+    for rows, msg in ((torch.tensor([0, 1, 4, 2]), "row 4 of idx is outside \\[0, 4\\)"),
+                      (torch.tensor([0, -1, 2, 3]), "row -1 of idx is outside"),
+                      (torch.tensor([0, 1, 1, 3]), "row 1 appears twice in idx")):
+        with pytest.raises(RuntimeError, match=msg):
+            mod.qn_loop_a(rows, *args[1:], ks.list, *tail)
+    assert int(st.n_acc.abs().sum()) == 0 and int(steps.sum()) == 0   # refused before anything was written
 
 
 @needs_ext
@@ -315,3 +328,36 @@ def test_fused_kernel_loop_request_alone_equals_in_batch(hand_raise, dtype, coun
             assert int(one.request_steps[0]) == int(big.request_steps[b])
             torch.testing.assert_close(one.q[0], big.q[b], atol=1e-10 if dtype == F64 else 1e-5, rtol=0)
             assert one.status[0] == big.status[b]
+
+
+@needs_ext
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+def test_kernel_loop_matches_pytorch_loop_with_non_finite_objective_values(value, counting):
+    """Requests whose objective is NaN / inf in part of the space (every third request, where its first joint's
+    mean value is above 0): the kernel loop does what the PyTorch loop does (the line search rejects such
+    trials), the other requests are not touched by them (same steps and weights as without them)."""
+    prob, u0, obj = _problem(0, 40, F64, widen=True, masked=True, slab=True)
+
+    def bad(q, idx):
+        v = obj(q, idx)
+        hit = (idx % 3 == 0) & (q[:, :, 0].mean(-1) > 0.0)
+        return torch.where(hit, torch.full_like(v, value), v)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = qn.optimise_qn(prob, bad, u0.clone(), loop_ext=False)
+        ker = qn.optimise_qn(prob, bad, u0.clone(), loop_ext=True)
+        clean = qn.optimise_qn(prob, obj, u0.clone(), loop_ext=True)
+    assert counting
+    same = ref.request_steps == ker.request_steps
+    assert float(same.double().mean()) >= 0.9
+    fin = torch.isfinite(ref.objective)
+    assert torch.equal(fin, torch.isfinite(ker.objective))
+    torch.testing.assert_close(ker.u[same & fin], ref.u[same & fin], atol=1e-9, rtol=0)
+    assert not bool(torch.isnan(ker.u).any())                 # a non-finite objective never reaches the weights
+    # not vacuous: some trials hit the non-finite region and changed those requests' path
+    third = torch.arange(40) % 3 == 0
+    assert bool((clean.request_steps[third] != ker.request_steps[third]).any() |
+                ((clean.u[third] - ker.u[third]).abs().amax((-2, -1)) > 1e-6).any())
+    # the other requests: as without the non-finite region
+    assert torch.equal(clean.request_steps[~third], ker.request_steps[~third])
+    assert torch.equal(clean.u[~third], ker.u[~third])

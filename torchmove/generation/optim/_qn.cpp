@@ -26,6 +26,14 @@
 
 namespace {
 
+// max(acc, |x|) that propagates NaN as torch's amax does (std::max drops a NaN x: a NaN gradient would read as
+// "small" or a NaN step as "no move")
+template <typename T>
+inline T amax_abs(T acc, T x) {
+    const T a = std::abs(x);
+    return (a > acc || a != a) ? a : acc;
+}
+
 template <typename T>
 struct Shape {
     int64_t n, J, p;
@@ -338,11 +346,17 @@ void bfgs_one(T* Hr, const T* sr, const T* yr, bool upd0, bool rescale, int64_t 
         sr_ += sr[i] * rv[i];
     }
     if (!(sr_ > 0)) return;
-    // (by the reciprocals: no division per element; agrees with the PyTorch reference to rounding)
+    // by the reciprocals (no division per element; agrees with the PyTorch reference to rounding); the lower
+    // triangle computed and mirrored, so H stays exactly symmetric (the Cholesky reads the lower triangle,
+    // H s the rows: an (i, k) / (k, i) pair rounded apart would make the two disagree)
     const T ia = T(1) / sHs, ib = T(1) / sr_;
     for (int64_t i = 0; i < n; ++i) {
-        const T ha = Hs[i] * ia, rb = rv[i] * ib;
-        for (int64_t k = 0; k < n; ++k) Hr[i * n + k] = Hr[i * n + k] - ha * Hs[k] + rb * rv[k];
+        for (int64_t k = 0; k <= i; ++k) {
+            const T hh = Hs[i] * Hs[k], rr = rv[i] * rv[k];
+            const T v = Hr[i * n + k] - hh * ia + rr * ib;
+            Hr[i * n + k] = v;
+            Hr[k * n + i] = v;
+        }
     }
 }
 
@@ -782,7 +796,7 @@ std::vector<torch::Tensor> qn_qp_box_rows_ineq(torch::Tensor x0, torch::Tensor E
 //
 //   qn_loop_a: counts the evaluation, offers it to the best iterate, line-search decision, BFGS update,
 //              accept, the inner-convergence tests, the ε-active set at the new point, the first matrix of
-//              a fresh start, the radius update. Returns the number of rows with a penalty term.
+//              a fresh start, the radius update (per-row flags F_* in the state; returns nothing).
 //   qn_loop_b: the multiplier-update decision (and the update with the step at the new multipliers), the
 //              Newton step (with the penalty's exact Hessian where there is a penalty term), the next trial
 //              with its projection and the descent fallback, the no-move test, done. A trial whose offset slab
@@ -835,7 +849,20 @@ void box_of(int64_t n, const T* lo_u, const T* hi_u, const T* scale, int64_t b, 
     }
 }
 
-int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch::Tensor gobj, torch::Tensor total,
+// The running rows idx: each in [0, B) and none twice (a repeated row would be updated twice, and by two
+// threads at once under parallel_for); O(A + B), next to the iteration's O(A n^3).
+void check_rows(const torch::Tensor& idx, int64_t B, const char* name) {
+    const int64_t A = idx.numel();
+    const int64_t* ip = idx.data_ptr<int64_t>();
+    std::vector<char> seen((size_t)B, 0);
+    for (int64_t i = 0; i < A; ++i) {
+        TORCH_CHECK(ip[i] >= 0 && ip[i] < B, name, ": row ", ip[i], " of idx is outside [0, ", B, ")");
+        TORCH_CHECK(!seen[(size_t)ip[i]], name, ": row ", ip[i], " appears twice in idx");
+        seen[(size_t)ip[i]] = 1;
+    }
+}
+
+void qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch::Tensor gobj, torch::Tensor total,
                   torch::Tensor gt, torch::Tensor viol, std::vector<torch::Tensor> S, torch::Tensor lo_u,
                   torch::Tensor hi_u, c10::optional<torch::Tensor> box_scale, torch::Tensor a_u, torch::Tensor g_u,
                   torch::Tensor s_lo, torch::Tensor s_hi, double lr, double tol, double ftol, double feas_tol) {
@@ -844,6 +871,7 @@ int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch:
     check_state(S, B, J, p);
     auto dt = S[S_U].scalar_type();
     idx = idx.contiguous().to(torch::kLong);
+    check_rows(idx, B, "qn_loop_a");
     auto cv = [&](torch::Tensor t, int64_t numel, const char* name) {
         t = t.contiguous().to(dt);
         TORCH_CHECK(t.numel() == numel, "qn_loop_a: ", name, " has ", t.numel(), " elements, expected ", numel);
@@ -855,7 +883,6 @@ int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch:
     s_lo = cv(s_lo, B * J, "s_lo"); s_hi = cv(s_hi, B * J, "s_hi");
     torch::Tensor bsc;
     if (box_scale.has_value()) bsc = cv(*box_scale, B, "box_scale");
-    int64_t nhr = 0;
     AT_DISPATCH_FLOATING_TYPES(S[S_U].scalar_type(), "qn_loop_a", [&] {
         using T = scalar_t;
         const int64_t* ip = idx.data_ptr<int64_t>();
@@ -910,7 +937,7 @@ int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch:
                 for (int64_t k = 0; k < n; ++k) {
                     sv[k] = ut_i[k] - ub[k];
                     yv[k] = gobp[i * n + k] - go[b * n + k];
-                    smax = std::max(smax, std::abs(sv[k]));
+                    smax = amax_abs(smax, sv[k]);
                 }
                 const int64_t na = nacc[b];
                 const bool moved = accept && !fr;
@@ -943,7 +970,7 @@ int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch:
                                &eps, afree + b * n, abs_ + b * J, pgb, alo + b * n, ahi + b * n, asu + b * J,
                                asc + b * J, 0, 1);
                 T gm = 0;
-                for (int64_t k = 0; k < n; ++k) gm = std::max(gm, std::abs(pgb[k]));
+                for (int64_t k = 0; k < n; ++k) gm = amax_abs(gm, pgb[k]);
                 pglast[b] = gm;
                 const bool gsmall = gm <= T(GTOL) * (1 + std::abs(fnew));
                 // the first matrix of a fresh start of a request that has no curvature yet
@@ -959,7 +986,7 @@ int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch:
                 // step radius
                 T rad = radius[b];
                 T dmax = 0;
-                for (int64_t k = 0; k < n; ++k) dmax = std::max(dmax, std::abs(d[b * n + k]));
+                for (int64_t k = 0; k < n; ++k) dmax = amax_abs(dmax, d[b * n + k]);
                 const bool was_cut = dmax >= rad * (1 - T(1e-9));
                 if (moved && al < 1) rad = std::min(std::max(smax, T(RADIUS_MIN)), rad);
                 if (moved && al >= 1 && was_cut) rad = std::min(rad * T(RADIUS_GROWTH), T(RADIUS_MAX));
@@ -971,9 +998,7 @@ int64_t qn_loop_a(torch::Tensor idx, torch::Tensor ut, torch::Tensor obj, torch:
                 va[V_WA] = pw[b];
             }
         });
-        for (int64_t i = 0; i < A; ++i) nhr += flags[ip[i] * NFLAGS + F_HR];
     });
-    return nhr;
 }
 
 // _project_trial without via-points for one request: trial (n) = Proj(y); false where a pair needs the slab
@@ -1056,6 +1081,7 @@ std::tuple<torch::Tensor, int64_t, int64_t> qn_loop_b(torch::Tensor idx, std::ve
     TORCH_CHECK(nu.is_contiguous() && nu.scalar_type() == dt && nu.numel() == B * M * J * 2,
                 "qn_loop_b: the multipliers must be a contiguous (B, M, J, 2) tensor of the state's dtype");
     idx = idx.contiguous().to(torch::kLong);
+    check_rows(idx, B, "qn_loop_b");
     auto cv = [&](torch::Tensor t, int64_t numel, const char* name) {
         t = t.contiguous().to(dt);
         TORCH_CHECK(t.numel() == numel, "qn_loop_b: ", name, " has ", t.numel(), " elements, expected ", numel);
@@ -1223,7 +1249,7 @@ std::tuple<torch::Tensor, int64_t, int64_t> qn_loop_b(torch::Tensor idx, std::ve
                         else if (db[k] < -tiny) ak = (lo[k] - ub[k]) / db[k];
                         a_box = std::min(a_box, std::max(ak, T(0)));
                         gd += gb[k] * db[k];
-                        gmax = std::max(gmax, std::abs(gb[k]));
+                        gmax = amax_abs(gmax, gb[k]);
                     }
                     for (int64_t j = 0; j < J; ++j) {
                         T sd = 0, su = 0;
@@ -1257,7 +1283,7 @@ std::tuple<torch::Tensor, int64_t, int64_t> qn_loop_b(torch::Tensor idx, std::ve
                 for (int64_t k = 0; k < n; ++k) {
                     db[k] = dout[k];
                     utry[b * n + k] = trial[k];
-                    mv = std::max(mv, std::abs(trial[k] - ub[k]));
+                    mv = amax_abs(mv, trial[k] - ub[k]);
                 }
                 dphi[b] = dph;
                 // a trial that does not move (direction ~ 0 after projection) ends the inner iteration
@@ -1307,6 +1333,7 @@ std::vector<torch::Tensor> qn_eval_penalty(torch::Tensor qT, torch::Tensor gqT, 
     idx = idx.contiguous().to(torch::kLong);
     nu_any = nu_any.contiguous().to(torch::kBool);
     TORCH_CHECK(idx.numel() == A, "qn_eval_penalty: idx (A,) expected");
+    check_rows(idx, B, "qn_eval_penalty");
     auto total = obj.clone();
     auto gt = gobj.clone();
     auto viol = torch::empty({A}, obj.options());
