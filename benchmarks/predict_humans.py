@@ -70,6 +70,9 @@ COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans --jobs 2 --case
 NESTED = False   # --nested: ours' selection fully nested (basis and HMM relearned per inner fold)
 HMM_FLOOR = "0.05"   # --hmm-floor: ours' HMM min_covar, "cv" (torchmove.prior.select_hmm_min_covar) or a number
 HMM_FLOORS = HMM_MIN_COVAR_CANDIDATES   # the floors --hmm-floor cv compares
+HMM_FLOOR_SCALE = None   # --hmm-floor-scale: ours' HMM floor relative to each feature's variance (a number or "cv")
+HMM_FLOOR_MIN = 1e-4   # --hmm-floor-min: the absolute lower bound that goes with --hmm-floor-scale
+HMM_FLOOR_SCALES = (0.01, 0.02, 0.05, 0.1, 0.2)   # the scales --hmm-floor-scale cv compares
 RETIME = None   # --retime: also the columns "ours rt" / "paper rt" (re-timed to the training takes' pace)
 BOX = "0.3"   # --box: ours' weight box, "loo" (torchmove.prior.prediction_box_margin) or a fixed delta ("0.3")
 
@@ -163,7 +166,14 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     # ours' HMM: the benchmark's (min_covar 0.05), a fixed other floor (--hmm-floor 0.01), or the floor chosen by
     # cross-validated log-likelihood of the training takes (--hmm-floor cv, torchmove.prior.select_hmm_min_covar)
     hmms, floor_scores = None, None
-    if HMM_FLOOR == "cv":
+    if HMM_FLOOR_SCALE == "cv":   # the relative floor chosen by cross-validated log-likelihood
+        mine, floor_scores, hmms = select_hmm_min_covar(
+            prim, robot, [{"min_covar": HMM_FLOOR_MIN, "min_covar_scale": c} for c in HMM_FLOOR_SCALES])
+    elif HMM_FLOOR_SCALE is not None:   # a fixed relative floor (GaussianHMM min_covar_scale)
+        mine = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4,
+                                          hmm_kwargs={**HMM_KW, "min_covar": HMM_FLOOR_MIN,
+                                                      "min_covar_scale": float(HMM_FLOOR_SCALE)})
+    elif HMM_FLOOR == "cv":
         mine, floor_scores, hmms = select_hmm_min_covar(prim, robot, HMM_FLOORS)
     elif float(HMM_FLOOR) != HMM_KW["min_covar"]:
         mine = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4,
@@ -171,6 +181,7 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     else:
         mine = prim
     floor = float(mine.hmm.min_covar)
+    floor_scale = mine.hmm.min_covar_scale
     # ours: the trajectory prior chosen by leave-one-out inside the training set (HMM refitted per inner fold;
     # --nested: basis and HMM relearned per inner fold, the inner prediction made by tm.generate as the outer one)
     subs = leave_one_out_primitives(mine, robot) if NESTED else None
@@ -209,6 +220,8 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
         train_ll = prim.training_log_likelihood.numpy()
         cv_ll = cross_validated_log_likelihood(prim, robot, hmms if mine is prim else None).numpy()
     extra = {"hmm_floor": floor, "floor_scores": None if floor_scores is None else [[c, v] for c, v in floor_scores.items()]}
+    if floor_scale is not None:
+        extra["hmm_floor_scale"] = floor_scale
     return {k: errors(robot, v.detach(), qt) for k, v in preds.items()}, held, (train_ll, cv_ll), list(sel), \
         [[list(c), v] for c, v in scores.items()], delta, extra
 
@@ -231,7 +244,8 @@ def one_fold(args) -> dict:
     if FOLD_LOG:   # one JSON line per fold (partial results of a long run)
         with open(FOLD_LOG, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
-    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, floor {extra['hmm_floor']:g}, delta {delta:.2f}, hand ours {e['ours']['hand']:.4f} "
+    print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, floor {extra['hmm_floor']:g}"
+          + (f" scale {extra['hmm_floor_scale']:g}" if "hmm_floor_scale" in extra else "") + f", delta {delta:.2f}, hand ours {e['ours']['hand']:.4f} "
           + (f"(re-timed {e['ours rt']['hand']:.4f}) " if "ours rt" in e else "")
           + f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours' and not k.endswith(' rt')):.4f}",
           file=sys.stderr, flush=True)
@@ -247,6 +261,7 @@ def summarise(name: str, folds: list, n_demos: int) -> dict:
             "held_out_above_cv_q05": float(np.mean([f.get("held_cv", np.nan) for f in folds])),
             "prior_weights": [f["prior_weight"] for f in folds], "box_deltas": [f.get("box_delta") for f in folds],
             "hmm_floors": [f.get("hmm_floor", HMM_KW["min_covar"]) for f in folds],
+            "hmm_floor_scales": [f.get("hmm_floor_scale") for f in folds],
             "seconds": float(sum(f["seconds"] for f in folds)),
             "partial": len(folds) < n_demos}
 
@@ -335,6 +350,12 @@ def markdown(results: dict) -> str:
         lines += ["", "HMM covariance floor (min_covar) of ours per fold (the paper column keeps "
                   f"{HMM_KW['min_covar']:g}; `--hmm-floor cv`: chosen by torchmove.prior.select_hmm_min_covar):", ""]
         lines += [f"- {n}: " + " ".join(f"{float(f):g}" for f in results[n].get("hmm_floors", [])) for n in names]
+    if any(c is not None for n in names for c in results[n].get("hmm_floor_scales", [])):
+        lines += ["", "HMM floor of ours relative to each feature's variance (min_covar_scale, with the absolute floor "
+                  "above as its lower bound; `--hmm-floor-scale cv`: chosen by torchmove.prior.select_hmm_min_covar) "
+                  "per fold:", ""]
+        lines += [f"- {n}: " + " ".join("-" if c is None else f"{float(c):g}" for c in results[n].get("hmm_floor_scales", []))
+                  for n in names]
     lines += ["", f"CPU time per set (s, 1 thread, sum over the folds): " + ", ".join(f"{n} {results[n]['seconds']:.0f}" for n in names), ""]
     return "\n".join(lines)
 
@@ -437,6 +458,14 @@ def main(argv=None) -> None:
                     "a number (default 0.05, the benchmark's HMM, as the paper column)")
     ap.add_argument("--hmm-floors", default=None, help="the floors --hmm-floor cv compares, comma-separated (default "
                     "torchmove.prior.HMM_MIN_COVAR_CANDIDATES)")
+    ap.add_argument("--hmm-floor-scale", default=None, help="ours' HMM floor relative to each feature's variance over "
+                    "the training frames (GaussianHMM min_covar_scale, the eigenvalue floor in the whitened space), with "
+                    "the absolute lower bound --hmm-floor-min; 'cv': chosen per fold among --hmm-floor-scales by "
+                    "cross-validated log-likelihood (torchmove.prior.select_hmm_min_covar). Overrides --hmm-floor")
+    ap.add_argument("--hmm-floor-min", type=float, default=1e-4, help="the absolute floor under --hmm-floor-scale "
+                    "(default 1e-4; it holds the features that are constant in the training takes)")
+    ap.add_argument("--hmm-floor-scales", default=None, help="the scales --hmm-floor-scale cv compares, comma-separated "
+                    "(default 0.01,0.02,0.05,0.1,0.2)")
     ap.add_argument("--retime", default=None, choices=("demos", "promp"), help="also 'ours rt' and 'paper rt': the same "
                     "movements re-timed (torchmove.prior.retime_to_demonstrations) to the training takes' average pace "
                     "('demos') or to the ProMP conditioned mean's ('promp')")
@@ -449,7 +478,9 @@ def main(argv=None) -> None:
         res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
         global MAX_FOLDS, NESTED, CANDIDATES, COMMAND, BOX, FOLD_START, HMM_FLOOR, HMM_FLOORS, RETIME
-        if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.hmm_floor != "0.05" or a.hmm_floors or a.retime or a.out != str(REPO / "docs" / "predict_humans.md")):
+        global HMM_FLOOR_SCALE, HMM_FLOOR_MIN, HMM_FLOOR_SCALES
+        if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.hmm_floor != "0.05" or a.hmm_floors or a.retime
+                             or a.hmm_floor_scale or a.out != str(REPO / "docs" / "predict_humans.md")):
             COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans " + " ".join(
                 f"'{x}'" if ";" in x or " " in x else x for x in sys.argv[1:])
         MAX_FOLDS = a.folds
@@ -469,6 +500,22 @@ def main(argv=None) -> None:
             except ValueError:
                 ap.error(f"--hmm-floor {a.hmm_floor!r}: expected 'cv' or a number > 0")
         HMM_FLOOR = a.hmm_floor
+        if a.hmm_floor_scale is not None and a.hmm_floor_scale != "cv":
+            try:
+                if not float(a.hmm_floor_scale) > 0:
+                    raise ValueError
+            except ValueError:
+                ap.error(f"--hmm-floor-scale {a.hmm_floor_scale!r}: expected 'cv' or a number > 0")
+        if not (a.hmm_floor_min > 0 and np.isfinite(a.hmm_floor_min)):
+            ap.error(f"--hmm-floor-min {a.hmm_floor_min!r}: expected a number > 0")
+        HMM_FLOOR_SCALE, HMM_FLOOR_MIN = a.hmm_floor_scale, a.hmm_floor_min
+        if a.hmm_floor_scales:
+            try:
+                HMM_FLOOR_SCALES = tuple(float(x) for x in a.hmm_floor_scales.split(",") if x.strip())
+                if not HMM_FLOOR_SCALES or not all(x > 0 for x in HMM_FLOOR_SCALES):
+                    raise ValueError
+            except ValueError:
+                ap.error(f"--hmm-floor-scales {a.hmm_floor_scales!r}: expected comma-separated numbers > 0")
         RETIME = a.retime
         if a.hmm_floors:
             try:

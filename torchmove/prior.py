@@ -38,6 +38,7 @@ import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
+import numpy as np
 import torch
 
 from .errors import GenerationWarning, ParameterError, ShapeError, require_finite
@@ -792,18 +793,55 @@ def prediction_box_margin(primitive: Any, floor: float = 0.3) -> float:
 HMM_MIN_COVAR_CANDIDATES = (0.002, 0.005, 0.01, 0.02, 0.05)
 
 
+def _floor_candidates(candidates) -> list:
+    """Normalise select_hmm_min_covar's candidates to (key, hmm_kwargs update) pairs, or raise."""
+    expect = ("expected a non-empty sequence of finite numbers > 0 (absolute floors min_covar) and/or dicts with "
+              "'min_covar' (a number > 0) and / or 'min_covar_scale' (a number > 0: the floor relative to each "
+              "feature's variance)")
+
+    def num(v):
+        return not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating)) \
+            and math.isfinite(float(v)) and float(v) > 0
+
+    if isinstance(candidates, (str, bytes, dict)) or not hasattr(candidates, "__iter__"):
+        raise ParameterError(f"candidates = {candidates!r}; {expect}")
+    out = []
+    for c in candidates:
+        if isinstance(c, dict):
+            if not c or set(c) - {"min_covar", "min_covar_scale"} or not all(num(v) for v in c.values()):
+                raise ParameterError(f"candidates: {c!r}; {expect}")
+            upd = {k: float(v) for k, v in c.items()}
+            out.append(((upd.get("min_covar"), upd.get("min_covar_scale")), upd))
+        elif num(c):
+            out.append((float(c), {"min_covar": float(c), "min_covar_scale": None}))
+        else:
+            raise ParameterError(f"candidates: {c!r}; {expect}")
+    if not out:
+        raise ParameterError(f"candidates = {candidates!r}; {expect}")
+    return out
+
+
 def select_hmm_min_covar(primitive: Any, robot: Any = None, candidates=HMM_MIN_COVAR_CANDIDATES) -> tuple:
     """Choose the HMM's covariance floor by cross-validated log-likelihood of the training demonstrations.
 
-    For every candidate ``min_covar`` the primitive is relearned from its stored demonstrations with its own
+    For every candidate floor the primitive is relearned from its stored demonstrations with its own
     ``learn`` settings and that floor (the PCA basis does not depend on it; the HMM is refitted), and each
     demonstration is scored by the HMM fitted without it (:func:`cross_validated_log_likelihood`). The
-    candidate with the highest mean score wins (ties: the larger floor). A principled model selection
-    (held-out likelihood of the training takes only, no prediction error, nothing of a test take).
+    candidate with the highest mean score wins (ties: the larger absolute floor; among dict candidates, the
+    earlier one). A principled model selection (held-out likelihood of the training takes only, no
+    prediction error, nothing of a test take).
 
-    Returns ``(primitive, scores, hmms)``: the relearned primitive with the chosen floor, ``{min_covar: mean
-    cross-validated log-likelihood}``, and that primitive's leave-one-out HMMs (:func:`leave_one_out_hmms`,
-    reusable by :func:`select_trajectory_prior` and :func:`cross_validated_log_likelihood`).
+    candidates: numbers (absolute floors ``min_covar``; ``min_covar_scale`` off) and / or dicts of
+    :class:`~torchmove.hmm.GaussianHMM` floor arguments, e.g. ``{"min_covar": 1e-4, "min_covar_scale": 0.05}``
+    (a floor of 5 % of each feature's variance over the training frames, never below 1e-4; a missing
+    ``min_covar`` keeps the primitive's). Each inner leave-one-out HMM recomputes a relative floor from its
+    own training takes.
+
+    Returns ``(primitive, scores, hmms)``: the relearned primitive with the chosen floor, ``{key: mean
+    cross-validated log-likelihood}`` (key: the number for a number candidate, ``(min_covar,
+    min_covar_scale)`` for a dict, None where the dict leaves it out), and that primitive's leave-one-out
+    HMMs (:func:`leave_one_out_hmms`, reusable by :func:`select_trajectory_prior` and
+    :func:`cross_validated_log_likelihood`).
 
     Cost: ``len(candidates)`` learns and ``len(candidates) x N`` HMM fits on N - 1 demonstrations.
     """
@@ -814,29 +852,34 @@ def select_hmm_min_covar(primitive: Any, robot: Any = None, candidates=HMM_MIN_C
     q = getattr(primitive, "demonstrations", None)
     if q is None or q.shape[0] < 3:
         raise ParameterError("select_hmm_min_covar needs a primitive that stores >= 3 training demonstrations")
-    try:
-        cands = [float(c) for c in candidates]
-    except (TypeError, ValueError):
-        raise ParameterError(f"candidates = {candidates!r}; expected a non-empty sequence of finite numbers > 0") from None
-    if not cands or any(not (math.isfinite(c) and c > 0) for c in cands):
-        raise ParameterError(f"candidates = {candidates!r}; expected a non-empty sequence of finite numbers > 0")
+    cands = _floor_candidates(candidates)
+    numbers = sorted({k for k, _ in cands if isinstance(k, float)}, reverse=True)   # larger first: ties keep it
+    dicts, seen = [], set()
+    for k, u in cands:
+        if not isinstance(k, float) and k not in seen:
+            seen.add(k)
+            dicts.append((k, u))
+    order = [(c, {"min_covar": c, "min_covar_scale": None}) for c in numbers] + dicts
     kw = _learn_settings(primitive)
     names = list(primitive.joint_names)
     dur = float(getattr(primitive, "duration", 1.0))
     demos = Demonstrations(q.to(torch.float64), names, duration=dur)
     scores, best = {}, None
-    for c in sorted(set(cands), reverse=True):   # larger floors first: ties keep the larger
+    for key, upd in order:
         k = dict(kw)
-        k["hmm_kwargs"] = {**kw["hmm_kwargs"], "min_covar": c}
+        hk = {**kw["hmm_kwargs"], **upd}
+        if hk.get("min_covar_scale") is None:
+            hk.pop("min_covar_scale", None)
+        k["hmm_kwargs"] = hk
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             prim = MovementPrimitive.learn(demos, robot, **k)
         hmms = leave_one_out_hmms(prim, robot)
         score = float(cross_validated_log_likelihood(prim, robot, hmms).mean())
         if not math.isfinite(score):
-            raise ParameterError(f"min_covar = {c}: the cross-validated log-likelihood is {score}; expected finite "
+            raise ParameterError(f"floor {key}: the cross-validated log-likelihood is {score}; expected finite "
                                  f"scores (a demonstration the other ones give zero probability)")
-        scores[c] = score
+        scores[key] = score
         if best is None or score > best[0]:
             best = (score, prim, hmms)
     return best[1], scores, best[2]

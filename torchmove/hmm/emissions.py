@@ -258,9 +258,18 @@ def gaussian_statistics(x: torch.Tensor, resp: torch.Tensor, covariance_type: st
     return stats
 
 
-def floor_covariance(covars: torch.Tensor, min_covar: float, covariance_type: str) -> torch.Tensor:
+def floor_covariance(covars: torch.Tensor, min_covar, covariance_type: str) -> torch.Tensor:
     """Raise every eigenvalue (full) / variance (diag) below ``min_covar`` to ``min_covar``.
-    Components already above the floor are returned bit-for-bit unchanged."""
+    Components already above the floor are returned bit-for-bit unchanged.
+
+    ``min_covar`` is a number (an absolute floor, the same in every direction) or a (D,) tensor f of
+    per-feature floors: then the floor is applied in the whitened space, Sigma_w = F^-1/2 Sigma F^-1/2
+    with F = diag(f), whose eigenvalues are raised to 1 before mapping back (Sigma = F^1/2 Sigma_w F^1/2).
+    For "diag" that is ``max(sigma_d^2, f_d)``; for a constant f it is the scalar floor (to rounding)."""
+    if torch.is_tensor(min_covar) and min_covar.dim() == 1:
+        return _floor_covariance_scaled(covars, min_covar, covariance_type)
+    if torch.is_tensor(min_covar):
+        min_covar = float(min_covar)
     if covariance_type == "diag":
         return covars.clamp_min(min_covar)
     covars = 0.5 * (covars + covars.transpose(-1, -2))
@@ -273,10 +282,31 @@ def floor_covariance(covars: torch.Tensor, min_covar: float, covariance_type: st
     return covars
 
 
-def gaussian_mstep(stats: dict, covariance_type: str, min_covar: float):
+def _floor_covariance_scaled(covars: torch.Tensor, floor: torch.Tensor, covariance_type: str) -> torch.Tensor:
+    """:func:`floor_covariance` with per-feature floors ``floor`` (D,): the eigenvalue floor in the space
+    whitened by diag(floor)."""
+    f = floor.to(dtype=covars.dtype, device=covars.device)
+    if covariance_type == "diag":
+        return torch.maximum(covars, f)
+    covars = 0.5 * (covars + covars.transpose(-1, -2))
+    r = f.sqrt()
+    outer = r[:, None] * r[None, :]                       # F^1/2 . F^1/2 elementwise
+    white = covars / outer                                # F^-1/2 Sigma F^-1/2
+    white = 0.5 * (white + white.transpose(-1, -2))
+    evals, evecs = torch.linalg.eigh(white)
+    low = evals.amin(-1) < 1.0
+    if bool(low.any()):
+        fixed = (evecs * evals.clamp_min(1.0).unsqueeze(-2)) @ evecs.transpose(-1, -2)
+        fixed = fixed * outer
+        fixed = 0.5 * (fixed + fixed.transpose(-1, -2))
+        covars = torch.where(low[:, None, None], fixed, covars)
+    return covars
+
+
+def gaussian_mstep(stats: dict, covariance_type: str, min_covar):
     """Maximum-likelihood means and covariances from :func:`gaussian_statistics` (hmmlearn's
     formulas with means_weight = 0, covars_prior = 0, covars_weight = 1), then the ``min_covar``
-    floor. Components with zero mass give non-finite values: the caller re-seeds them."""
+    floor (a number or per-feature floors (D,): :func:`floor_covariance`). Components with zero mass give non-finite values: the caller re-seeds them."""
     post = stats["post"]
     means = stats["obs"] / post[:, None]
     if covariance_type == "full":

@@ -15,15 +15,21 @@ def uniform_segmentation(lengths: torch.Tensor, T: int, K: int) -> torch.Tensor:
     return torch.where(t < lengths[:, None], lab.clamp_max(K - 1), torch.full_like(lab, -1))
 
 
-def global_covariance(x: torch.Tensor, covariance_type: str, min_covar: float) -> torch.Tensor:
+def global_covariance(x: torch.Tensor, covariance_type: str, min_covar) -> torch.Tensor:
     """Covariance (D, D) or variances (D,) of all frames x (M, D), floored (also relative to its
-    scale, so that constant features do not give singular matrices)."""
+    scale, so that constant features do not give singular matrices). ``min_covar``: a number or
+    per-feature floors (D,) (:func:`~torchmove.hmm.emissions.floor_covariance`)."""
     D = x.shape[1]
     xc = x - x.mean(0)
     cov = xc.T @ xc / max(x.shape[0] - 1, 1) if x.shape[0] > 1 else torch.eye(D, dtype=x.dtype,
                                                                              device=x.device)
     scale = float(torch.diagonal(cov).mean()) if D else 1.0
-    floor = max(min_covar, 1e-6 * scale, 1e-12)
+    if torch.is_tensor(min_covar) and min_covar.dim() == 1:
+        floor = min_covar.to(dtype=x.dtype, device=x.device).clamp_min(max(1e-6 * scale, 1e-12))
+        if covariance_type == "diag":
+            return torch.maximum(torch.diagonal(cov), floor).clone()
+        return floor_covariance(cov[None], floor, "full")[0]
+    floor = max(float(min_covar), 1e-6 * scale, 1e-12)
     if covariance_type == "diag":
         return torch.diagonal(cov).clamp_min(floor).clone()
     return floor_covariance(cov[None], floor, "full")[0]

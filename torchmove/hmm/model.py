@@ -94,6 +94,30 @@ def _as_tensor(x, dtype, device, name):
     return x.to(dtype=dtype, device=device)
 
 
+def _check_min_covar(min_covar, D):
+    """A number -> float; a sequence of D numbers (list, array, tensor) -> tuple of floats; else ParameterError."""
+    expect = (f"expected a finite number > 0 or a sequence of {D if D is not None else 'n_features'} finite "
+              f"numbers > 0 (per-feature floors)")
+    if isinstance(min_covar, bool):
+        raise ParameterError(f"min_covar must be a number; got {min_covar!r}; {expect}")
+    if isinstance(min_covar, (int, float, np.integer, np.floating)) or (
+            torch.is_tensor(min_covar) and min_covar.dim() == 0) or (
+            isinstance(min_covar, np.ndarray) and min_covar.ndim == 0):
+        v = float(min_covar)
+        if not (math.isfinite(v) and v > 0):
+            raise ParameterError(f"min_covar must be a finite number > 0; got {min_covar!r}")
+        return v
+    try:
+        arr = np.asarray(min_covar.detach().cpu() if torch.is_tensor(min_covar) else min_covar, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError(f"min_covar = {min_covar!r}; {expect}") from None
+    if arr.ndim != 1 or (D is not None and arr.shape[0] != D):
+        raise ParameterError(f"min_covar has shape {tuple(arr.shape)}; {expect}")
+    if not (np.isfinite(arr).all() and (arr > 0).all()):
+        raise ParameterError(f"min_covar = {arr.tolist()} has a value that is not finite or <= 0; {expect}")
+    return tuple(float(v) for v in arr)
+
+
 class GaussianHMM(nn.Module):
     """Hidden Markov model with Gaussian (or Gaussian-mixture) emissions.
 
@@ -104,21 +128,39 @@ class GaussianHMM(nn.Module):
             "ergodic", or a boolean (K, K) mask of allowed transitions.
         covariance_type: "full" or "diag".
         n_mix: Gaussian components per state.
-        min_covar: floor of covariance eigenvalues (variances for "diag") at every M-step.
+        min_covar: floor of the covariances at every M-step and in the initialisation. A number: an
+            absolute floor on every covariance eigenvalue (variance for "diag"), as hmmlearn's
+            ``min_covar``. A sequence of n_features numbers (a list, array or tensor): per-feature floors
+            f, applied as an eigenvalue floor in the space whitened by diag(f) (Sigma_w = F^-1/2 Sigma
+            F^-1/2, eigenvalues raised to 1, mapped back); for "diag" the variance of feature d is
+            raised to f_d. Equal entries give the scalar floor.
+        min_covar_scale: None (default) or c > 0: a floor that follows each feature's scale, set at
+            ``fit`` to ``f_d = max(c * var_d, min_covar_d)`` with var_d the variance of feature d over
+            all training frames (so c = 0.01 lets no state be narrower than 1 % of the data's variance
+            along any whitened direction); ``min_covar`` stays the absolute lower bound (it matters for
+            features that are constant in the training data). The floor used by the last fit is
+            ``covar_floor_`` ((D,), None before a fit with per-feature floors).
         dtype, device: of the parameters (float64 default; float32 works).
     """
 
     def __init__(self, n_states: int, n_features: int, topology="left-right",
-                 covariance_type: str = "full", n_mix: int = 1, min_covar: float = 1e-6,
-                 dtype=torch.float64, device=None):
+                 covariance_type: str = "full", n_mix: int = 1, min_covar=1e-6,
+                 dtype=torch.float64, device=None, min_covar_scale=None):
         super().__init__()
         for name, v in (("n_states", n_states), ("n_features", n_features), ("n_mix", n_mix)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ParameterError(f"{name} must be an integer >= 1; got {v!r}")
         if covariance_type not in ("full", "diag"):
             raise ParameterError(f"covariance_type {covariance_type!r}; expected 'full' or 'diag'")
-        if not (isinstance(min_covar, (int, float)) and math.isfinite(min_covar) and min_covar > 0):
-            raise ParameterError(f"min_covar must be a finite number > 0; got {min_covar!r}")
+        min_covar = _check_min_covar(min_covar, int(n_features) if isinstance(n_features, (int, np.integer))
+                                     and not isinstance(n_features, bool) else None)
+        if min_covar_scale is not None:
+            if isinstance(min_covar_scale, bool) or not isinstance(min_covar_scale, (int, float, np.floating,
+                                                                                     np.integer)) \
+                    or not (math.isfinite(float(min_covar_scale)) and float(min_covar_scale) > 0):
+                raise ParameterError(f"min_covar_scale must be None or a finite number > 0 (the floor as a "
+                                     f"fraction of each feature's variance); got {min_covar_scale!r}")
+            min_covar_scale = float(min_covar_scale)
         if dtype in (torch.float16, torch.bfloat16):
             raise ParameterError(f"dtype {dtype} is not supported (its range and precision are too small "
                                  f"for HMM inference); expected torch.float32 or torch.float64")
@@ -132,7 +174,10 @@ class GaussianHMM(nn.Module):
                 f"and covariances); expected at most {_MAX_PARAMETERS:,}")
         self._K, self._D, self._M = K, D, Mx
         self.covariance_type = covariance_type
-        self.min_covar = float(min_covar)
+        self.min_covar = min_covar            # float, or a tuple of D floats (per-feature floors)
+        self.min_covar_scale = min_covar_scale
+        self.covar_floor_: Optional[torch.Tensor] = None
+        self._active_floor = None             # the floor the running fit uses (float or (D,) tensor)
         self.topology = topology if isinstance(topology, str) else "mask"
         mask, start = topology_masks(topology, K, device=device)
         self.register_buffer("transmat_mask", mask.clone())
@@ -181,16 +226,20 @@ class GaussianHMM(nn.Module):
     def extra_repr(self) -> str:
         return (f"n_states={self._K}, n_features={self._D}, topology={self.topology!r}, "
                 f"covariance_type={self.covariance_type!r}, n_mix={self._M}, "
-                f"min_covar={self.min_covar}")
+                f"min_covar={self.min_covar}"
+                + (f", min_covar_scale={self.min_covar_scale}" if self.min_covar_scale is not None else ""))
 
     def config(self) -> dict:
         """JSON-serialisable constructor arguments: ``GaussianHMM(**hmm.config())`` followed by
         ``load_state_dict(hmm.state_dict())`` rebuilds the model bit-exactly. (The state_dict holds
         tensors only, so it can go to safetensors as well as ``torch.save``.)"""
         topo = self.topology if self.topology != "mask" else self.transmat_mask.tolist()
-        return {"n_states": self._K, "n_features": self._D, "topology": topo,
-                "covariance_type": self.covariance_type, "n_mix": self._M,
-                "min_covar": self.min_covar}
+        cfg = {"n_states": self._K, "n_features": self._D, "topology": topo,
+               "covariance_type": self.covariance_type, "n_mix": self._M,
+               "min_covar": self.min_covar if isinstance(self.min_covar, float) else list(self.min_covar)}
+        if self.min_covar_scale is not None:
+            cfg["min_covar_scale"] = self.min_covar_scale
+        return cfg
 
     # ------------------------------------------------------------------------------------------
     # hmmlearn-named parameters
@@ -746,6 +795,7 @@ class GaussianHMM(nn.Module):
         work.monitor_ = None
         xt, L, valid, _ = work._prepare(obs.to(torch.float64), lengths)
         require_finite(xt.permute(2, 0, 1), "obs")
+        work._active_floor = work._resolve_floor(xt, valid)
         n_frames = int(L.sum())
         if n_frames < self._K * self._M:
             raise ShapeError(f"fit got {n_frames} frames for {self._K} states x {self._M} "
@@ -768,6 +818,8 @@ class GaussianHMM(nn.Module):
             for name, p in self.named_parameters():
                 p.copy_(dict(cand.named_parameters())[name].to(p.dtype))
         self.monitor_ = mon
+        fl = work._active_floor
+        self.covar_floor_ = fl.to(dtype=self.dtype, device=self.device).clone() if torch.is_tensor(fl) else None
         self.n_iter_ = mon.iter
         self.converged_ = mon.converged_by_tol
         return self
@@ -835,7 +887,7 @@ class GaussianHMM(nn.Module):
         newA = torch.where(rows > 0, newA, old)
         self.log_transmat.copy_(newA.log())
         # emissions
-        means, covars, ok = gaussian_mstep(st, self.covariance_type, self.min_covar)
+        means, covars, ok = gaussian_mstep(st, self.covariance_type, self._floor())
         post = st["post"]
         dead = (~ok) | (post < 1e-6)
         if Mx > 1:
@@ -849,6 +901,26 @@ class GaussianHMM(nn.Module):
             mon.reseeded.append(it)
         self.means.copy_(means.reshape(self.means.shape))
         self.covars.copy_(covars.reshape(self.covars.shape))
+
+    def _floor(self):
+        """The covariance floor of the running fit: a float (absolute) or per-feature floors (D,)."""
+        if self._active_floor is not None:
+            return self._active_floor
+        if isinstance(self.min_covar, float) and self.min_covar_scale is None:
+            return self.min_covar
+        return torch.tensor(self.min_covar, dtype=torch.float64).expand(self._D).to(self.device)
+
+    def _resolve_floor(self, xt, valid):
+        """The floor a fit on x (T, D, N) (valid (T, N)) uses: ``min_covar`` as given (the default scalar
+        path, bit-for-bit), or per-feature floors max(min_covar_scale * var_d, min_covar_d)."""
+        if self.min_covar_scale is None:
+            if isinstance(self.min_covar, float):
+                return self.min_covar
+            return torch.tensor(self.min_covar, dtype=xt.dtype, device=xt.device)
+        x = xt.permute(0, 2, 1)[valid]                       # (M, D) frames
+        var = x.var(0) if x.shape[0] > 1 else torch.zeros(self._D, dtype=xt.dtype, device=xt.device)
+        base = torch.as_tensor(self.min_covar, dtype=xt.dtype, device=xt.device).expand(self._D)
+        return torch.maximum(self.min_covar_scale * var, base)
 
     def _revive_transitions(self, dead_states):
         """Give re-seeded states back some probability of being entered (else EM could never use
@@ -876,7 +948,7 @@ class GaussianHMM(nn.Module):
         worst = st["logB"].amax(1).reshape(-1).masked_fill(~v, float("inf"))
         idx = dead.nonzero().flatten()
         order = worst.argsort()[: idx.numel()]
-        G = global_covariance(x[v], self.covariance_type, self.min_covar)
+        G = global_covariance(x[v], self.covariance_type, self._floor())
         means = means.clone()
         covars = covars.clone()
         means[idx] = x[order]
@@ -892,7 +964,7 @@ class GaussianHMM(nn.Module):
         v = valid.reshape(-1)
         xv = x[v]
         ctype = self.covariance_type
-        G = global_covariance(xv, ctype, self.min_covar)
+        G = global_covariance(xv, ctype, self._floor())
         mask, smask = self.transmat_mask, self.startprob_mask
         if is_left_to_right(mask) and K > 1:
             # two starting segmentations, each refined by segmental k-means; keep the better:
@@ -921,7 +993,7 @@ class GaussianHMM(nn.Module):
             self._set_from_labels(lab, valid, means, covars, mask, smask)
         else:
             labels, _ = kmeans(xv, K, generator=gen)
-            means, covars, n = gaussians_from_labels(xv, labels, K, ctype, self.min_covar, G)
+            means, covars, n = gaussians_from_labels(xv, labels, K, ctype, self._floor(), G)
             with torch.no_grad():
                 sp = smask.double() / smask.sum()
                 A = mask.double() / mask.sum(1, keepdim=True)
@@ -944,7 +1016,7 @@ class GaussianHMM(nn.Module):
         prev = None
         means = None
         for _ in range(n_rounds):
-            means, covars, n = gaussians_from_labels(x, lab.reshape(-1), K, ctype, self.min_covar,
+            means, covars, n = gaussians_from_labels(x, lab.reshape(-1), K, ctype, self._floor(),
                                                      G, old_means=means)
             self._set_from_labels(lab, valid, means, covars, mask, smask)
             if prev is not None and bool((prev == lab).all()):
@@ -987,7 +1059,7 @@ class GaussianHMM(nn.Module):
             xs = x[labels == k]
             if xs.shape[0] >= Mx:
                 lab, _ = kmeans(xs, Mx, generator=gen)
-                m, c, _ = gaussians_from_labels(xs, lab, Mx, ctype, self.min_covar, covars[k])
+                m, c, _ = gaussians_from_labels(xs, lab, Mx, ctype, self._floor(), covars[k])
             else:
                 m = means[k].expand(Mx, D).clone()
                 c = covars[k].expand(Mx, *covars.shape[1:]).clone()
@@ -1041,12 +1113,16 @@ class GaussianHMM(nn.Module):
     def to_hmmlearn(self):
         """An hmmlearn model with the same parameters (hmmlearn must be installed). Its EM priors are
         switched off (covars_prior=0, covars_weight=1, means_weight=0) so that its ``fit`` matches
-        this model's (except the min_covar floor and state re-seeding, which hmmlearn lacks)."""
+        this model's (except the min_covar floor and state re-seeding, which hmmlearn lacks). hmmlearn's
+        ``min_covar`` is one number: a model with per-feature floors (``min_covar`` a sequence, or
+        ``min_covar_scale``) passes the smallest floor (of ``covar_floor_`` after a fit)."""
         try:
             from hmmlearn import hmm as hl
         except ImportError as e:  # pragma: no cover
             raise IncompatibleError("to_hmmlearn needs hmmlearn (pip install hmmlearn)") from e
-        kw = dict(covariance_type=self.covariance_type, min_covar=self.min_covar,
+        fl = self.covar_floor_ if self.covar_floor_ is not None else self.min_covar
+        mc = float(min(fl.tolist() if torch.is_tensor(fl) else fl)) if not isinstance(fl, float) else fl
+        kw = dict(covariance_type=self.covariance_type, min_covar=mc,
                   init_params="", means_prior=0.0, means_weight=0.0, n_iter=10)
         if self._M == 1:
             m = hl.GaussianHMM(self._K, covars_prior=0.0, covars_weight=1.0, **kw)
