@@ -22,7 +22,10 @@ Methods:
   ``torchmove.prior.prediction_box_margin`` instead of generate's delta = 0.3 (measured worse:
   docs/predict_humans_box.md). ``--hmm-floor cv``: ours' HMM covariance floor chosen per fold by cross-validated
   log-likelihood of the training takes (``torchmove.prior.select_hmm_min_covar``; a number: that floor; the
-  paper column keeps 0.05); ``--retime demos|promp``: also the columns "ours rt" / "paper rt", the same
+  paper column keeps 0.05); ``--hmm-floor-scale c``: ours' HMM floor relative to each feature's variance over the
+  training frames (``GaussianHMM(min_covar_scale=c)``, an eigenvalue floor in the whitened space, never below
+  ``--hmm-floor-min``, default 1e-4; ``cv``: c chosen per fold among ``--hmm-floor-scales`` by the same
+  cross-validated log-likelihood; measured on letter S: docs/predict_humans_S.md section 5); ``--retime demos|promp``: also the columns "ours rt" / "paper rt", the same
   movements re-timed to the training takes' average pace or the ProMP mean's
   (``torchmove.prior.retime_to_demonstrations``; measured on letter S: docs/predict_humans_S.md). (0, 0, 0) is
   the paper's objective;
