@@ -1,6 +1,7 @@
 """``torchmove.prior.select_hmm_min_covar`` with relative floors (``min_covar_scale``) among its candidates."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -62,3 +63,22 @@ def test_bad_relative_candidates_are_refused(setup, bad):
     _, robot, prim = setup
     with pytest.raises(ParameterError, match="candidates"):
         select_hmm_min_covar(prim, robot, candidates=bad)
+
+
+def test_per_feature_floor_survives_save_load_and_relearn(setup, tmp_path):
+    from torchmove.prior import _learn_settings
+    demos, robot, _ = setup
+    fl = [1e-3, 2e-3, 3e-3, 0.05, 0.06, 0.07]
+    prim = tm.MovementPrimitive.learn(demos, robot, n_states=3, n_components=3, M=40, hmm_kwargs={"min_covar": fl})
+    assert prim.hmm.min_covar == tuple(fl) and torch.equal(prim.hmm.covar_floor_, torch.tensor(fl, dtype=F64))
+    back = tm.MovementPrimitive.load(prim.save(tmp_path / "p"))
+    assert back.hmm.min_covar == tuple(fl)
+    # an array works as well as a list (the saved metadata holds it as a list)
+    arr = tm.MovementPrimitive.learn(demos, robot, n_states=3, n_components=3, M=40, hmm_kwargs={"min_covar": np.array(fl)})
+    assert tm.MovementPrimitive.load(arr.save(tmp_path / "a")).hmm.min_covar == tuple(fl)
+    assert _learn_settings(back)["hmm_kwargs"]["min_covar"] == fl
+    best, scores, _ = select_hmm_min_covar(back, robot, candidates=[{"min_covar_scale": 0.1}])
+    assert best.hmm.min_covar == tuple(fl) and best.hmm.min_covar_scale == 0.1
+    feats = robot.task_features(best.demonstrations.to(F64), best.duration).to(F64)
+    assert torch.allclose(best.hmm.covar_floor_, torch.maximum(0.1 * feats.reshape(-1, 6).var(0),
+                                                               torch.tensor(fl, dtype=F64)), rtol=1e-10)

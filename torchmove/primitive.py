@@ -479,7 +479,7 @@ class MovementPrimitive(nn.Module):
                            if isinstance(v, (int, float, str, bool, type(None)))},
         }
         hmm_config = {"n_states": int(n_states), "n_features": int(feats.shape[-1]), "topology": topo_cfg,
-                      **{k: v for k, v in ctor.items()}}
+                      **{k: hmm.config().get(k, v) for k, v in ctor.items()}}   # JSON values (per-feature floors as lists)
         prim = cls(basis, hmm, list(robot.joint_names), M, dur, training_log_likelihood=train_ll.detach(),
                    mean_log_likelihood=mean_ll.detach(), demonstrator=robot,
                    demonstrator_record=_robot_record(robot), info=info, hmm_config=hmm_config,

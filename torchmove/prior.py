@@ -558,6 +558,10 @@ def _learn_settings(primitive: Any) -> dict:
     kw = {"n_states": int(info["n_states"]), "topology": topo, "M": int(primitive.M),
           "hmm_kwargs": dict(info.get("hmm_kwargs") or {}), "degree": info.get("degree", "auto"),
           "fit_tol": float(info.get("fit_tol", 1e-3))}
+    hcfg = getattr(primitive, "hmm_config", None) or {}
+    for k in ("min_covar", "min_covar_scale"):   # per-feature floors (lists) are not in info's scalar record
+        if k not in kw["hmm_kwargs"] and hcfg.get(k) is not None:
+            kw["hmm_kwargs"][k] = hcfg[k]
     if info.get("n_components") is not None:
         kw["n_components"] = int(info["n_components"])
         if info.get("variance") is not None:
