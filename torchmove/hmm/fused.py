@@ -66,21 +66,10 @@ class _FusedLogProb(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, lengths, params, eager):
-        ext = _ext.get()
-        means, U, const, pi, A = params
-        dt = x.dtype
-        consts = (_exp_floor(dt), _underflow_threshold(dt))
-        if ctx.needs_input_grad[0]:
-            ln, flag, gx = ext.hmm_forward_grad(x, lengths, means, U, const, pi, A, *consts)
-        else:
-            (ln, flag), gx = ext.hmm_forward(x, lengths, means, U, const, pi, A, *consts), None
-        bad = flag.bool()
-        idx = bad.nonzero().squeeze(-1) if bool(bad.any()) else None
-        if idx is not None and dt == torch.float32:
-            idx = _retry_in_float64(ext, x, lengths, params, idx, ln, gx)
+        ln, gx, idx = _kernel_pass(x, lengths, params, ctx.needs_input_grad[0])
         if idx is not None:
             with torch.no_grad():
-                ln[idx] = eager(idx).to(dt)
+                ln[idx] = eager(idx).to(x.dtype)
         ctx.idx, ctx.eager = idx, eager
         if gx is not None:
             # saved (not a ctx attribute) so that autograd drops it after the backward: the engine can
@@ -104,6 +93,24 @@ class _FusedLogProb(torch.autograd.Function):
             gx = gx.clone() if gx is gx0 else gx
             gx[idx] = gs.to(gx.dtype)
         return gx, None, None, None
+
+
+def _kernel_pass(x, lengths, params, grad: bool):
+    """(log P (N,), its gradient (N, T, D) or None, the flagged sequences' indices or None) of x by the kernel
+    in one pass (``grad``: with the gradient); in float32 the flagged sequences are first evaluated again by
+    the float64 kernel (:func:`_retry_in_float64`), so the indices returned are those left for the eager path."""
+    ext = _ext.get()
+    dt = x.dtype
+    consts = (_exp_floor(dt), _underflow_threshold(dt))
+    if grad:
+        ln, flag, gx = ext.hmm_forward_grad(x, lengths, *params, *consts)
+    else:
+        (ln, flag), gx = ext.hmm_forward(x, lengths, *params, *consts), None
+    bad = flag.bool()
+    idx = bad.nonzero().squeeze(-1) if bool(bad.any()) else None
+    if idx is not None and dt == torch.float32:
+        idx = _retry_in_float64(ext, x, lengths, params, idx, ln, gx)
+    return ln, gx, idx
 
 
 def _retry_in_float64(ext, x, lengths, params, idx, ln, gx):
@@ -153,21 +160,14 @@ def value_and_grad_fused(x: torch.Tensor, lengths: torch.Tensor, params: tuple, 
     gradient 1, including the flagged sequences (float32: the float64 kernel first; then ``eager(idx, xs)``
     differentiated by autograd on that subset). ``params``: :func:`kernel_params` in x's dtype; ``lengths``
     (N,) long, contiguous. The gradient past a sequence's length is not written."""
-    ext = _ext.get()
-    dt = x.dtype
-    ln, flag, gx = ext.hmm_forward_grad(x, lengths, *params, _exp_floor(dt), _underflow_threshold(dt))
-    bad = flag.bool()
-    if bool(bad.any()):
-        idx = bad.nonzero().squeeze(-1)
-        if dt == torch.float32:
-            idx = _retry_in_float64(ext, x, lengths, params, idx, ln, gx)
-        if idx is not None:
-            with torch.enable_grad():
-                xs = x[idx].detach().requires_grad_(True)
-                ll = eager(idx, xs)
-                (gs,) = torch.autograd.grad(ll.sum(), xs)
-            ln[idx] = ll.detach().to(dt)
-            gx[idx] = gs.to(dt)
+    ln, gx, idx = _kernel_pass(x, lengths, params, True)
+    if idx is not None:
+        with torch.enable_grad():
+            xs = x[idx].detach().requires_grad_(True)
+            ll = eager(idx, xs)
+            (gs,) = torch.autograd.grad(ll.sum(), xs)
+        ln[idx] = ll.detach().to(x.dtype)
+        gx[idx] = gs.to(x.dtype)
     return ln, gx
 
 

@@ -553,28 +553,29 @@ class GaussianHMM(nn.Module):
     def _log_prob_fused(self, xf, lengths):
         """Inference-only log_prob of x (N, T, D): emissions computed step by step inside the
         recursion, straight from the user layout."""
-        D = self._D
-        covars = self.covars.reshape(-1, D, D) if self.covariance_type == "full" \
-            else self.covars.reshape(-1, D)
-        U, const = precision_cholesky(covars, self.covariance_type)
-        means = self.means.reshape(-1, D)
+        means, U, const, lp, lA = self._kernel_model()
         step = gaussian_log_density_stepper_natural(xf, means, U, const)
-        lp, lA = self.log_params()
 
         def full(idx):
             return gaussian_log_density(inf.transpose_to_internal(xf[idx]), means, U, const)
         return inf.log_normalizer_stepped(lp, lA, step, xf.shape[1], self._K, lengths, full)
 
-    def _log_prob_kernel(self, xf, lengths):
-        """log P (N,) of x (N, T, D) (any strides) by the fused C++ kernel, differentiable w.r.t. x
-        (the parameters are constants here); sequences the kernel flags go through the eager path."""
+    def _kernel_model(self):
+        """(means (K, D), U (K, D, D), const (K,), log startprob, log transmat), detached, in the model's dtype:
+        what the fused kernel and its eager fallback evaluate."""
         D = self._D
         with torch.no_grad():
             covars = self.covars.reshape(-1, D, D) if self.covariance_type == "full" \
                 else self.covars.reshape(-1, D)
             U, const = precision_cholesky(covars, self.covariance_type)
-            means = self.means.detach().reshape(-1, D)
             lp, lA = (t.detach() for t in self.log_params())
+            return self.means.detach().reshape(-1, D), U, const, lp, lA
+
+    @staticmethod
+    def _eager_path(xf, lengths, means, U, const, log_params):
+        """``eager(idx, xs=None)``: the eager log P of the sequences idx of xf (N, T, D) (of xs when given,
+        differentiably): what the kernel's flagged sequences are recomputed by. ``log_params()`` gives the
+        (log startprob, log transmat) it uses."""
         T = xf.shape[1]
 
         def eager(idx, xs=None):
@@ -582,8 +583,15 @@ class GaussianHMM(nn.Module):
             li = lengths[idx]
             if bool((li < T).any()):
                 xt = xt.masked_fill(~inf.valid_mask(li, T).unsqueeze(1), 0.0)
-            logB = gaussian_log_density(xt, means, U, const)
-            return inf.forward_time_major(lp, lA, logB, li)
+            lp, lA = log_params()
+            return inf.forward_time_major(lp, lA, gaussian_log_density(xt, means, U, const), li)
+        return eager
+
+    def _log_prob_kernel(self, xf, lengths):
+        """log P (N,) of x (N, T, D) (any strides) by the fused C++ kernel, differentiable w.r.t. x
+        (the parameters are constants here); sequences the kernel flags go through the eager path."""
+        means, U, const, lp, lA = self._kernel_model()
+        eager = self._eager_path(xf, lengths, means, U, const, lambda: (lp, lA))
         return _fused.log_prob_fused(xf, lengths, means, U, const, lp.exp(), lA.exp(), eager)
 
     def kernel_params(self, dtype: Optional[torch.dtype] = None):
@@ -592,14 +600,8 @@ class GaussianHMM(nn.Module):
         current values: prepare again after they change."""
         if self._M != 1:
             return None
-        D = self._D
-        with torch.no_grad():
-            covars = self.covars.reshape(-1, D, D) if self.covariance_type == "full" \
-                else self.covars.reshape(-1, D)
-            U, const = precision_cholesky(covars, self.covariance_type)
-            lp, lA = (t.detach() for t in self.log_params())
-            return _fused.kernel_params(self.means.detach().reshape(-1, D), U, const, lp.exp(), lA.exp(),
-                                        dtype or self.dtype)
+        means, U, const, lp, lA = self._kernel_model()
+        return _fused.kernel_params(means, U, const, lp.exp(), lA.exp(), dtype or self.dtype)
 
     def value_and_grad_time_major(self, xt: torch.Tensor, lengths: torch.Tensor, params=None):
         """(log P (N,), d log P / d xt (T, D, N)) of observations xt (T, D, N) (the internal layout, as
@@ -612,16 +614,10 @@ class GaussianHMM(nn.Module):
             return None
         params = self.kernel_params(xt.dtype) if params is None else params
         xf = xt.permute(2, 0, 1)
-        T = xf.shape[1]
-        means, U, const = params[0], params[1], params[2]
-
-        def eager(idx, xs):   # the flagged sequences (rare), as _log_prob_kernel's eager path
-            lp, lA = (t.detach().to(xs.dtype) for t in self.log_params())
-            xi = inf.transpose_to_internal(xs)
-            li = lengths[idx]
-            if bool((li < T).any()):
-                xi = xi.masked_fill(~inf.valid_mask(li, T).unsqueeze(1), 0.0)
-            return inf.forward_time_major(lp, lA, gaussian_log_density(xi, means, U, const), li)
+        dt = xt.dtype
+        # the flagged sequences (rare): the log parameters only computed then
+        eager = self._eager_path(xf, lengths, params[0], params[1], params[2],
+                                 lambda: tuple(t.detach().to(dt) for t in self.log_params()))
         ln, gx = _fused.value_and_grad_fused(xf, lengths.contiguous(), params, eager)
         return ln, gx.permute(1, 2, 0)
 

@@ -517,10 +517,7 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None, kern=None)
             gobj = problem.grad_u_T(gqT).reshape(A, n)
             total, gt, viol = kern.qn_eval_penalty(qT, gqT, obj.detach(), gobj, idx, wa, pen.nu, pen.nu_any,
                                                    problem.low, problem.high, problem.D)
-        if hand is not None:
-            hv, hg, hviol = hand.evaluate(ut, idx, wa)
-            total, gt, viol = total + hv, gt + hg, torch.maximum(viol, hviol)
-        return obj.detach(), gobj, total, gt, viol
+        return obj.detach(), gobj, total, gt, viol   # (the kernel loop never runs with a hand term)
     if fused is not None:   # the fused batch-last objective (layout (J, M, A), no autograd graph)
         with torch.no_grad():
             qT = problem.q_T(ut, idx)
