@@ -44,6 +44,8 @@ def compare(label, prim, robot, qs, qg, lim):
     print(f"\n## {label}: B = {qs.shape[0]}, {str(qs.dtype)[6:]}")
     print("| method | s | ms / request | steps / request: mean | median | 95 % | max | feasible |")
     print("|---|---|---|---|---|---|---|---|")
+    for method in ("quasi-newton", "adam"):   # warm-up (lazy extension loads, first-call costs) off the clock
+        run(prim, robot, qs[:20], qg[:20], lim if lim is None or lim.dim() < 3 else lim[:20], method)
     for method in ("quasi-newton", "adam"):
         r, dt = run(prim, robot, qs, qg, lim, method)
         res[method] = (r, dt)
