@@ -30,6 +30,13 @@ Methods:
   (``torchmove.prior.retime_to_demonstrations``; measured on letter S: docs/predict_humans_S.md). (0, 0, 0) is
   the paper's objective;
   large velocity / acceleration / weight reproduce MAV / MAA / the ProMP mean;
+* ours occ (``--occupancy c``) — the duration-aware score (``torchmove.occupancy.generate_with_occupancy``: the HMM's
+  emission densities weighted per instant by the training takes' mean state occupancy, so the movement keeps the
+  demonstrators' pace) + the weight prior (``prior=prim.weight_prior()``, weight 1), with an HMM whose floor is c times
+  each feature's variance over the training frames (``min_covar_scale=c``, never below ``--hmm-floor-min``);
+* ours paced (``--paced a``) — the paper's HMM (the benchmark's floor) with the training takes' state occupancy as a
+  per-instant state prior of strength a in the forward algorithm (``generate_with_occupancy(strength=a)``), no
+  weight prior;
 * paper — ``tm.generate`` with the paper's objective alone (the HMM likelihood; what "ours" was before);
 * eq. 4 interpolation, MV, MA, MAV, MAA (tm.baselines), ProMP (the Gaussian of the training weights
   conditioned on start and goal: torchmove.prior.conditioned_weights), MAP(w) for fixed prior weights w
@@ -56,6 +63,7 @@ import torch
 
 import torchmove as tm
 from torchmove import baselines
+from torchmove.occupancy import generate_with_occupancy
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
 from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
                              HMM_MIN_COVAR_CANDIDATES, leave_one_out_hmms, leave_one_out_primitives,
@@ -76,6 +84,8 @@ HMM_FLOORS = HMM_MIN_COVAR_CANDIDATES   # the floors --hmm-floor cv compares
 HMM_FLOOR_SCALE = None   # --hmm-floor-scale: ours' HMM floor relative to each feature's variance (a number or "cv")
 HMM_FLOOR_MIN = 1e-4   # --hmm-floor-min: the absolute lower bound that goes with --hmm-floor-scale
 HMM_FLOOR_SCALES = (0.01, 0.02, 0.05, 0.1, 0.2)   # the scales --hmm-floor-scale cv compares
+PACED = None   # --paced a: also "ours paced" (torchmove.occupancy, strength a, the benchmark's HMM, no prior)
+OCCUPANCY = None   # --occupancy c: also "ours occ" (torchmove.occupancy, HMM floor relative c)
 RETIME = None   # --retime: also the columns "ours rt" / "paper rt" (re-timed to the training takes' pace)
 BOX = "0.3"   # --box: ours' weight box, "loo" (torchmove.prior.prediction_box_margin) or a fixed delta ("0.3")
 
@@ -212,6 +222,14 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
             prim.basis.trajectory(conditioned_weights(prim.basis, prior, qs, qg)).detach()   # "promp": its pace
         for k in ("ours", "paper"):
             preds[f"{k} rt"] = retime_to_demonstrations(robot, preds[k].detach()[None], ref)[0]
+    if OCCUPANCY is not None:   # the duration-aware score (torchmove.occupancy) + the weight prior, relative HMM floor
+        occ_prim = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4,
+                                              hmm_kwargs={**HMM_KW, "min_covar": HMM_FLOOR_MIN,
+                                                          "min_covar_scale": float(OCCUPANCY)})
+        preds["ours occ"] = generate_with_occupancy(occ_prim, robot, qs, qg, joint_limits=lim,
+                                                    prior=occ_prim.weight_prior(), prior_weight=1.0).q[0]
+    if PACED is not None:   # the paper's HMM with the demonstrations' occupancy as a state prior (torchmove.occupancy)
+        preds["ours paced"] = generate_with_occupancy(prim, robot, qs, qg, joint_limits=lim, strength=PACED).q[0]
     preds["eq4"] = baselines.interpolate(prim, robot, qs, qg, joint_limits=lim).q[0]
     for name, fn in baselines.CRITERIA.items():
         preds[name] = fn(prim, robot, qs, qg, joint_limits=lim).q[0]
@@ -250,7 +268,7 @@ def one_fold(args) -> dict:
     print(f"{name} fold {i}: {rec['seconds']:.0f} s, chosen {_fmt(sel)}, floor {extra['hmm_floor']:g}"
           + (f" scale {extra['hmm_floor_scale']:g}" if "hmm_floor_scale" in extra else "") + f", delta {delta:.2f}, hand ours {e['ours']['hand']:.4f} "
           + (f"(re-timed {e['ours rt']['hand']:.4f}) " if "ours rt" in e else "")
-          + f"best baseline {min(v['hand'] for k, v in e.items() if k != 'ours' and not k.endswith(' rt')):.4f}",
+          + f"best baseline {min(v['hand'] for k, v in e.items() if not k.startswith('ours') and not k.endswith(' rt')):.4f}",
           file=sys.stderr, flush=True)
     return rec
 
@@ -380,21 +398,29 @@ def summary(results: dict) -> str:
              "training set; paper = the HMM objective alone. Full tables: [predict_humans.md](predict_humans.md).", ""]
     if partial:
         lines += ["**Partial run**: N folds of 10 per set finished on the loaded machine; see predict_humans.md.", ""]
-    lines += ["| set | N | ours | paper | best other (same time) | ours, DTW | paper, DTW | best other, DTW | ours chose |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    first = next(iter(results.values()))["median"]
+    variants = [m for m in first if m.startswith("ours ") and not m.endswith(" rt")]   # --occupancy / --paced columns
+    lines += ["| set | N | ours | paper | " + "".join(f"{v} | " for v in variants) + "best other (same time) | ours, DTW | "
+              "paper, DTW | best other, DTW | ours chose |", "|---|---|---|---|" + "---|" * len(variants) + "---|---|---|---|---|"]
     for n, r in results.items():
         med = r["median"]
-        others = [m for m in med if m not in ("ours", "paper") and not m.startswith("MAP(") and not m.endswith(" rt")]
+        others = [m for m in med if m not in ("ours", "paper") and not m.startswith(("MAP(", "ours ")) and not m.endswith(" rt")]
         bo = min(others, key=lambda m: med[m]["hand"])
         ba = min(others, key=lambda m: med[m]["hand_aligned"])
         chosen: dict = {}
         for c in r.get("prior_weights", []):
             chosen[_fmt(c)] = chosen.get(_fmt(c), 0) + 1
         lines.append(f"| {n} | {r['n']} | {med['ours']['hand']:.4f} | {med['paper']['hand']:.4f} | "
-                     f"{bo} {med[bo]['hand']:.4f} | {med['ours']['hand_aligned']:.4f} | {med['paper']['hand_aligned']:.4f} | "
+                     + "".join(f"{med[v]['hand']:.4f} | " for v in variants) + f"{bo} {med[bo]['hand']:.4f} | {med['ours']['hand_aligned']:.4f} | {med['paper']['hand_aligned']:.4f} | "
                      f"{ba} {med[ba]['hand_aligned']:.4f} | " + ", ".join(f"{k} x{v}" for k, v in chosen.items()) + " |")
     lines += ["", "(weight, velocity, acceleration) of `trajectory_prior`: (0, 0, 0) the paper's objective, (10, 0, 0) MAP, "
-              "(1000, 0, 0) ~ the ProMP mean, (0, 1000, 0) ~ MAV, (0, 0, 1000) ~ MAA.", MARK[1]]
+              "(1000, 0, 0) ~ the ProMP mean, (0, 1000, 0) ~ MAV, (0, 0, 1000) ~ MAA."]
+    if variants:
+        lines += ["", "ours occ: the duration-aware score (`torchmove.occupancy`, the training takes' state occupancy per instant) "
+                  "+ the weight prior, HMM floor relative to each feature's variance; ours paced: the paper's HMM with that "
+                  "occupancy as a state prior in the forward algorithm (`generate_with_occupancy(strength=...)`). Options, "
+                  "not the default: [predict_humans_S.md](predict_humans_S.md) section 6."]
+    lines += [MARK[1]]
     return "\n".join(lines)
 
 
@@ -472,6 +498,12 @@ def main(argv=None) -> None:
     ap.add_argument("--retime", default=None, choices=("demos", "promp"), help="also 'ours rt' and 'paper rt': the same "
                     "movements re-timed (torchmove.prior.retime_to_demonstrations) to the training takes' average pace "
                     "('demos') or to the ProMP conditioned mean's ('promp')")
+    ap.add_argument("--occupancy", default=None, help="also 'ours occ': the duration-aware score "
+                    "(torchmove.occupancy.generate_with_occupancy, the demonstrations' state occupancy) + the weight "
+                    "prior, with an HMM whose floor is this fraction of each feature's variance (e.g. 0.02)")
+    ap.add_argument("--paced", default=None, help="also 'ours paced': the paper's HMM with the training takes' state "
+                    "occupancy as a per-instant state prior of this strength (torchmove.occupancy, strength=a; e.g. 1), "
+                    "no weight prior")
     ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
@@ -481,9 +513,9 @@ def main(argv=None) -> None:
         res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
         global MAX_FOLDS, NESTED, CANDIDATES, COMMAND, BOX, FOLD_START, HMM_FLOOR, HMM_FLOORS, RETIME
-        global HMM_FLOOR_SCALE, HMM_FLOOR_MIN, HMM_FLOOR_SCALES
+        global HMM_FLOOR_SCALE, HMM_FLOOR_MIN, HMM_FLOOR_SCALES, OCCUPANCY, PACED
         if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.hmm_floor != "0.05" or a.hmm_floors or a.retime
-                             or a.hmm_floor_scale or a.out != str(REPO / "docs" / "predict_humans.md")):
+                             or a.hmm_floor_scale or a.occupancy or a.paced or a.out != str(REPO / "docs" / "predict_humans.md")):
             COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans " + " ".join(
                 f"'{x}'" if ";" in x or " " in x else x for x in sys.argv[1:])
         MAX_FOLDS = a.folds
@@ -520,6 +552,20 @@ def main(argv=None) -> None:
             except ValueError:
                 ap.error(f"--hmm-floor-scales {a.hmm_floor_scales!r}: expected comma-separated numbers > 0")
         RETIME = a.retime
+        if a.occupancy is not None:
+            try:
+                if not float(a.occupancy) > 0:
+                    raise ValueError
+            except ValueError:
+                ap.error(f"--occupancy {a.occupancy!r}: expected a number > 0 (the HMM floor relative to each feature's variance)")
+            OCCUPANCY = float(a.occupancy)
+        if a.paced is not None:
+            try:
+                if not (float(a.paced) > 0 and np.isfinite(float(a.paced))):
+                    raise ValueError
+            except ValueError:
+                ap.error(f"--paced {a.paced!r}: expected a finite number > 0 (the occupancy prior's strength)")
+            PACED = float(a.paced)
         if a.hmm_floors:
             try:
                 HMM_FLOORS = tuple(float(x) for x in a.hmm_floors.split(",") if x.strip())

@@ -25,7 +25,7 @@ _LAZY = {
     "match_boundary": ("torchmove.retarget", "match_boundary"),
 }
 _SUBMODULES = {"hmm", "robots", "data", "baselines", "lightning", "errors", "kinematics", "basis",
-               "primitive", "generation", "plotting", "cli", "retarget", "prior", "defaults", "typicality"}
+               "primitive", "generation", "plotting", "cli", "retarget", "prior", "defaults", "typicality", "occupancy"}
 
 __all__ = sorted(list(_LAZY) + list(_SUBMODULES))
 
