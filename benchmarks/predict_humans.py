@@ -87,6 +87,7 @@ HMM_FLOOR_SCALES = (0.01, 0.02, 0.05, 0.1, 0.2)   # the scales --hmm-floor-scale
 PACED = None   # --paced a: also "ours paced" (torchmove.occupancy, strength a, the benchmark's HMM, no prior)
 OCCUPANCY = None   # --occupancy c: also "ours occ" (torchmove.occupancy, HMM floor relative c)
 RETIME = None   # --retime: also the columns "ours rt" / "paper rt" (re-timed to the training takes' pace)
+ALL_TAKES = False   # --all-takes: the letters with every pbdlib take (S 15, Z 11), not the first 10
 BOX = "0.3"   # --box: ours' weight box, "loo" (torchmove.prior.prediction_box_margin) or a fixed delta ("0.3")
 
 
@@ -124,8 +125,9 @@ def sets(quick: bool):
         out["DHP19 raises (S1_1_2)"] = (dhp19("S1_1_2"), 5)
         out["DHP19 curls (S1_1_6)"] = (dhp19("S1_1_6"), 5)
     if (DATA / "pbdlib_2Dletters" / "S.mat").is_file():
-        out["letter S"] = (letter("S")[:10], 7)
-        out["letter Z"] = (letter("Z")[:10], 7)
+        n = None if ALL_TAKES else 10
+        out["letter S"] = (letter("S")[:n], 7)
+        out["letter Z"] = (letter("Z")[:n], 7)
     out["synthetic hand_raise"] = (tm.data.synthetic("hand_raise", n=10, seed=0), 5)
     out["synthetic figure3"] = (tm.data.synthetic("figure3", n=10, seed=0), 7)
     if quick:
@@ -504,6 +506,8 @@ def main(argv=None) -> None:
     ap.add_argument("--paced", default=None, help="also 'ours paced': the paper's HMM with the training takes' state "
                     "occupancy as a per-instant state prior of this strength (torchmove.occupancy, strength=a; e.g. 1), "
                     "no weight prior")
+    ap.add_argument("--all-takes", action="store_true", help="the letters with every pbdlib take (S 15, Z 11) "
+                    "instead of the first 10 (a sensitivity run; the headline uses 10 per set)")
     ap.add_argument("--from-fold-log", default=None, help="render from a PREDICT_HUMANS_FOLD_LOG file (partial runs)")
     ap.add_argument("--from-json", default=None, help="render the markdown / figure from saved results")
     a = ap.parse_args(argv)
@@ -513,9 +517,9 @@ def main(argv=None) -> None:
         res = from_fold_log(pathlib.Path(a.from_fold_log))
     else:
         global MAX_FOLDS, NESTED, CANDIDATES, COMMAND, BOX, FOLD_START, HMM_FLOOR, HMM_FLOORS, RETIME
-        global HMM_FLOOR_SCALE, HMM_FLOOR_MIN, HMM_FLOOR_SCALES, OCCUPANCY, PACED
+        global HMM_FLOOR_SCALE, HMM_FLOOR_MIN, HMM_FLOOR_SCALES, OCCUPANCY, PACED, ALL_TAKES
         if argv is None and (a.nested or a.candidates or a.box != "0.3" or a.hmm_floor != "0.05" or a.hmm_floors or a.retime
-                             or a.hmm_floor_scale or a.occupancy or a.paced or a.out != str(REPO / "docs" / "predict_humans.md")):
+                             or a.hmm_floor_scale or a.occupancy or a.paced or a.all_takes or a.out != str(REPO / "docs" / "predict_humans.md")):
             COMMAND = "OMP_NUM_THREADS=1 python -m benchmarks.predict_humans " + " ".join(
                 f"'{x}'" if ";" in x or " " in x else x for x in sys.argv[1:])
         MAX_FOLDS = a.folds
@@ -552,6 +556,7 @@ def main(argv=None) -> None:
             except ValueError:
                 ap.error(f"--hmm-floor-scales {a.hmm_floor_scales!r}: expected comma-separated numbers > 0")
         RETIME = a.retime
+        ALL_TAKES = a.all_takes
         if a.occupancy is not None:
             try:
                 if not float(a.occupancy) > 0:

@@ -1,0 +1,71 @@
+"""Speed of the duration-aware objective (torchmove.occupancy, issue 13 item 4) against the default generation.
+
+Hand-raising primitive (synthetic demonstrations, 5 states, 4 components) on ``human_arm``; B requests whose
+start/goal are random demonstrations' start/goal plus 0.03 rad noise (clipped to the limits). For each B:
+``tm.generate`` (the default: the fused HMM kernel, quasi-Newton), ``generate_with_occupancy`` with the per-instant
+mixture (``strength=None``) and with the paced HMM (``strength=1``), both with the weight prior
+(``prior=prim.weight_prior()``), each warmed up once, then timed (best of ``--repeat``). Reports wall time,
+iterations, feasible fraction and the ratio to the default's time.
+
+Usage: ``OMP_NUM_THREADS=1 python benchmarks/occupancy_bench.py [--sizes 1,100,1000] [--threads 1]``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def requests(q, lim, B, seed=0, noise=0.03):
+    """Start/goal near a random demonstration's start/goal (Gaussian noise, rad), clipped to the limits."""
+    g = torch.Generator().manual_seed(seed)
+    n = torch.randint(0, q.shape[0], (B,), generator=g)
+    qs = q[n, 0] + noise * torch.randn(B, q.shape[-1], generator=g, dtype=q.dtype)
+    qg = q[n, -1] + noise * torch.randn(B, q.shape[-1], generator=g, dtype=q.dtype)
+    return torch.minimum(torch.maximum(qs, lim[:, 0]), lim[:, 1]), torch.minimum(torch.maximum(qg, lim[:, 0]), lim[:, 1])
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1,100,1000", help="comma-separated batch sizes")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--repeat", type=int, default=2, help="timed runs per entry (the best is reported)")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    torch.set_default_dtype(torch.float64)
+    import torchmove as tm
+    from torchmove.occupancy import generate_with_occupancy, state_occupancy
+
+    robot = tm.robots.load("human_arm")
+    demos = tm.data.synthetic("hand_raise", n=30, seed=0)
+    prim = tm.MovementPrimitive.learn(demos, robot, n_states=5, n_components=4)
+    lim = robot.joint_limits
+    occ, prior = state_occupancy(prim), prim.weight_prior()
+    methods = {
+        "generate (default)": lambda qs, qg: tm.generate(prim, robot, qs, qg, joint_limits=lim),
+        "occupancy mixture + prior": lambda qs, qg: generate_with_occupancy(
+            prim, robot, qs, qg, occupancy=occ, prior=prior, joint_limits=lim),
+        "paced HMM (strength 1) + prior": lambda qs, qg: generate_with_occupancy(
+            prim, robot, qs, qg, occupancy=occ, strength=1.0, prior=prior, joint_limits=lim),
+    }
+    print(f"torch {torch.__version__}, {a.threads} thread(s), float64, human_arm, M = {prim.M}, K = 5")
+    print("| B | method | time (s) | per request (ms) | steps | feasible | x default |")
+    print("|---|---|---|---|---|---|---|")
+    for B in (int(x) for x in a.sizes.split(",")):
+        qs, qg = requests(demos.to_tensor(), lim, B)
+        base = None
+        for name, fn in methods.items():
+            fn(qs[:2], qg[:2])   # warm-up (extensions, caches)
+            best, res = float("inf"), None
+            for _ in range(a.repeat):
+                t0 = time.perf_counter()
+                res = fn(qs, qg)
+                best = min(best, time.perf_counter() - t0)
+            base = best if base is None else base
+            print(f"| {B} | {name} | {best:.3f} | {1e3 * best / B:.2f} | {res.steps} | "
+                  f"{res.feasible.double().mean():.3f} | {best / base:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
