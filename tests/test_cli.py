@@ -385,3 +385,34 @@ def test_method_adam_reaches_generate(prim_path, tmp_path, capsys):
                      "--method", "Adam", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "--method" in err and "adam" in err, err
+
+
+def _run(prim_path, tmp_path, name, *extra):
+    out = tmp_path / f"{name}.npz"
+    assert cli_main(["generate", str(prim_path), "--requests", str(tmp_path / "req.npz"), "--robot", "human_arm",
+                     "--out", str(out), "--no-progress", *extra]) == 0
+    with np.load(out) as z:
+        return torch.from_numpy(z["q"]), torch.from_numpy(z["weights"])
+
+
+def test_objective_and_prior_options_reach_the_library(prim_path, tmp_path):
+    """--objective occupancy / paced (--strength) maximise torchmove.occupancy's scores, --prior-weight adds the
+    demonstrations' weight distribution: each result scores better on its own objective than the default's."""
+    from torchmove.occupancy import occupancy_log_likelihood, state_occupancy
+
+    prim = tm.MovementPrimitive.load(prim_path)
+    robot = tm.robots.load("human_arm")
+    q = prim.demonstrations
+    np.savez(tmp_path / "req.npz", q_start=q[:3, 0].numpy(), q_goal=q[:3, -1].numpy())
+    q_hmm, w_hmm = _run(prim_path, tmp_path, "hmm")
+    occ = state_occupancy(prim)
+    score = lambda qq, a: occupancy_log_likelihood(prim.hmm, prim.features(qq), occ, a)  # noqa: E731
+    with torch.no_grad():
+        q_mix, _ = _run(prim_path, tmp_path, "mix", "--objective", "occupancy")
+        assert bool((score(q_mix, None) > score(q_hmm, None) + 1e-6).all())
+        q_paced, _ = _run(prim_path, tmp_path, "paced", "--objective", "paced", "--strength", "3")
+        assert bool((score(q_paced, 3.0) > score(q_hmm, 3.0) + 1e-6).all())
+        assert not torch.allclose(q_paced, q_mix)
+        _, w_map = _run(prim_path, tmp_path, "map", "--prior-weight", "10")
+        prior = prim.weight_prior()
+        assert bool((prior.mahalanobis2(w_map) < prior.mahalanobis2(w_hmm) - 1e-6).all())

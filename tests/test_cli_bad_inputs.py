@@ -49,6 +49,9 @@ def make_paths(root):
     (root / "garbage.pt").write_bytes(b"\x00\x01not a torch file")
     (root / "bad.csv").write_bytes(b"\xff\xfe\x00garbage,\x80\n")
     (root / "dir").mkdir()
+    bare = tm.MovementPrimitive.load(prim)   # a primitive that stores no demonstrations (as format-1 files)
+    bare.demonstrations = None
+    bare.save(root / "bare.pt")
     return Paths(root, prim)
 
 
@@ -132,6 +135,17 @@ CASES = [
     ("gen-delta-huge", lambda p: gen(p, "--delta", "1e12"), "--delta"),
     ("gen-seed-negative", lambda p: gen(p, "--seed", "-1"), "--seed"),
     ("gen-unknown-option", lambda p: gen(p, "--speed", "3"), "--speed"),
+    ("gen-objective-unknown", lambda p: gen(p, "--objective", "fastest"), "--objective"),
+    ("gen-strength-without-paced", lambda p: gen(p, "--strength", "2"), "--strength", "paced"),
+    ("gen-strength-with-occupancy", lambda p: gen(p, "--objective", "occupancy", "--strength", "2"), "--strength"),
+    ("gen-strength-zero", lambda p: gen(p, "--objective", "paced", "--strength", "0"), "--strength"),
+    ("gen-strength-nan", lambda p: gen(p, "--objective", "paced", "--strength", "nan"), "--strength"),
+    ("gen-prior-weight-negative", lambda p: gen(p, "--prior-weight", "-1"), "--prior-weight"),
+    ("gen-prior-weight-zero", lambda p: gen(p, "--prior-weight", "0"), "--prior-weight"),
+    ("gen-prior-weight-no-demos", lambda p: ["generate", p.bare_pt, *S4, *G4, "--out", str(p.root / "out.npz"),
+                                             "--no-progress", "--prior-weight", "1"], "--prior-weight", "demonstrations"),
+    ("gen-occupancy-no-demos", lambda p: ["generate", p.bare_pt, *S4, *G4, "--out", str(p.root / "out.npz"),
+                                          "--no-progress", "--objective", "paced"], "--objective", "demonstrations"),
     # generate: output paths
     ("gen-out-folder", lambda p: ["generate", p.prim, *S4, *G4, "--out", str(p.root / "dir")], "--out", "folder"),
     ("gen-out-suffix", lambda p: ["generate", p.prim, *S4, *G4, "--out", str(p.root / "result.dat")], "--out",

@@ -638,6 +638,31 @@ def _generate_kwargs(args, prim, generate) -> dict:
     return kwargs
 
 
+def _objective(args, prim, generate, kwargs):
+    """The generation function for ``--objective`` (adding ``prior`` to ``kwargs`` for ``--prior-weight``)."""
+    if args.strength is not None and args.objective != "paced":
+        raise _bad("--strength", f"given with --objective {args.objective}", "--strength only with --objective "
+                   "paced (the occupancy prior's strength)")
+    stored = getattr(prim, "demonstrations", None)
+    for option, used in (("--prior-weight", args.prior_weight is not None), ("--objective", args.objective != "hmm")):
+        if used and (stored is None or stored.shape[0] < 2):
+            raise _bad(option, f"{args.primitive!r} stores no training demonstrations (a file of an older format)",
+                       "a primitive learned by this version (torchmove learn), which keeps them")
+    if args.prior_weight is not None:
+        with _about("--prior-weight"):
+            kwargs["prior"] = prim.weight_prior()
+        kwargs["prior_weight"] = args.prior_weight
+    if args.objective == "hmm":
+        return generate
+    from .occupancy import generate_with_occupancy, state_occupancy
+
+    with _about("--objective"):
+        occupancy = state_occupancy(prim)   # the stored demonstrations' state occupancy
+    strength = None if args.objective == "occupancy" else (1.0 if args.strength is None else args.strength)
+    return lambda p, r, qs, qg, **kw: generate_with_occupancy(p, r, qs, qg, occupancy=occupancy, strength=strength,
+                                                              **kw)
+
+
 def _print_summary_of(args, prim, res, out_path) -> None:
     ll = res.log_likelihood
     B = ll.numel()
@@ -674,6 +699,7 @@ def cmd_generate(args) -> int:
     robot = _target_robot(args, prim)
     q_start, q_goal = _boundary_values(args, prim, robot)
     kwargs = _generate_kwargs(args, prim, generate)
+    generate = _objective(args, prim, generate, kwargs)
     with _finishing_bars(), warnings.catch_warnings():
         warnings.simplefilter("ignore", TorchmoveWarning)  # the CLI prints every reason itself
         with _about("generate"):
@@ -855,6 +881,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--method", choices=("quasi-newton", "adam"), default=None,
                    help="optimiser: quasi-newton (default, ~28 evaluations per request) or adam (projected "
                         "Adam, the product card's optimiser, ~110 steps per request)")
+    g.add_argument("--objective", choices=("hmm", "occupancy", "paced"), default="hmm",
+                   help="what is maximised: hmm (default, the paper's HMM log-likelihood), occupancy (each frame "
+                        "under the states the demonstrators occupy at that instant) or paced (the HMM with that "
+                        "occupancy as a state prior); the last two keep the demonstrators' pace "
+                        "(torchmove.occupancy, ~12x slower, README 'Real mocap')")
+    g.add_argument("--strength", type=_float_in(0.0, 1e3, "an occupancy prior strength", lo_open=True), default=None,
+                   help="with --objective paced: the occupancy prior's strength a > 0 (default 1)")
+    g.add_argument("--prior-weight", type=_float_in(0.0, 1e6, "a prior weight", lo_open=True), default=None,
+                   help="also maximise the demonstrations' weight distribution with this weight (MAP; needs a "
+                        "primitive that stores its demonstrations; default: off, the paper's objective alone)")
     g.add_argument("--out", default="movements.npz", help="results file, .npz, written exactly here "
                    "(default movements.npz)")
     g.add_argument("--plot", default=None, help="also save a figure (.png/.pdf/.svg): hand paths over the "

@@ -150,6 +150,15 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
                  prior_weight=prior_weight)
 
 
+def _ordinary(x):
+    """x with every inference tensor in it (nested lists / tuples too) copied to an ordinary tensor."""
+    if isinstance(x, torch.Tensor):
+        return x.clone() if x.is_inference() else x
+    if isinstance(x, (list, tuple)):
+        return type(x)(_ordinary(v) for v in x)
+    return x
+
+
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
           history="log_likelihood", method=None, fused: Optional[bool] = None, via=None,
@@ -167,7 +176,19 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     True: required (:class:`~torchmove.errors.IncompatibleError` where it does not), False: the generic
     autograd path (``Robot.task_features`` + ``GaussianHMM.log_prob``).
     ``prior``, ``prior_weight``: the weight prior added to whichever objective (see :func:`generate`).
+
+    The optimisers differentiate the objective, so the solve runs with autograd on whatever the caller's
+    mode: inside ``torch.no_grad()`` and ``torch.inference_mode()`` too (inference tensors among the inputs
+    are copied to ordinary ones first; the results are ordinary tensors without a graph).
     """
+    if torch.is_inference_mode_enabled() or not torch.is_grad_enabled():
+        with torch.inference_mode(False), torch.enable_grad():
+            o = _ordinary
+            return solve(primitive, robot, o(q_start), o(q_goal), joint_limits=o(joint_limits), delta=delta,
+                         steps=steps, lr=lr, init=o(init), tol=tol, generator=generator, progress=progress,
+                         objective_factory=objective_factory, history=history, method=method, fused=fused,
+                         via=o(via), strict_box=strict_box, via_hand=o(via_hand), dq_start=o(dq_start),
+                         dq_goal=o(dq_goal), prior=prior, prior_weight=prior_weight)
     if method is None:
         method = DEFAULT_METHOD
     if steps is None:

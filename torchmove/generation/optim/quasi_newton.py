@@ -529,10 +529,12 @@ def _evaluate(problem, objective, fused, pen, ut, idx, wa, hand=None, kern=None)
             qv = problem.q(ut, idx)
             viol = problem.violation(qv, idx)
             pr = ((viol > 0) | pen.nu_any[idx]).nonzero().flatten()
-        # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u)
-        qg = qv.requires_grad_(True)
-        obj = objective(qg, idx)
-        (gq,) = torch.autograd.grad(obj.sum(), qg)
+        # the objective is differentiated w.r.t. q, then mapped to u (q is linear in u); with grad mode on
+        # whatever the caller's (generate inside torch.no_grad() must work as the fused path does)
+        with torch.enable_grad():
+            qg = qv.detach().requires_grad_(True)
+            obj = objective(qg, idx)
+            (gq,) = torch.autograd.grad(obj.sum(), qg)
     with torch.no_grad():
         obj = obj.detach()
         if fused is not None:

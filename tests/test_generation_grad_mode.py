@@ -1,0 +1,43 @@
+"""Generation inside ``torch.no_grad()`` / ``torch.inference_mode()`` (an evaluation loop, Lightning's predict):
+every optimiser path gives the movements it gives with autograd on, from inputs made inside the block."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torchmove as tm
+from torchmove import baselines
+from torchmove.occupancy import generate_with_occupancy
+
+
+@pytest.fixture(scope="module")
+def setup():
+    robot = tm.robots.load("human_arm")
+    prim = tm.MovementPrimitive.learn(tm.data.synthetic("hand_raise", n=12, seed=3), robot, n_states=4)
+    return prim, robot
+
+
+PATHS = {
+    "fused quasi-Newton": lambda p, r, qs, qg: tm.generate(p, r, qs, qg),
+    "autograd quasi-Newton": lambda p, r, qs, qg: tm.generate(p, r, qs, qg, fused=False),
+    "adam": lambda p, r, qs, qg: tm.generate(p, r, qs, qg, method="adam", steps=40),
+    "weight prior": lambda p, r, qs, qg: tm.generate(p, r, qs, qg, prior=p.weight_prior()),
+    "MV baseline": lambda p, r, qs, qg: baselines.CRITERIA["MV"](p, r, qs, qg),
+    "occupancy, paced": lambda p, r, qs, qg: generate_with_occupancy(p, r, qs, qg, strength=1.0),
+}
+
+
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
+@pytest.mark.parametrize("path", list(PATHS))
+def test_generation_runs_the_same_without_grad_mode(setup, path, mode):
+    prim, robot = setup
+    q = prim.demonstrations
+    fn = PATHS[path]
+    ref = fn(prim, robot, q[:2, 0], q[:2, -1])
+    with getattr(torch, mode)():
+        qs, qg = q[:2, 0] + 0.0, q[:2, -1] + 0.0          # made inside the block (inference tensors there)
+        res = fn(prim, robot, qs, qg)
+    assert not res.q.requires_grad and not res.q.is_inference()
+    assert bool(res.feasible.all()) and bool(ref.feasible.all())
+    torch.testing.assert_close(res.q, ref.q, rtol=0, atol=1e-12)
+    torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, rtol=0, atol=1e-9)
