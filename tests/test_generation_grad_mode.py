@@ -24,6 +24,7 @@ PATHS = {
     "weight prior": lambda p, r, qs, qg: tm.generate(p, r, qs, qg, prior=p.weight_prior()),
     "MV baseline": lambda p, r, qs, qg: baselines.CRITERIA["MV"](p, r, qs, qg),
     "occupancy, paced": lambda p, r, qs, qg: generate_with_occupancy(p, r, qs, qg, strength=1.0),
+    "SLSQP baseline": lambda p, r, qs, qg: baselines.slsqp(p, r, qs[:1], qg[:1], maxiter=30),
 }
 
 

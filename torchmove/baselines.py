@@ -29,6 +29,7 @@ from .generation import GenerationResult, solve
 from .generation.objective import log_likelihood as _ll_of
 from .generation.problem import boundary_tol as _boundary_tol, feasibility_tol as _feasibility_tol
 from .generation.requests import prepare as _prepare
+from .generation.grad_mode import with_autograd
 
 __all__ = ["replay", "interpolate", "minimum_hand_velocity", "minimum_hand_acceleration",
            "minimum_joint_velocity", "minimum_joint_acceleration", "CRITERIA", "criterion_objective",
@@ -184,6 +185,7 @@ def compare(primitive, robot, q_start, q_goal, joint_limits=None, **kwargs: Any)
     return out
 
 
+@with_autograd
 def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init="interpolate", maxiter=500,
           ftol=1e-10, objective_factory=None, via=None, via_hand=None, dq_start=None,
           dq_goal=None) -> GenerationResult:

@@ -63,6 +63,7 @@ from typing import Optional
 import torch
 
 from ..errors import GenerationWarning, IncompatibleError, ParameterError, ShapeError
+from .grad_mode import with_autograd
 from .objective import fused_objective, gauss_newton_curvature, log_likelihood, log_likelihood_objective
 from .optim.adam import DEFAULT_LR, DEFAULT_STEPS as DEFAULT_ADAM_STEPS, optimise
 from .optim.quasi_newton import DEFAULT_STEPS as DEFAULT_QN_STEPS, FIRST_STEP, optimise_qn
@@ -150,15 +151,7 @@ def generate(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, st
                  prior_weight=prior_weight)
 
 
-def _ordinary(x):
-    """x with every inference tensor in it (nested lists / tuples too) copied to an ordinary tensor."""
-    if isinstance(x, torch.Tensor):
-        return x.clone() if x.is_inference() else x
-    if isinstance(x, (list, tuple)):
-        return type(x)(_ordinary(v) for v in x)
-    return x
-
-
+@with_autograd
 def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps=None, lr=None,
           init="interpolate", tol=1e-6, generator=None, progress=False, objective_factory=None,
           history="log_likelihood", method=None, fused: Optional[bool] = None, via=None,
@@ -181,14 +174,6 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
     mode: inside ``torch.no_grad()`` and ``torch.inference_mode()`` too (inference tensors among the inputs
     are copied to ordinary ones first; the results are ordinary tensors without a graph).
     """
-    if torch.is_inference_mode_enabled() or not torch.is_grad_enabled():
-        with torch.inference_mode(False), torch.enable_grad():
-            o = _ordinary
-            return solve(primitive, robot, o(q_start), o(q_goal), joint_limits=o(joint_limits), delta=delta,
-                         steps=steps, lr=lr, init=o(init), tol=tol, generator=generator, progress=progress,
-                         objective_factory=objective_factory, history=history, method=method, fused=fused,
-                         via=o(via), strict_box=strict_box, via_hand=o(via_hand), dq_start=o(dq_start),
-                         dq_goal=o(dq_goal), prior=prior, prior_weight=prior_weight)
     if method is None:
         method = DEFAULT_METHOD
     if steps is None:
