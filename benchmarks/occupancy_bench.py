@@ -5,7 +5,10 @@ start/goal are random demonstrations' start/goal plus 0.03 rad noise (clipped to
 ``tm.generate`` (the default: the fused HMM kernel, quasi-Newton), ``generate_with_occupancy`` with the per-instant
 mixture (``strength=None``) and with the paced HMM (``strength=1``), both with the weight prior
 (``prior=prim.weight_prior()``), each warmed up once, then timed (best of ``--repeat``). Reports wall time,
-iterations, feasible fraction and the ratio to the default's time.
+iterations, feasible fraction and the ratio to the default's time. Then (``--compare`` B requests, default 300)
+the quasi-Newton model's start: the Gauss-Newton matrix of the occupancy score (what generation uses) against
+a multiple of the identity (the objective without its ``curvature_posteriors``): mean iterations per request
+and how often each start ends at the lower objective.
 
 Usage: ``OMP_NUM_THREADS=1 python benchmarks/occupancy_bench.py [--sizes 1,100,1000] [--threads 1]``.
 """
@@ -31,6 +34,7 @@ def main(argv=None) -> None:
     ap.add_argument("--sizes", default="1,100,1000", help="comma-separated batch sizes")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--repeat", type=int, default=2, help="timed runs per entry (the best is reported)")
+    ap.add_argument("--compare", type=int, default=300, help="requests of the start comparison (0: skip it)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.set_default_dtype(torch.float64)
@@ -65,6 +69,35 @@ def main(argv=None) -> None:
             base = best if base is None else base
             print(f"| {B} | {name} | {best:.3f} | {1e3 * best / B:.2f} | {res.steps} | "
                   f"{res.feasible.double().mean():.3f} | {best / base:.1f} |", flush=True)
+    if a.compare > 0:
+        compare_starts(prim, robot, demos, occ, prior, a.compare)
+
+
+
+def compare_starts(prim, robot, demos, occ, prior, B):
+    """Gauss-Newton vs identity start of the quasi-Newton model on B requests (same requests, same objective)."""
+    from torchmove.generation import solve
+    from torchmove.occupancy import occupancy_objective
+
+    qs, qg = requests(demos.to_tensor(), robot.joint_limits, B, seed=1)
+    print(f"\nquasi-Newton start, B = {B} (seed 1): iterations per request and final objective (-score / M)")
+    print("| score | iterations, Gauss-Newton start | identity start | same optimum (1e-6) | GN lower by > 1e-3 "
+          "| identity lower by > 1e-3 | mean difference (GN - identity) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, a in (("mixture + prior", None), ("paced + prior", 1.0)):
+        runs = []
+        for keep in (True, False):
+            fac = occupancy_objective(occ, 1.0, a)
+            if not keep:
+                del fac.curvature_posteriors
+            runs.append(solve(prim, robot, qs, qg, objective_factory=fac, history="objective", prior=prior,
+                              joint_limits=robot.joint_limits))
+        gn, ident = runs
+        ok = gn.feasible & ident.feasible
+        d = (gn.objective - ident.objective)[ok]
+        print(f"| {name} | {gn.request_steps.double().mean():.1f} | {ident.request_steps.double().mean():.1f} | "
+              f"{(d.abs() <= 1e-6).double().mean():.3f} | {(d < -1e-3).double().mean():.3f} | "
+              f"{(d > 1e-3).double().mean():.3f} | {d.mean():.1e} |", flush=True)
 
 
 if __name__ == "__main__":

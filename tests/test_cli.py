@@ -410,9 +410,14 @@ def test_objective_and_prior_options_reach_the_library(prim_path, tmp_path):
     with torch.no_grad():
         q_mix, _ = _run(prim_path, tmp_path, "mix", "--objective", "occupancy")
         assert bool((score(q_mix, None) > score(q_hmm, None) + 1e-6).all())
-        q_paced, _ = _run(prim_path, tmp_path, "paced", "--objective", "paced", "--strength", "3")
-        assert bool((score(q_paced, 3.0) > score(q_hmm, 3.0) + 1e-6).all())
-        assert not torch.allclose(q_paced, q_mix)
+        q_paced1, _ = _run(prim_path, tmp_path, "paced1", "--objective", "paced")
+        q_paced3, _ = _run(prim_path, tmp_path, "paced3", "--objective", "paced", "--strength", "3")
+        # each strength's result is the better one on its own score: --strength reaches the library
+        assert bool((score(q_paced3, 3.0) > score(q_paced1, 3.0) + 1e-6).all())
+        assert bool((score(q_paced1, 1.0) > score(q_paced3, 1.0) + 1e-6).all())
+        assert bool((score(q_paced1, 1.0) > score(q_hmm, 1.0) + 1e-6).all())
         _, w_map = _run(prim_path, tmp_path, "map", "--prior-weight", "10")
+        _, w_map100 = _run(prim_path, tmp_path, "map100", "--prior-weight", "100")
         prior = prim.weight_prior()
-        assert bool((prior.mahalanobis2(w_map) < prior.mahalanobis2(w_hmm) - 1e-6).all())
+        d2 = prior.mahalanobis2
+        assert bool((d2(w_map) < d2(w_hmm) - 1e-6).all()) and bool((d2(w_map100) < d2(w_map) - 1e-6).all())

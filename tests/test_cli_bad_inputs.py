@@ -52,6 +52,8 @@ def make_paths(root):
     bare = tm.MovementPrimitive.load(prim)   # a primitive that stores no demonstrations (as format-1 files)
     bare.demonstrations = None
     bare.save(root / "bare.pt")
+    bare.demonstrations = tm.MovementPrimitive.load(prim).demonstrations[:1]   # one stored take
+    bare.save(root / "one.pt")
     return Paths(root, prim)
 
 
@@ -144,6 +146,9 @@ CASES = [
     ("gen-prior-weight-zero", lambda p: gen(p, "--prior-weight", "0"), "--prior-weight"),
     ("gen-prior-weight-no-demos", lambda p: ["generate", p.bare_pt, *S4, *G4, "--out", str(p.root / "out.npz"),
                                              "--no-progress", "--prior-weight", "1"], "--prior-weight", "demonstrations"),
+    ("gen-prior-weight-one-demo", lambda p: ["generate", p.one_pt, *S4, *G4, "--out", str(p.root / "out.npz"),
+                                             "--no-progress", "--prior-weight", "1"], "--prior-weight", "stores 1"),
+    ("gen-prior-weight-nan", lambda p: gen(p, "--prior-weight", "nan"), "--prior-weight", "(0, 1e+06]"),
     ("gen-occupancy-no-demos", lambda p: ["generate", p.bare_pt, *S4, *G4, "--out", str(p.root / "out.npz"),
                                           "--no-progress", "--objective", "paced"], "--objective", "demonstrations"),
     # generate: output paths

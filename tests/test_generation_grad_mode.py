@@ -42,3 +42,32 @@ def test_generation_runs_the_same_without_grad_mode(setup, path, mode):
     assert bool(res.feasible.all()) and bool(ref.feasible.all())
     torch.testing.assert_close(res.q, ref.q, rtol=0, atol=1e-12)
     torch.testing.assert_close(res.log_likelihood, ref.log_likelihood, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["enable_grad", "no_grad", "inference_mode"])
+def test_inference_tensors_made_earlier_are_accepted(setup, mode):
+    """A prior and requests made under inference_mode (then used in any mode), a primitive learned under it,
+    and via-points as named tuples: the autograd paths take them all."""
+    from collections import namedtuple
+
+    prim, robot = setup
+    q = prim.demonstrations
+    with torch.inference_mode():
+        prior = prim.weight_prior()
+        qs, qg = q[:2, 0] + 0.0, q[:2, -1] + 0.0
+        learned = tm.MovementPrimitive.learn(tm.data.synthetic("hand_raise", n=8, seed=4), robot, n_states=3)
+    assert prior.mean.is_inference() and qs.is_inference()
+    Via = namedtuple("Via", "t q")
+    via = [Via(0.5, q[0, 50])]
+    ref = {"prior": tm.generate(prim, robot, q[:2, 0], q[:2, -1], prior=prim.weight_prior(), fused=False),
+           "occupancy": generate_with_occupancy(prim, robot, q[:2, 0], q[:2, -1], strength=1.0,
+                                                prior=prim.weight_prior()),
+           "via": tm.generate(prim, robot, q[:2, 0], q[:2, -1], via=[(0.5, q[0, 50])], fused=False)}
+    with getattr(torch, mode)():
+        got = {"prior": tm.generate(prim, robot, qs, qg, prior=prior, fused=False),
+               "occupancy": generate_with_occupancy(prim, robot, qs, qg, strength=1.0, prior=prior),
+               "via": tm.generate(prim, robot, qs, qg, via=via, fused=False)}
+        sl = baselines.slsqp(learned, robot, q[:1, 0], q[:1, -1], maxiter=20)
+    for k in ref:
+        torch.testing.assert_close(got[k].q, ref[k].q, rtol=0, atol=1e-12)
+    assert torch.isfinite(sl.q).all() and bool(sl.feasible.all())

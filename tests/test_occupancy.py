@@ -176,14 +176,15 @@ def test_generation_raises_the_score_and_meets_the_constraints(prim):
 
 
 def test_float32_generation(prim):
+    import copy
+
     p, robot = prim
-    p32 = p.to(torch.float32) if hasattr(p, "to") else None
-    if p32 is None:
-        pytest.skip("primitive has no .to")
-    demos = p.demonstrations.to_tensor() if hasattr(p.demonstrations, "to_tensor") else p.demonstrations
-    res = generate_with_occupancy(p32, robot.to(torch.float32) if hasattr(robot, "to") else robot,
-                                  demos[:4, 0].float(), demos[:4, -1].float())
+    p32 = copy.deepcopy(p).to(torch.float32)   # Module.to is in place: the shared fixture stays float64
+    robot32 = copy.deepcopy(robot).to(torch.float32)
+    demos = p.demonstrations
+    res = generate_with_occupancy(p32, robot32, demos[:4, 0].float(), demos[:4, -1].float())
     assert res.q.dtype == torch.float32 and bool(torch.isfinite(res.q).all())
+    assert p.dtype == torch.float64
 
 
 def test_bad_inputs(prim):
@@ -213,3 +214,71 @@ def test_bad_inputs(prim):
         generate_with_occupancy(p, robot, x.new_zeros(4), x.new_zeros(4), fused=True)
     with pytest.raises(ShapeError, match="demonstrations"):
         state_occupancy(p, torch.zeros(40, 4, dtype=F64))
+
+
+@pytest.mark.parametrize("strength", [None, 0.5, 2.0])
+def test_state_weights_match_enumeration(strength):
+    """occupancy_posteriors: the per-instant responsibilities (mixture) / the paced HMM's state marginals,
+    from every state path enumerated."""
+    import itertools
+
+    from torchmove.occupancy import occupancy_posteriors
+
+    K, D, T = 3, 2, 5
+    hmm = _random_hmm(K, D, "full", 1, seed=11, topology="ergodic")
+    g = np.random.default_rng(5)
+    with torch.no_grad():
+        A = g.uniform(0.1, 1.0, size=(K, K))
+        hmm.transmat_ = torch.as_tensor(A / A.sum(-1, keepdims=True))
+        pi = g.uniform(0.1, 1.0, size=K)
+        hmm.startprob_ = torch.as_tensor(pi / pi.sum())
+    x = g.normal(size=(2, T, D))
+    occ = g.uniform(size=(T, K))
+    occ[3, 0] = 0.0
+    occ /= occ.sum(-1, keepdims=True)
+    lp, lA = (t.detach().numpy() for t in hmm.log_params())
+    mu, cov = hmm.means_.detach().numpy(), hmm.covars_.detach().numpy()
+    ref = np.zeros((2, T, K))
+    for n in range(2):
+        logB = np.array([[multivariate_normal(mu[k], cov[k]).logpdf(x[n, t]) for k in range(K)] for t in range(T)])
+        if strength is None:
+            with np.errstate(divide="ignore"):
+                r = np.log(occ) + logB
+            ref[n] = np.exp(r - np.logaddexp.reduce(r, axis=-1, keepdims=True))
+            continue
+        paths, logw = [], []
+        for z in itertools.product(range(K), repeat=T):
+            if any(occ[t, z[t]] == 0 for t in range(T)):
+                continue
+            v = lp[z[0]] + sum(lA[z[t - 1], z[t]] for t in range(1, T))
+            logw.append(v + sum(strength * np.log(occ[t, z[t]]) + logB[t, z[t]] for t in range(T)))
+            paths.append(z)
+        w = np.exp(np.array(logw) - np.logaddexp.reduce(logw))
+        for z, wz in zip(paths, w):
+            ref[n, np.arange(T), z] += wz
+    got = occupancy_posteriors(hmm, torch.as_tensor(x), torch.as_tensor(occ), strength)
+    assert got.shape == (2, T, K) and not got.requires_grad
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("strength", [None, 1.0])
+def test_generation_starts_from_the_scores_gauss_newton_matrix(prim, strength):
+    """The objective carries its state weights, so the quasi-Newton model starts from its Gauss-Newton matrix:
+    fewer iterations than the identity start, and an optimum at least as good on most requests."""
+    from torchmove.generation import solve
+
+    p, robot = prim
+    q = p.demonstrations
+    prior = p.weight_prior()
+    runs = []
+    for keep in (True, False):
+        fac = occupancy_objective(state_occupancy(p), 1.0, strength)
+        assert callable(fac.curvature_posteriors)
+        if not keep:
+            del fac.curvature_posteriors
+        runs.append(solve(p, robot, q[:, 0], q[:, -1], objective_factory=fac, history="objective", prior=prior))
+    gn, ident = runs
+    ok = gn.feasible & ident.feasible   # (one of these 8 requests is infeasible: no weights meet the elbow limit)
+    assert int(ok.sum()) >= 6 and bool(gn.converged[ok].all())
+    assert gn.request_steps.double().mean() < 0.7 * ident.request_steps.double().mean()
+    assert float(((gn.objective - ident.objective)[ok] <= 1e-6).double().mean()) >= 0.75

@@ -261,7 +261,8 @@ def slsqp(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, init=
     nit = torch.zeros(B, dtype=torch.long)
     success = torch.zeros(B, dtype=torch.bool)
     factory = objective_factory or log_likelihood_objective
-    comp_d, mean_d = comp_t.to(dtype=dtype, device=device), mean_t.to(dtype=dtype, device=device)
+    # copies: a basis made under torch.inference_mode() holds inference tensors, which autograd cannot save
+    comp_d, mean_d = (x.to(dtype=dtype, device=device).clone() for x in (comp_t, mean_t))
     for rb, gi in groups:
         objective = factory(primitive, rb)
         for b in gi.tolist():

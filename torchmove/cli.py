@@ -159,11 +159,12 @@ def _int_in(lo: int, hi: int | None = None, what: str = "") -> callable:
 
 
 def _float_in(lo: float, hi: float, what: str, lo_open: bool = False) -> callable:
+    interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+
     def parse(text: str) -> float:
-        v = _number(text, what)
+        v = _number(text, f"{what} in {interval}")
         if v < lo or v > hi or (lo_open and v == lo):
-            raise argparse.ArgumentTypeError(f"{v} is out of range; expected {what} in "
-                                             f"{'(' if lo_open else '['}{lo:g}, {hi:g}]")
+            raise argparse.ArgumentTypeError(f"{v} is out of range; expected {what} in {interval}")
         return v
 
     parse.__name__ = "number"
@@ -641,13 +642,18 @@ def _generate_kwargs(args, prim, generate) -> dict:
 def _objective(args, prim, generate, kwargs):
     """The generation function for ``--objective`` (adding ``prior`` to ``kwargs`` for ``--prior-weight``)."""
     if args.strength is not None and args.objective != "paced":
-        raise _bad("--strength", f"given with --objective {args.objective}", "--strength only with --objective "
-                   "paced (the occupancy prior's strength)")
+        default = " (the default)" if args.objective == "hmm" else ""
+        raise _bad("--strength", f"given with --objective {args.objective}{default}", "--strength only with "
+                   "--objective paced (the occupancy prior's strength)")
     stored = getattr(prim, "demonstrations", None)
-    for option, used in (("--prior-weight", args.prior_weight is not None), ("--objective", args.objective != "hmm")):
-        if used and (stored is None or stored.shape[0] < 2):
-            raise _bad(option, f"{args.primitive!r} stores no training demonstrations (a file of an older format)",
-                       "a primitive learned by this version (torchmove learn), which keeps them")
+    n_stored = 0 if stored is None else int(stored.shape[0])
+    for option, used, need, why in (("--objective", args.objective != "hmm", 1, "their state occupancy"),
+                                    ("--prior-weight", args.prior_weight is not None, 2, "their weight distribution")):
+        if used and n_stored < need:
+            what = (f"{args.primitive!r} stores no training demonstrations (a file of an older format)" if n_stored == 0
+                    else f"{args.primitive!r} stores {n_stored} training demonstration(s)")
+            raise _bad(option, what, f"a primitive that stores at least {need} (every file torchmove learn writes "
+                       f"keeps them) for {why}")
     if args.prior_weight is not None:
         with _about("--prior-weight"):
             kwargs["prior"] = prim.weight_prior()
@@ -885,7 +891,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what is maximised: hmm (default, the paper's HMM log-likelihood), occupancy (each frame "
                         "under the states the demonstrators occupy at that instant) or paced (the HMM with that "
                         "occupancy as a state prior); the last two keep the demonstrators' pace "
-                        "(torchmove.occupancy, ~12x slower, README 'Real mocap')")
+                        "(torchmove.occupancy, 4-5x slower, README 'Real mocap')")
     g.add_argument("--strength", type=_float_in(0.0, 1e3, "an occupancy prior strength", lo_open=True), default=None,
                    help="with --objective paced: the occupancy prior's strength a > 0 (default 1)")
     g.add_argument("--prior-weight", type=_float_in(0.0, 1e6, "a prior weight", lo_open=True), default=None,

@@ -40,7 +40,8 @@ import torch
 from .errors import ParameterError, ShapeError, require_finite
 from .generation.objective import _hmm_dtype
 
-__all__ = ["state_occupancy", "occupancy_log_likelihood", "occupancy_objective", "generate_with_occupancy"]
+__all__ = ["state_occupancy", "occupancy_log_likelihood", "occupancy_posteriors", "occupancy_objective",
+           "generate_with_occupancy"]
 
 
 def state_occupancy(primitive, demonstrations: Any = None, robot: Any = None) -> torch.Tensor:
@@ -139,6 +140,33 @@ def occupancy_log_likelihood(hmm, features: torch.Tensor, occupancy: torch.Tenso
     return score.to(features.dtype)
 
 
+def occupancy_posteriors(hmm, features: torch.Tensor, occupancy: torch.Tensor,
+                         strength: Optional[float] = None) -> torch.Tensor:
+    """The state weights (..., T, K) that the duration-aware score gives each frame: ``strength=None``: the
+    per-instant responsibilities ``g[t, k] p_k(x_t) / sum_l g[t, l] p_l(x_t)``; ``strength=a``: the
+    forward-backward posteriors of the paced HMM. Rows sum to 1 (no gradient). They make the score a
+    weighted Gaussian least-squares locally, so the generation's Gauss-Newton start applies to it."""
+    from .hmm import inference
+
+    a = _check_strength(strength)
+    D = hmm.n_features
+    if features.dim() < 2 or features.shape[-1] != D:
+        raise ShapeError(f"features have shape {tuple(features.shape)}; expected (..., T, {D})")
+    with torch.no_grad():
+        hdt = _hmm_dtype(hmm, features.dtype)
+        T = features.shape[-2]
+        g = _check_occupancy(occupancy, T, hmm.n_states).to(device=features.device, dtype=hdt)
+        logB = hmm.emission_log_likelihood(features.to(hdt).reshape(-1, D).unsqueeze(-1)).squeeze(-1)
+        logB = logB.reshape(*features.shape[:-1], hmm.n_states)
+        if a is None:
+            gamma = torch.softmax(logB + torch.log(g), -1)
+        else:
+            lg = torch.where(g > 0, a * torch.log(g), torch.full_like(g, float("-inf")))
+            lp, lA = hmm.log_params()
+            gamma = inference.posteriors(lp.detach(), lA.detach(), logB + lg).gamma
+        return torch.nan_to_num(gamma, nan=0.0).to(features.dtype)
+
+
 def occupancy_objective(occupancy: torch.Tensor, weight: float = 1.0, strength: Optional[float] = None) -> Callable:
     """The duration-aware score (:func:`occupancy_log_likelihood`, ``strength`` as there) as a generation
     objective for :func:`torchmove.generation.solve`:
@@ -158,6 +186,12 @@ def occupancy_objective(occupancy: torch.Tensor, weight: float = 1.0, strength: 
 
         return objective
 
+    def curvature_posteriors(primitive):   # the Gauss-Newton start of the quasi-Newton model (generation.solve)
+        g = _check_occupancy(torch.as_tensor(occupancy), int(primitive.M), primitive.hmm.n_states)
+        return lambda features: occupancy_posteriors(primitive.hmm, features, g, strength)
+
+    factory.curvature_posteriors = curvature_posteriors
+    factory.curvature_scale = weight
     return factory
 
 

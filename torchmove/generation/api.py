@@ -256,7 +256,14 @@ def solve(primitive, robot, q_start, q_goal, joint_limits=None, delta=0.3, steps
                                     "fused=None or False")
         if prior is not None and fast is not None:   # --- weight prior: fused value/gradient
             fast = _prior.PriorFusedObjective(fast, prior, prior_weight, basis, dtype, device)
-        curv = gauss_newton_curvature(primitive, rb, prob) if paper else None
+        gn = getattr(objective_factory, "curvature_posteriors", None)   # an objective of the HMM's form
+        if paper:
+            curv = gauss_newton_curvature(primitive, rb, prob)
+        elif gn is not None and method != "adam":
+            curv = gauss_newton_curvature(primitive, rb, prob, posteriors=gn(primitive),
+                                          scale=getattr(objective_factory, "curvature_scale", 1.0))
+        else:
+            curv = None
         # --- weight prior: its constant Hessian added to the curvature (Adam uses a curvature only with the
         # paper's objective, the case it was measured on)
         if prior is not None and (paper or method != "adam"):

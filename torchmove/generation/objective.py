@@ -146,7 +146,7 @@ def fused_objective(primitive, robot) -> Optional[FusedObjective]:
     return FusedObjective(hmm, kernel, reach, float(getattr(primitive, "duration", 1.0)), M)
 
 
-def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
+def gauss_newton_curvature(primitive, robot, problem, reference: bool = True, posteriors=None, scale: float = 1.0):
     """``curvature(u (A, J, p), idx) -> (A, n, n)``: the Gauss-Newton / Fisher-scoring matrix of −log P / M.
 
     ``reference=True`` (what generation uses): the matrix at the primitive's mean movement
@@ -155,6 +155,8 @@ def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
     requests it is a better initial model than the matrix at each request's own (poor) initial point:
     28.2 instead of 29.1 evaluations per request, and it costs one trajectory instead of B.
     ``reference=False``: the matrix at each request's u.
+    ``posteriors``: ``features (A, M, 6) -> (A, M, K)`` state weights γ other than the HMM's posteriors (an
+    objective of the same Gaussian least-squares form, e.g. :mod:`torchmove.occupancy`'s), ``scale`` its weight.
 
     With the HMM posteriors γ fixed, −log P is a γ-weighted Gaussian least-squares in the features
     x_t = (fk(q_t) / reach, d/dt fk / reach); its Hessian in the features is Σ_k γ_tk Σ_k⁻¹ and
@@ -190,7 +192,7 @@ def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
                              -2) / reach                               # (A, M, 3, J)
         with torch.no_grad():
             feats = robot.task_features(qq.detach(), duration)
-            gam = hmm.posteriors(feats).to(q.dtype)                    # (A, M, K)
+            gam = (hmm.posteriors if posteriors is None else posteriors)(feats).to(q.dtype)   # (A, M, K)
             K = gam.shape[-1]
             W = torch.mm(gam.reshape(A * M, K), prec.reshape(K, 36)).reshape(A, M, 6, 6)   # Σ_k γ_tk Σ_k⁻¹
             Jx = torch.empty(A, M, 6, J, p, dtype=q.dtype, device=q.device)   # (A, M, 6, n) d features / d u
@@ -198,7 +200,7 @@ def gauss_newton_curvature(primitive, robot, problem, reference: bool = True):
             Jx = Jx.view(A, M, 6, n)
             fd_velocity_into(Jx[:, :, :3].transpose(0, 1), 0.5 / dt, Jx[:, :, 3:].transpose(0, 1))
             WJ = torch.matmul(W, Jx)                                   # (A, M, 6, n)
-            H = torch.matmul(Jx.reshape(A, M * 6, n).transpose(1, 2), WJ.reshape(A, M * 6, n)) / M
+            H = torch.matmul(Jx.reshape(A, M * 6, n).transpose(1, 2), WJ.reshape(A, M * 6, n)) * (float(scale) / M)
             return 0.5 * (H + H.transpose(1, 2))
 
     if not reference:
