@@ -36,6 +36,11 @@ def test_demo_pipeline_reproduces_the_papers_orderings(tmp_path):
     crit = report.criteria
     assert all(crit["ours"] > crit[k] for k in ("MV", "MA", "MAV", "MAA"))
     assert report.batch["feasible"] == report.batch["requests"]
+    # predicting new people: every method scored; the duration-aware objective beats eq. 4 interpolation
+    err = report.prediction["errors"]
+    assert set(err) == {"ours", "ours + prior", "paced", "eq4", "MV", "MA", "ProMP"}
+    assert all(0 < v < 1 for v in err.values())
+    assert err["paced"] < err["eq4"] and "predicting 10 new people" in text
     assert pathlib.Path(report.figure).stat().st_size > 10_000
     loaded = tm.MovementPrimitive.load(report.primitive_path)
     assert loaded.hmm.n_states == 5

@@ -14,7 +14,12 @@
    range it can reach);
 4. compare the optimised movement with the minimum hand/joint velocity/acceleration criteria (Sec. IV-D);
 5. solve a batch of random requests for all robots in one call and time it;
-6. save the primitive and a figure.
+6. predict new people: for ``N_NEW`` fresh synthetic demonstrators (the next seed), each one's own start and
+   goal on ``human_arm``, the median normalised hand-path error (mean |hand - hand_person| / reach) of the
+   paper's objective, the same + the demonstrations' weight prior (MAP), the paced HMM
+   (:mod:`torchmove.occupancy`), eq. 4 interpolation, MV, MA and the ProMP conditioned mean (the prediction
+   benchmark's question, ``benchmarks/predict_humans.py``, on the demo's data);
+7. save the primitive and a figure.
 """
 from __future__ import annotations
 
@@ -36,6 +41,7 @@ VIA_TIME = 0.5      # normalised time of the demo's via-point request
 VIA_DEMO = 1        # the via-point request: this training demonstration's start, goal and its shoulder flexion
                     # at VIA_TIME (a movement a person did make, away from the mean)
 VIA_JOINT = 1       # the via-point's joint (shoulder flexion on the bundled arms)
+N_NEW = 10          # new synthetic people whose movements the demo predicts (step 6)
 
 
 @dataclass
@@ -55,6 +61,7 @@ class DemoReport:
     primitive_path: str | None = None
     notes: list = field(default_factory=list)       # what this build could not show (no via=, no matching)
     via: dict = field(default_factory=dict)         # the via-point request: demo, joint, t, value, reachable ranges
+    prediction: dict = field(default_factory=dict)  # new people: n, seed, seconds, errors (method -> median)
 
     def render(self) -> str:
         t = self.training
@@ -90,6 +97,14 @@ class DemoReport:
             lines += ["", f"batched: {b['requests']} random requests for {len(ROBOTS)} robots in one call: "
                           f"{b['seconds']:.2f} s ({1e3 * b['seconds'] / b['requests']:.2f} ms per request), "
                           f"median log-likelihood {b['median_ll']:.1f}, feasible {b['feasible']}/{b['requests']}"]
+        if self.prediction:
+            pr = self.prediction
+            ranked = sorted(pr["errors"].items(), key=lambda kv: kv[1])
+            lines += ["", f"predicting {pr['n']} new people (synthetic seed {pr['seed']}) from their own start/goal on "
+                          f"{DEMONSTRATOR}, median hand-path error / reach, lowest first ({pr['seconds']:.1f} s):",
+                      "  " + "  ".join(f"{k} {v:.4f}" for k, v in ranked),
+                      "  (ours: the paper's objective; + prior: MAP with the demonstrations' weight distribution; "
+                      "paced: the HMM at the demonstrators' pace, torchmove.occupancy)"]
         lines += [f"note: {n}" for n in self.notes]
         if self.primitive_path:
             lines.append(f"primitive saved: {self.primitive_path}")
@@ -234,9 +249,45 @@ def run_demo(kind: str = "hand_raise", out_dir: str | Path = "torchmove-demo", n
         report.batch = {"requests": len(robot_list), "seconds": secs,
                         "median_ll": float(res.log_likelihood.median()), "feasible": int(res.feasible.sum())}
 
+    if N_NEW > 0:
+        report.prediction = _predict_new_people(prim, human, kind, seed + 1, N_NEW)
     if plot:
         report.figure = str(_figure(prim, q, optimised, report, out / f"{kind}.png"))
     return report
+
+
+def _predict_new_people(prim, human, kind: str, seed: int, n: int) -> dict:
+    """Median normalised hand-path error of each method's prediction of n fresh synthetic people's movements
+    (their own start and goal; the demonstrator's limits widened to hold their takes, as the benchmark does)."""
+    import warnings
+
+    from . import baselines, data
+    from .errors import TorchmoveWarning
+    from .generation import generate
+    from .occupancy import generate_with_occupancy
+    from .prior import conditioned_weights
+
+    t0 = time.perf_counter()
+    people = data.synthetic(kind, n=n, seed=seed).resample(prim.M).to_tensor(dtype=prim.dtype)
+    qs, qg = people[:, 0], people[:, -1]
+    lim = human.joint_limits.to(prim.dtype)
+    lim = torch.stack([torch.minimum(lim[:, 0], people.amin((0, 1)) - 1e-3),
+                       torch.maximum(lim[:, 1], people.amax((0, 1)) + 1e-3)], -1)
+    prior = prim.weight_prior()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TorchmoveWarning)
+        preds = {"ours": generate(prim, human, qs, qg, joint_limits=lim).q,
+                 "ours + prior": generate(prim, human, qs, qg, joint_limits=lim, prior=prior).q,
+                 "paced": generate_with_occupancy(prim, human, qs, qg, joint_limits=lim, strength=1.0).q,
+                 "eq4": baselines.interpolate(prim, human, qs, qg, joint_limits=lim).q,
+                 "MV": baselines.CRITERIA["MV"](prim, human, qs, qg, joint_limits=lim).q,
+                 "MA": baselines.CRITERIA["MA"](prim, human, qs, qg, joint_limits=lim).q}
+    with torch.no_grad():
+        preds["ProMP"] = prim.basis.trajectory(conditioned_weights(prim.basis, prior, qs, qg))
+        hand = human.fk(people)
+        errors = {k: float(((human.fk(v.to(prim.dtype)) - hand).norm(dim=-1).mean(-1) / human.reach).median())
+                  for k, v in preds.items()}
+    return {"n": n, "seed": seed, "seconds": time.perf_counter() - t0, "errors": errors}
 
 
 def _boundary_of(match, human, robot, q_s, q_g):
