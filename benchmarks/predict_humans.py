@@ -63,6 +63,7 @@ import torch
 
 import torchmove as tm
 from torchmove import baselines
+from torchmove.evaluation import limits_holding
 from torchmove.occupancy import generate_with_occupancy
 from torchmove.data import Demonstrations, from_hand_path, from_markers, segment
 from torchmove.prior import (TRAJECTORY_PRIOR_CANDIDATES, conditioned_weights, cross_validated_log_likelihood,
@@ -169,14 +170,10 @@ def fold(train: Demonstrations, test: Demonstrations, robot, n_states: int, map_
     prim = tm.MovementPrimitive.learn(train, robot, n_states=n_states, n_components=4, hmm_kwargs=HMM_KW)
     qt = test.to_tensor()[0]
     qs, qg = qt[0][None], qt[-1][None]
-    lim = robot.joint_limits
     # the demonstrator's limits, widened to hold the demonstrations (real takes touch them)
-    allq = torch.cat([train.to_tensor().reshape(-1, 4), qt])
-    lim = torch.stack([torch.minimum(lim[:, 0], allq.min(0).values - 1e-3), torch.maximum(lim[:, 1], allq.max(0).values + 1e-3)], -1)
+    lim = limits_holding(robot.joint_limits, torch.cat([train.to_tensor().reshape(-1, 4), qt]))
     # the limits chosen inside the training set only (what the library's user has)
-    tq = train.to_tensor().reshape(-1, 4)
-    lim_train = torch.stack([torch.minimum(robot.joint_limits[:, 0], tq.min(0).values - 1e-3),
-                             torch.maximum(robot.joint_limits[:, 1], tq.max(0).values + 1e-3)], -1)
+    lim_train = limits_holding(robot.joint_limits, train.to_tensor())
     prior = prim.weight_prior()
     # ours' HMM: the benchmark's (min_covar 0.05), a fixed other floor (--hmm-floor 0.01), or the floor chosen by
     # cross-validated log-likelihood of the training takes (--hmm-floor cv, torchmove.prior.select_hmm_min_covar)

@@ -401,7 +401,6 @@ def test_objective_and_prior_options_reach_the_library(prim_path, tmp_path):
     from torchmove.occupancy import occupancy_log_likelihood, state_occupancy
 
     prim = tm.MovementPrimitive.load(prim_path)
-    robot = tm.robots.load("human_arm")
     q = prim.demonstrations
     np.savez(tmp_path / "req.npz", q_start=q[:3, 0].numpy(), q_goal=q[:3, -1].numpy())
     q_hmm, w_hmm = _run(prim_path, tmp_path, "hmm")

@@ -68,36 +68,47 @@ def test_score_matches_an_independent_density(cov_type, n_mix):
     np.testing.assert_allclose(got32.detach().numpy(), ref, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("strength", [0.5, 1.0, 3.0])
-def test_paced_score_matches_path_enumeration(strength):
-    """strength=a: log sum over every state path of P(z) prod_t g[t, z_t]^a p_{z_t}(x_t), enumerated."""
-    import itertools
-
+def _ergodic_case(hmm_seed, seed, N, unoccupied):
+    """A 3-state ergodic HMM on 2-D features (every state path has probability > 0), N random sequences of 5
+    frames and a random occupancy with one entry zero: (hmm, x (N, 5, 2), occ (5, 3))."""
     K, D, T = 3, 2, 5
-    hmm = _random_hmm(K, D, "full", 1, seed=7, topology="ergodic")
-    g = np.random.default_rng(3)
+    hmm = _random_hmm(K, D, "full", 1, seed=hmm_seed, topology="ergodic")
+    g = np.random.default_rng(seed)
     with torch.no_grad():   # a full (ergodic) transition matrix so that every path counts
         A = g.uniform(0.1, 1.0, size=(K, K))
         hmm.transmat_ = torch.as_tensor(A / A.sum(-1, keepdims=True))
         pi = g.uniform(0.1, 1.0, size=K)
         hmm.startprob_ = torch.as_tensor(pi / pi.sum())
-    x = g.normal(size=(3, T, D))
+    x = g.normal(size=(N, T, D))
     occ = g.uniform(size=(T, K))
-    occ[1, 2] = 0.0
+    occ[unoccupied] = 0.0
     occ /= occ.sum(-1, keepdims=True)
+    return hmm, x, occ
+
+
+def _state_paths(hmm, x, occ, strength):
+    """For one sequence x (T, D): the emission log-densities (T, K) by scipy and every state path z through
+    occupied states with its log weight log P(z) + sum_t (strength log g[t, z_t] + log p_{z_t}(x_t))."""
+    import itertools
+
+    T, K = occ.shape
     lp, lA = (t.detach().numpy() for t in hmm.log_params())
     mu, cov = hmm.means_.detach().numpy(), hmm.covars_.detach().numpy()
-    ref = []
-    for n in range(3):
-        logB = np.array([[multivariate_normal(mu[k], cov[k]).logpdf(x[n, t]) for k in range(K)] for t in range(T)])
-        terms = []
-        for z in itertools.product(range(K), repeat=T):
-            if any(occ[t, z[t]] == 0 for t in range(T)):
-                continue
-            v = lp[z[0]] + sum(lA[z[t - 1], z[t]] for t in range(1, T))
-            v += sum(strength * np.log(occ[t, z[t]]) + logB[t, z[t]] for t in range(T))
-            terms.append(v)
-        ref.append(np.logaddexp.reduce(terms))
+    logB = np.array([[multivariate_normal(mu[k], cov[k]).logpdf(x[t]) for k in range(K)] for t in range(T)])
+    paths = []
+    for z in itertools.product(range(K), repeat=T):
+        if any(occ[t, z[t]] == 0 for t in range(T)):
+            continue
+        v = lp[z[0]] + sum(lA[z[t - 1], z[t]] for t in range(1, T))
+        paths.append((z, v + sum(strength * np.log(occ[t, z[t]]) + logB[t, z[t]] for t in range(T))))
+    return logB, paths
+
+
+@pytest.mark.parametrize("strength", [0.5, 1.0, 3.0])
+def test_paced_score_matches_path_enumeration(strength):
+    """strength=a: log sum over every state path of P(z) prod_t g[t, z_t]^a p_{z_t}(x_t), enumerated."""
+    hmm, x, occ = _ergodic_case(7, 3, 3, (1, 2))
+    ref = [np.logaddexp.reduce([w for _, w in _state_paths(hmm, x[n], occ, strength)[1]]) for n in range(3)]
     got = occupancy_log_likelihood(hmm, torch.as_tensor(x), torch.as_tensor(occ), strength=strength)
     np.testing.assert_allclose(got.detach().numpy(), ref, rtol=1e-10, atol=1e-9)
 
@@ -220,41 +231,21 @@ def test_bad_inputs(prim):
 def test_state_weights_match_enumeration(strength):
     """occupancy_posteriors: the per-instant responsibilities (mixture) / the paced HMM's state marginals,
     from every state path enumerated."""
-    import itertools
-
     from torchmove.occupancy import occupancy_posteriors
 
-    K, D, T = 3, 2, 5
-    hmm = _random_hmm(K, D, "full", 1, seed=11, topology="ergodic")
-    g = np.random.default_rng(5)
-    with torch.no_grad():
-        A = g.uniform(0.1, 1.0, size=(K, K))
-        hmm.transmat_ = torch.as_tensor(A / A.sum(-1, keepdims=True))
-        pi = g.uniform(0.1, 1.0, size=K)
-        hmm.startprob_ = torch.as_tensor(pi / pi.sum())
-    x = g.normal(size=(2, T, D))
-    occ = g.uniform(size=(T, K))
-    occ[3, 0] = 0.0
-    occ /= occ.sum(-1, keepdims=True)
-    lp, lA = (t.detach().numpy() for t in hmm.log_params())
-    mu, cov = hmm.means_.detach().numpy(), hmm.covars_.detach().numpy()
+    hmm, x, occ = _ergodic_case(11, 5, 2, (3, 0))
+    T, K = occ.shape
     ref = np.zeros((2, T, K))
     for n in range(2):
-        logB = np.array([[multivariate_normal(mu[k], cov[k]).logpdf(x[n, t]) for k in range(K)] for t in range(T)])
+        logB, paths = _state_paths(hmm, x[n], occ, 1.0 if strength is None else strength)
         if strength is None:
             with np.errstate(divide="ignore"):
                 r = np.log(occ) + logB
             ref[n] = np.exp(r - np.logaddexp.reduce(r, axis=-1, keepdims=True))
             continue
-        paths, logw = [], []
-        for z in itertools.product(range(K), repeat=T):
-            if any(occ[t, z[t]] == 0 for t in range(T)):
-                continue
-            v = lp[z[0]] + sum(lA[z[t - 1], z[t]] for t in range(1, T))
-            logw.append(v + sum(strength * np.log(occ[t, z[t]]) + logB[t, z[t]] for t in range(T)))
-            paths.append(z)
-        w = np.exp(np.array(logw) - np.logaddexp.reduce(logw))
-        for z, wz in zip(paths, w):
+        w = np.array([v for _, v in paths])
+        w = np.exp(w - np.logaddexp.reduce(w))
+        for (z, _), wz in zip(paths, w):
             ref[n, np.arange(T), z] += wz
     got = occupancy_posteriors(hmm, torch.as_tensor(x), torch.as_tensor(occ), strength)
     assert got.shape == (2, T, K) and not got.requires_grad

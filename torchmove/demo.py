@@ -263,6 +263,7 @@ def _predict_new_people(prim, human, kind: str, seed: int, n: int) -> dict:
 
     from . import baselines, data
     from .errors import TorchmoveWarning
+    from .evaluation import hand_path_error, limits_holding
     from .generation import generate
     from .occupancy import generate_with_occupancy
     from .prior import conditioned_weights
@@ -270,9 +271,7 @@ def _predict_new_people(prim, human, kind: str, seed: int, n: int) -> dict:
     t0 = time.perf_counter()
     people = data.synthetic(kind, n=n, seed=seed).resample(prim.M).to_tensor(dtype=prim.dtype)
     qs, qg = people[:, 0], people[:, -1]
-    lim = human.joint_limits.to(prim.dtype)
-    lim = torch.stack([torch.minimum(lim[:, 0], people.amin((0, 1)) - 1e-3),
-                       torch.maximum(lim[:, 1], people.amax((0, 1)) + 1e-3)], -1)
+    lim = limits_holding(human.joint_limits.to(prim.dtype), people)
     prior = prim.weight_prior()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", TorchmoveWarning)
@@ -284,9 +283,7 @@ def _predict_new_people(prim, human, kind: str, seed: int, n: int) -> dict:
                  "MA": baselines.CRITERIA["MA"](prim, human, qs, qg, joint_limits=lim).q}
     with torch.no_grad():
         preds["ProMP"] = prim.basis.trajectory(conditioned_weights(prim.basis, prior, qs, qg))
-        hand = human.fk(people)
-        errors = {k: float(((human.fk(v.to(prim.dtype)) - hand).norm(dim=-1).mean(-1) / human.reach).median())
-                  for k, v in preds.items()}
+    errors = {k: float(hand_path_error(human, v.to(prim.dtype), people).median()) for k, v in preds.items()}
     return {"n": n, "seed": seed, "seconds": time.perf_counter() - t0, "errors": errors}
 
 

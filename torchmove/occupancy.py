@@ -102,6 +102,39 @@ def _check_strength(strength):
     return a
 
 
+def _checked(hmm, features: torch.Tensor, occupancy) -> torch.Tensor:
+    """The occupancy, validated against features (..., T, D) and the HMM."""
+    D = hmm.n_features
+    if features.dim() < 2 or features.shape[-1] != D:
+        raise ShapeError(f"features have shape {tuple(features.shape)}; expected (..., T, {D})")
+    return _check_occupancy(occupancy, features.shape[-2], hmm.n_states)
+
+
+def _paced_emissions(hmm, features: torch.Tensor, g: torch.Tensor, a: Optional[float]) -> torch.Tensor:
+    """log p_k(x_t) + w log g[t, k] (..., T, K) in the HMM's dtype for a validated occupancy g (T, K) (w = 1 for
+    the mixture, a for the paced HMM; -inf where g = 0), differentiable in the features."""
+    hdt = _hmm_dtype(hmm, features.dtype)
+    g = g.to(device=features.device, dtype=hdt)
+    x = features.to(hdt).reshape(-1, hmm.n_features)
+    logB = hmm.emission_log_likelihood(x.unsqueeze(-1)).squeeze(-1)    # (N, K): per-frame state densities
+    logB = logB.reshape(*features.shape[:-1], hmm.n_states)            # (..., T, K)
+    lg = torch.where(g > 0, (1.0 if a is None else a) * torch.log(g), torch.full_like(g, float("-inf")))
+    return logB + lg
+
+
+def _score(hmm, features: torch.Tensor, g: torch.Tensor, a: Optional[float]) -> torch.Tensor:
+    """:func:`occupancy_log_likelihood` for a validated occupancy and strength (what the objective evaluates)."""
+    terms = _paced_emissions(hmm, features, g, a)   # log 0 = -inf: unoccupied states drop out
+    if a is None:
+        score = torch.logsumexp(terms, -1).sum(-1)
+    else:
+        from .hmm import inference
+
+        lp, lA = hmm.log_params()
+        score = inference.forward(lp, lA, terms)
+    return score.to(features.dtype)
+
+
 def occupancy_log_likelihood(hmm, features: torch.Tensor, occupancy: torch.Tensor,
                              strength: Optional[float] = None) -> torch.Tensor:
     """Duration-aware log-likelihood -> (...,).
@@ -119,25 +152,7 @@ def occupancy_log_likelihood(hmm, features: torch.Tensor, occupancy: torch.Tenso
     The features are cast to the HMM's dtype and the result back to theirs. A frame no occupied state
     can explain gives -inf (never NaN).
     """
-    a = _check_strength(strength)
-    D = hmm.n_features
-    if features.dim() < 2 or features.shape[-1] != D:
-        raise ShapeError(f"features have shape {tuple(features.shape)}; expected (..., T, {D})")
-    T = features.shape[-2]
-    hdt = _hmm_dtype(hmm, features.dtype)
-    g = _check_occupancy(occupancy, T, hmm.n_states).to(device=features.device, dtype=hdt)
-    x = features.to(hdt).reshape(-1, D)
-    logB = hmm.emission_log_likelihood(x.unsqueeze(-1)).squeeze(-1)    # (N, K): per-frame state densities
-    logB = logB.reshape(*features.shape[:-1], hmm.n_states)            # (..., T, K)
-    if a is None:
-        score = torch.logsumexp(logB + torch.log(g), -1).sum(-1)       # log 0 = -inf: unoccupied states drop out
-    else:
-        from .hmm import inference
-
-        lg = torch.where(g > 0, a * torch.log(g), torch.full_like(g, float("-inf")))
-        lp, lA = hmm.log_params()
-        score = inference.forward(lp, lA, logB + lg)
-    return score.to(features.dtype)
+    return _score(hmm, features, _checked(hmm, features, occupancy), _check_strength(strength))
 
 
 def occupancy_posteriors(hmm, features: torch.Tensor, occupancy: torch.Tensor,
@@ -146,24 +161,17 @@ def occupancy_posteriors(hmm, features: torch.Tensor, occupancy: torch.Tensor,
     per-instant responsibilities ``g[t, k] p_k(x_t) / sum_l g[t, l] p_l(x_t)``; ``strength=a``: the
     forward-backward posteriors of the paced HMM. Rows sum to 1 (no gradient). They make the score a
     weighted Gaussian least-squares locally, so the generation's Gauss-Newton start applies to it."""
-    from .hmm import inference
-
     a = _check_strength(strength)
-    D = hmm.n_features
-    if features.dim() < 2 or features.shape[-1] != D:
-        raise ShapeError(f"features have shape {tuple(features.shape)}; expected (..., T, {D})")
+    g = _checked(hmm, features, occupancy)
     with torch.no_grad():
-        hdt = _hmm_dtype(hmm, features.dtype)
-        T = features.shape[-2]
-        g = _check_occupancy(occupancy, T, hmm.n_states).to(device=features.device, dtype=hdt)
-        logB = hmm.emission_log_likelihood(features.to(hdt).reshape(-1, D).unsqueeze(-1)).squeeze(-1)
-        logB = logB.reshape(*features.shape[:-1], hmm.n_states)
+        terms = _paced_emissions(hmm, features, g, a)
         if a is None:
-            gamma = torch.softmax(logB + torch.log(g), -1)
+            gamma = torch.softmax(terms, -1)
         else:
-            lg = torch.where(g > 0, a * torch.log(g), torch.full_like(g, float("-inf")))
+            from .hmm import inference
+
             lp, lA = hmm.log_params()
-            gamma = inference.posteriors(lp.detach(), lA.detach(), logB + lg).gamma
+            gamma = inference.posteriors(lp.detach(), lA.detach(), terms).gamma
         return torch.nan_to_num(gamma, nan=0.0).to(features.dtype)
 
 
@@ -178,17 +186,16 @@ def occupancy_objective(occupancy: torch.Tensor, weight: float = 1.0, strength: 
 
     def factory(primitive, robot):
         duration = float(getattr(primitive, "duration", 1.0))
-        g = _check_occupancy(torch.as_tensor(occupancy), int(primitive.M), primitive.hmm.n_states)
+        g = _check_occupancy(torch.as_tensor(occupancy), int(primitive.M), primitive.hmm.n_states)   # once
 
         def objective(q, idx):
             x = robot.task_features(q, duration)
-            return -weight * occupancy_log_likelihood(primitive.hmm, x, g, strength) / q.shape[-2]
+            return -weight * _score(primitive.hmm, x, g, strength) / q.shape[-2]
 
         return objective
 
     def curvature_posteriors(primitive):   # the Gauss-Newton start of the quasi-Newton model (generation.solve)
-        g = _check_occupancy(torch.as_tensor(occupancy), int(primitive.M), primitive.hmm.n_states)
-        return lambda features: occupancy_posteriors(primitive.hmm, features, g, strength)
+        return lambda features: occupancy_posteriors(primitive.hmm, features, occupancy, strength)
 
     factory.curvature_posteriors = curvature_posteriors
     factory.curvature_scale = weight

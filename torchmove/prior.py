@@ -349,12 +349,12 @@ def _loo_hand_errors(primitive: Any, robot: Any, q: torch.Tensor, demo: torch.Te
     """Normalised hand-path errors (R,) of the movements generated, in one batch under the objectives of
     ``factory``, for the requests r = the start/goal of demonstration ``demo[r]`` of q (N, M, J), against
     that demonstration (mean over the M instants of |hand - hand_n| / reach)."""
+    from .evaluation import hand_path_error
     from .generation import solve
 
     res = solve(primitive, robot, q[demo, 0], q[demo, -1], joint_limits=joint_limits, objective_factory=factory,
                 history="objective", delta=delta)
-    with torch.no_grad():
-        return (robot.fk(res.q) / robot.reach - robot.fk(q[demo]) / robot.reach).norm(dim=-1).mean(-1)
+    return hand_path_error(robot, res.q, q[demo])
 
 
 def select_prior_weight(primitive: Any, robot: Any = None, weights=(0.0, 1.0, 10.0, 100.0), joint_limits: Any = None,

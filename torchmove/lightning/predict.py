@@ -72,12 +72,10 @@ class GenerationModule(LightningModule):
 
         if self._prim is None:
             self.setup("predict")
-        # Trainer.predict runs under inference mode; the optimiser needs ordinary tensors
-        with torch.inference_mode(False), torch.enable_grad():
-            qs, qg = batch["q_start"].clone(), batch["q_goal"].clone()
-            lim = batch["joint_limits"].clone() if "joint_limits" in batch else None
-            res = tm.generate(self._prim, self._robot, qs, qg, joint_limits=lim, delta=self.delta,
-                              steps=self.steps, method=self.method)
+        # (Trainer.predict may run under inference mode: generate re-enters autograd and copies the batch)
+        res = tm.generate(self._prim, self._robot, batch["q_start"], batch["q_goal"],
+                          joint_limits=batch.get("joint_limits"), delta=self.delta, steps=self.steps,
+                          method=self.method)
         out = {"shard": int(batch["shard"]), "index": batch["index"].cpu().numpy()}
         for k in RESULT_FIELDS:
             out[k] = getattr(res, k).detach().cpu().numpy()
