@@ -8,7 +8,10 @@ mixture (``strength=None``) and with the paced HMM (``strength=1``), both with t
 iterations, feasible fraction and the ratio to the default's time. Then (``--compare`` B requests, default 300)
 the quasi-Newton model's start: the Gauss-Newton matrix of the occupancy score (what generation uses) against
 a multiple of the identity (the objective without its ``curvature_posteriors``): mean iterations per request
-and how often each start ends at the lower objective.
+and how often each start ends at the lower objective. Last (``--slsqp`` requests, default 20), the peer: scipy
+SLSQP one request at a time on the same paced objective (``baselines.slsqp(objective_factory=...)``, no prior:
+SLSQP takes none) against the batched solve of the same objective at B = 1,000 in the same run (ms per
+request, the ratio, and the final objectives on the shared requests).
 
 Usage: ``OMP_NUM_THREADS=1 python benchmarks/occupancy_bench.py [--sizes 1,100,1000] [--threads 1]``.
 """
@@ -35,6 +38,7 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--repeat", type=int, default=2, help="timed runs per entry (the best is reported)")
     ap.add_argument("--compare", type=int, default=300, help="requests of the start comparison (0: skip it)")
+    ap.add_argument("--slsqp", type=int, default=20, help="requests SLSQP solves one at a time (0: skip it)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.set_default_dtype(torch.float64)
@@ -71,6 +75,8 @@ def main(argv=None) -> None:
                   f"{res.feasible.double().mean():.3f} | {best / base:.1f} |", flush=True)
     if a.compare > 0:
         compare_starts(prim, robot, demos, occ, prior, a.compare)
+    if a.slsqp > 0:
+        against_slsqp(prim, robot, demos, occ, a.slsqp)
 
 
 
@@ -98,6 +104,31 @@ def compare_starts(prim, robot, demos, occ, prior, B):
         print(f"| {name} | {gn.request_steps.double().mean():.1f} | {ident.request_steps.double().mean():.1f} | "
               f"{(d.abs() <= 1e-6).double().mean():.3f} | {(d < -1e-3).double().mean():.3f} | "
               f"{(d > 1e-3).double().mean():.3f} | {d.mean():.1e} |", flush=True)
+
+
+def against_slsqp(prim, robot, demos, occ, n, B=1000):
+    """The paced objective (no prior) batched at B against SLSQP per request on the first n of the requests."""
+    from torchmove import baselines
+    from torchmove.occupancy import generate_with_occupancy, occupancy_log_likelihood, occupancy_objective
+
+    qs, qg = requests(demos.to_tensor(), robot.joint_limits, B, seed=2)
+    lim = robot.joint_limits
+    generate_with_occupancy(prim, robot, qs[:2], qg[:2], occupancy=occ, strength=1.0, joint_limits=lim)
+    t0 = time.perf_counter()
+    ours = generate_with_occupancy(prim, robot, qs, qg, occupancy=occ, strength=1.0, joint_limits=lim)
+    t_ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ref = baselines.slsqp(prim, robot, qs[:n], qg[:n], joint_limits=lim, objective_factory=occupancy_objective(occ, 1.0, 1.0))
+    t_ref = time.perf_counter() - t0
+    ok = ours.feasible[:n] & ref.feasible
+    with torch.no_grad():   # the paced score / M of both (SLSQP's own objective field is not this score)
+        score = lambda q: occupancy_log_likelihood(prim.hmm, prim.features(q), occ, 1.0) / prim.M  # noqa: E731
+        d = (score(ref.q) - score(ours.q[:n]))[ok]
+    print(f"\npaced objective (strength 1, no prior) vs scipy SLSQP per request (same run): batched B = {B} "
+          f"{1e3 * t_ours / B:.2f} ms per request, SLSQP {1e3 * t_ref / n:.1f} ms per request ({n} requests): "
+          f"{(t_ref / n) / (t_ours / B):.0f}x; feasible {int(ok.sum())}/{n} both; paced score / M: ours within 1e-3 "
+          f"of SLSQP's or above on {(d <= 1e-3).double().mean():.3f}, median SLSQP - ours {d.median():.1e}, "
+          f"max {d.max():.1e}", flush=True)
 
 
 if __name__ == "__main__":

@@ -216,11 +216,12 @@ def test_bad_inputs(prim):
         occupancy_log_likelihood(p.hmm, x, bad)
     with pytest.raises(ParameterError, match="row 0 sums to 2"):
         occupancy_log_likelihood(p.hmm, x, 2 * occ)
-    for bad_strength in (0.0, -1.0, float("nan"), float("inf")):
+    for bad_strength in (0.0, -1.0, float("nan"), float("inf"), "paced", True, [1.0]):
         with pytest.raises(ParameterError, match="strength"):
             occupancy_log_likelihood(p.hmm, x, occ, strength=bad_strength)
-    with pytest.raises(ParameterError, match="weight"):
-        occupancy_objective(occ, weight=0.0)
+    for bad_weight in (0.0, -1.0, float("nan"), "one", None):
+        with pytest.raises(ParameterError, match="weight"):
+            occupancy_objective(occ, weight=bad_weight)
     with pytest.raises(ParameterError, match="fused"):
         generate_with_occupancy(p, robot, x.new_zeros(4), x.new_zeros(4), fused=True)
     with pytest.raises(ShapeError, match="demonstrations"):

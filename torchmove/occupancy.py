@@ -95,8 +95,11 @@ def _check_occupancy(occupancy: torch.Tensor, T: int, K: int) -> torch.Tensor:
 def _check_strength(strength):
     if strength is None:
         return None
-    a = float(strength)
-    if not (a > 0 and a < float("inf")):
+    try:
+        a = float(strength)
+    except (TypeError, ValueError):
+        a = float("nan")
+    if isinstance(strength, bool) or not (a > 0 and a < float("inf")):
         raise ParameterError(f"strength is {strength!r}; expected None (the per-instant mixture) or a finite number > 0 "
                              f"(the occupancy's weight as a state prior in the HMM's forward algorithm)")
     return a
@@ -180,9 +183,13 @@ def occupancy_objective(occupancy: torch.Tensor, weight: float = 1.0, strength: 
     objective for :func:`torchmove.generation.solve`:
     ``objective_factory(primitive, robot) -> objective(q (A, M, J), idx) = -weight score / M``."""
     strength = _check_strength(strength)
-    weight = float(weight)
-    if not weight > 0 or weight != weight or weight == float("inf"):
+    try:
+        w = float(weight)
+    except (TypeError, ValueError):
+        w = float("nan")
+    if isinstance(weight, bool) or not (w > 0 and w < float("inf")):
         raise ParameterError(f"weight is {weight!r}; expected a finite number > 0")
+    weight = w
 
     def factory(primitive, robot):
         duration = float(getattr(primitive, "duration", 1.0))
