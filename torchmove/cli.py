@@ -891,7 +891,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what is maximised: hmm (default, the paper's HMM log-likelihood), occupancy (each frame "
                         "under the states the demonstrators occupy at that instant) or paced (the HMM with that "
                         "occupancy as a state prior); the last two keep the demonstrators' pace "
-                        "(torchmove.occupancy, 4-5x slower, README 'Real mocap')")
+                        "(torchmove.occupancy, 4-6x slower, README 'Real mocap')")
     g.add_argument("--strength", type=_float_in(0.0, 1e3, "an occupancy prior strength", lo_open=True), default=None,
                    help="with --objective paced: the occupancy prior's strength a > 0 (default 1)")
     g.add_argument("--prior-weight", type=_float_in(0.0, 1e6, "a prior weight", lo_open=True), default=None,
